@@ -1,0 +1,181 @@
+"""CLI conventions shared by every subcommand.
+
+- `command(group, name)` adds `-v/-q/--debug` and turns user errors into one line on stderr and
+  exit 1 (click's usage errors keep exit 2); `--debug` shows the traceback instead.
+- `progress(total, desc)`: a rich progress bar on stderr, silent when stderr is not a terminal or
+  with `-q`.
+- `info/warn/debug`: logs on stderr; `emit_json`: data on stdout.
+"""
+from __future__ import annotations
+
+import contextlib
+import functools
+import json
+import os
+import sys
+import traceback
+
+import click
+from rich.console import Console
+
+from .errors import CRPlaceError
+
+STATE = {"verbosity": 0, "debug": False}
+_stderr = Console(stderr=True, highlight=False, soft_wrap=True)
+
+
+def stderr_console() -> Console:
+    return _stderr
+
+
+def user_error_types() -> tuple:
+    """Exception types that are the user's to fix (one line, exit 1)."""
+    types = [CRPlaceError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError]
+    try:
+        from db import DBError
+
+        types.append(DBError)
+    except ImportError:  # pragma: no cover - during bootstrap
+        pass
+    try:
+        from models.errors import ModelError
+
+        types.append(ModelError)
+    except ImportError:  # pragma: no cover
+        pass
+    return tuple(types)
+
+
+def info(msg: str) -> None:
+    if STATE["verbosity"] >= 0:
+        _stderr.print(msg, markup=False)
+
+
+def warn(msg: str) -> None:
+    if STATE["verbosity"] >= -1:
+        _stderr.print(f"warning: {msg}", markup=False, style="yellow")
+
+
+def debug(msg: str) -> None:
+    if STATE["verbosity"] >= 1:
+        _stderr.print(msg, markup=False, style="dim")
+
+
+def emit_json(obj) -> None:
+    """Write one JSON document (or one JSON line) to stdout."""
+    sys.stdout.write(json.dumps(obj, default=_json_default) + "\n")
+    sys.stdout.flush()
+
+
+def _json_default(o):
+    try:
+        import numpy as np
+
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    if isinstance(o, os.PathLike):
+        return os.fspath(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+class _NullProgress:
+    def advance(self, n: int = 1) -> None:
+        pass
+
+    def update(self, **kw) -> None:
+        pass
+
+
+class _RichProgress:
+    def __init__(self, progress, task):
+        self._p, self._t = progress, task
+
+    def advance(self, n: int = 1) -> None:
+        self._p.advance(self._t, n)
+
+    def update(self, **kw) -> None:
+        self._p.update(self._t, **kw)
+
+
+def progress_enabled() -> bool:
+    return STATE["verbosity"] >= 0 and _stderr.is_terminal
+
+
+@contextlib.contextmanager
+def progress(total: int | None, desc: str):
+    """Progress bar on stderr; yields an object with `advance(n)` and `update(description=...)`."""
+    if not progress_enabled():
+        yield _NullProgress()
+        return
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    cols = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn()]
+    with Progress(*cols, console=_stderr, transient=False) as p:
+        yield _RichProgress(p, p.add_task(desc, total=total))
+
+
+def _set_verbosity(ctx, param, value):
+    if value:
+        if param.name == "verbose":
+            STATE["verbosity"] = max(STATE["verbosity"], 0) + value
+        elif param.name == "quiet":
+            STATE["verbosity"] = -value
+        elif param.name == "debug":
+            STATE["debug"] = True
+    return value
+
+
+def common_options(f):
+    """-v/-q/--debug, usable on the group and on every subcommand."""
+    f = click.option("-v", "--verbose", count=True, expose_value=False, callback=_set_verbosity, is_eager=True, help="More log output on stderr (repeatable).")(f)
+    f = click.option("-q", "--quiet", count=True, expose_value=False, callback=_set_verbosity, is_eager=True, help="Less output on stderr: no progress bars, warnings only (-qq: errors only).")(f)
+    f = click.option("--debug", is_flag=True, expose_value=False, callback=_set_verbosity, is_eager=True, help="Show full tracebacks on errors.")(f)
+    return f
+
+
+def handle_errors(f):
+    """Run a command; user errors become `crplace: error: ...` on stderr and exit 1."""
+
+    @functools.wraps(f)
+    def wrapper(*args, **kwargs):
+        try:
+            return f(*args, **kwargs)
+        except (click.exceptions.Exit, click.ClickException, click.exceptions.Abort):
+            raise
+        except KeyboardInterrupt:
+            _stderr.print("crplace: interrupted", markup=False)
+            sys.exit(130)
+        except BrokenPipeError:  # `crplace query ... | head`
+            try:
+                sys.stdout = open(os.devnull, "w")
+            finally:
+                sys.exit(0)
+        except user_error_types() as e:
+            if STATE["debug"]:
+                traceback.print_exc()
+            msg = str(e)
+            if isinstance(e, OSError) and e.filename and e.filename not in msg:
+                msg = f"{e.filename}: {e.strerror or msg}"
+            _stderr.print(f"crplace: error: {msg}", markup=False, style="red")
+            sys.exit(1)
+        except Exception as e:  # a bug: still one line unless --debug
+            if STATE["debug"]:
+                traceback.print_exc()
+            else:
+                _stderr.print(f"crplace: internal error: {type(e).__name__}: {e} (rerun with --debug for the traceback)", markup=False, style="red")
+            sys.exit(1)
+
+    return wrapper
+
+
+def command(group: click.Group, name: str, **kwargs):
+    """Register a subcommand on `group` with the common options and error handling."""
+
+    def deco(f):
+        return group.command(name, **kwargs)(common_options(handle_errors(f)))
+
+    return deco

@@ -1,0 +1,133 @@
+"""Model configuration: one dataclass, three presets.
+
+`paper` is exactly DESIGN §6 (256x704 images, Swin-T, D = 118 depth bins, 128x128x80 BEV,
+3 BSF blocks). `small` is a CPU-sized model for the demo, `tiny` is for unit tests.
+Any field can be overridden: `build_model(name, preset, **overrides)` or `--set key=value`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+
+from .errors import ModelError
+from .grid import BEVGrid
+
+VARIANTS = ("crplace", "crplace-no-bamg", "bamg-convfuser", "bevfusion-cr", "bevfusion-c", "bevfusion-r", "netvlad-front")
+AGGREGATORS = ("dft", "gem", "netvlad")
+BACKBONES = ("swin_t", "resnet18", "resnet50")
+
+
+@dataclass
+class ModelConfig:
+    variant: str = "crplace"
+    aggregator: str = "dft"
+    # --- camera stream (BEVFusion / LSS) ---
+    image_size: tuple = (256, 704)          # model input H, W
+    cameras: int = 6
+    backbone: str = "swin_t"
+    backbone_weights: str | None = None     # path to a torchvision state-dict file the user has
+    fpn_channels: int = 256
+    feature_stride: int = 8                 # FPN output stride
+    dbound: tuple = (1.0, 60.0, 0.5)        # depth bins [lo, hi) step -> D = 118
+    context_channels: int = 80
+    camera_bev_cell: float = 0.4            # LSS pooling grid (256x256), then downsampled
+    bev_downsample: int = 2                 # camera grid -> fused grid (0.4 m -> 0.8 m)
+    half_range: float = 51.2                # BEV covers +-51.2 m in x and y
+    bev_channels: int = 80                  # C of F_C, F_R and the fused map
+    depth_loss_weight: float = 3.0
+    # --- radar stream (PointPillars) ---
+    radar_features: int = 8
+    pillar_channels: int = 64
+    # --- BAMG ---
+    bamg_radius_init: float = 0.5           # grid cells
+    bamg_temperature: float = 0.25          # soft-mask width (cells), training only
+    # --- BSF ---
+    bsf_blocks: int = 3
+    attn_heads: int = 8
+    attn_points: int = 4
+    # --- descriptor head (vDiSCO) ---
+    polar_rings: int = 40
+    polar_sectors: int = 120
+    dft_crop: int = 16                      # 16 x 16 -> 256-d
+    gem_p: float = 3.0
+    netvlad_clusters: int = 64
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def grid(self) -> BEVGrid:
+        """The fused BEV grid (radar pillars, BAMG, BSF, descriptor)."""
+        return BEVGrid(self.half_range, self.camera_bev_cell * self.bev_downsample)
+
+    @property
+    def camera_grid(self) -> BEVGrid:
+        return BEVGrid(self.half_range, self.camera_bev_cell)
+
+    @property
+    def depth_bins(self) -> int:
+        lo, hi, step = self.dbound
+        return int(round((hi - lo) / step))
+
+    def validate(self) -> "ModelConfig":
+        if self.variant not in VARIANTS:
+            raise ModelError(f"unknown model {self.variant!r}; choose one of {', '.join(VARIANTS)}")
+        if self.aggregator not in AGGREGATORS:
+            raise ModelError(f"unknown aggregator {self.aggregator!r}; choose one of {', '.join(AGGREGATORS)}")
+        if self.backbone not in BACKBONES:
+            raise ModelError(f"unknown backbone {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
+        h, w = self.image_size
+        if h % 32 or w % 32:
+            raise ModelError(f"image_size {h}x{w} must be multiples of 32")
+        n = 2 * self.half_range / self.camera_bev_cell
+        if abs(n - round(n)) > 1e-6 or round(n) % self.bev_downsample:
+            raise ModelError("half_range / camera_bev_cell must give a whole grid divisible by bev_downsample")
+        if self.bev_channels % self.attn_heads:
+            raise ModelError(f"bev_channels {self.bev_channels} must be divisible by attn_heads {self.attn_heads}")
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ModelError(f"unknown config keys: {', '.join(sorted(unknown))}")
+        d = dict(d)
+        for k in ("image_size", "dbound"):
+            if k in d:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+    def replace(self, **overrides) -> "ModelConfig":
+        return ModelConfig.from_dict({**self.to_dict(), **overrides}).validate()
+
+
+PRESETS: dict[str, ModelConfig] = {
+    "paper": ModelConfig(),
+    # CPU-sized: 1.6 m cells over +-51.2 m (64x64), ResNet-18, 2-m depth bins, 2 BSF blocks.
+    "small": ModelConfig(
+        image_size=(96, 256), backbone="resnet18", fpn_channels=64, dbound=(1.0, 61.0, 2.0),
+        context_channels=32, camera_bev_cell=0.8, bev_downsample=2, bev_channels=32,
+        pillar_channels=32, bsf_blocks=2, attn_heads=4, attn_points=4, polar_rings=24, polar_sectors=60,
+        dft_crop=16, netvlad_clusters=16,
+    ),
+    # Unit tests: 16x16 fused grid, 8 channels, one block.
+    "tiny": ModelConfig(
+        image_size=(64, 160), backbone="resnet18", fpn_channels=16, dbound=(1.0, 57.0, 7.0),
+        context_channels=8, camera_bev_cell=3.2, bev_downsample=2, bev_channels=8,
+        pillar_channels=8, bsf_blocks=1, attn_heads=2, attn_points=2, polar_rings=8, polar_sectors=24,
+        dft_crop=8, netvlad_clusters=4,
+    ),
+}
+
+
+def preset(name: str, **overrides) -> ModelConfig:
+    """A copy of preset `name` with `overrides` applied and validated."""
+    if name not in PRESETS:
+        raise ModelError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return PRESETS[name].replace(**overrides)
