@@ -20,7 +20,16 @@ from rich.console import Console
 
 from .errors import CRPlaceError
 
-STATE = {"verbosity": 0, "debug": False}
+_DEFAULT_STATE = {"verbosity": 0, "debug": False}
+
+
+def _state() -> dict:
+    """Verbosity/debug of the current invocation (kept in click's context meta, so each
+    invocation starts fresh; outside click, the defaults)."""
+    ctx = click.get_current_context(silent=True)
+    if ctx is None:
+        return dict(_DEFAULT_STATE)
+    return ctx.meta.setdefault("crplace.state", dict(_DEFAULT_STATE))
 _stderr = Console(stderr=True, highlight=False, soft_wrap=True)
 
 
@@ -47,17 +56,17 @@ def user_error_types() -> tuple:
 
 
 def info(msg: str) -> None:
-    if STATE["verbosity"] >= 0:
+    if _state()["verbosity"] >= 0:
         _stderr.print(msg, markup=False)
 
 
 def warn(msg: str) -> None:
-    if STATE["verbosity"] >= -1:
+    if _state()["verbosity"] >= -1:
         _stderr.print(f"warning: {msg}", markup=False, style="yellow")
 
 
 def debug(msg: str) -> None:
-    if STATE["verbosity"] >= 1:
+    if _state()["verbosity"] >= 1:
         _stderr.print(msg, markup=False, style="dim")
 
 
@@ -102,7 +111,7 @@ class _RichProgress:
 
 
 def progress_enabled() -> bool:
-    return STATE["verbosity"] >= 0 and _stderr.is_terminal
+    return _state()["verbosity"] >= 0 and _stderr.is_terminal
 
 
 @contextlib.contextmanager
@@ -119,13 +128,14 @@ def progress(total: int | None, desc: str):
 
 
 def _set_verbosity(ctx, param, value):
+    st = _state()
     if value:
         if param.name == "verbose":
-            STATE["verbosity"] = max(STATE["verbosity"], 0) + value
+            st["verbosity"] = max(st["verbosity"], 0) + value
         elif param.name == "quiet":
-            STATE["verbosity"] = -value
+            st["verbosity"] = -value
         elif param.name == "debug":
-            STATE["debug"] = True
+            st["debug"] = True
     return value
 
 
@@ -155,7 +165,7 @@ def handle_errors(f):
             finally:
                 sys.exit(0)
         except user_error_types() as e:
-            if STATE["debug"]:
+            if _state()["debug"]:
                 traceback.print_exc()
             msg = str(e)
             if isinstance(e, OSError) and e.filename and e.filename not in msg:
@@ -163,7 +173,7 @@ def handle_errors(f):
             _stderr.print(f"crplace: error: {msg}", markup=False, style="red")
             sys.exit(1)
         except Exception as e:  # a bug: still one line unless --debug
-            if STATE["debug"]:
+            if _state()["debug"]:
                 traceback.print_exc()
             else:
                 _stderr.print(f"crplace: internal error: {type(e).__name__}: {e} (rerun with --debug for the traceback)", markup=False, style="red")

@@ -1,0 +1,85 @@
+"""CLI conventions shared by every subcommand (version, help, exit codes, error lines)."""
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import click
+from click.testing import CliRunner
+
+from crplace_cli import __version__
+from crplace_cli.cli import cli
+from crplace_cli.common import command
+from crplace_cli.errors import CRPlaceError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_version():
+    r = CliRunner().invoke(cli, ["--version"])
+    assert r.exit_code == 0
+    assert __version__ in r.output
+
+
+def test_every_subcommand_has_help_with_example_and_common_options():
+    runner = CliRunner()
+    assert cli.commands, "no subcommands registered"
+    for name in cli.commands:
+        r = runner.invoke(cli, [name, "--help"])
+        assert r.exit_code == 0, (name, r.output)
+        for opt in ("--debug", "-q", "-v"):
+            assert opt in r.output, (name, opt)
+        assert "crplace " + name in r.output, f"`crplace {name} --help` shows no example"
+
+
+def test_usage_error_exits_2():
+    r = CliRunner().invoke(cli, ["no-such-command"])
+    assert r.exit_code == 2
+
+
+def _toy_group():
+    @click.group()
+    def g():
+        pass
+
+    @command(g, "fail")
+    def fail():
+        raise CRPlaceError("/data/x.json: not a JSON list")
+
+    @command(g, "bug")
+    def bug():
+        raise RuntimeError("boom")
+
+    return g
+
+
+def test_user_error_is_one_line_exit_1_and_debug_shows_traceback():
+    g = _toy_group()
+    r = CliRunner().invoke(g, ["fail"])
+    assert r.exit_code == 1
+    lines = [l for l in r.output.splitlines() if l.strip()]
+    assert lines == ["crplace: error: /data/x.json: not a JSON list"]
+    r = CliRunner().invoke(g, ["fail", "--debug"])
+    assert r.exit_code == 1
+    assert "Traceback" in r.output
+
+
+def test_unexpected_error_is_one_line_without_debug():
+    r = CliRunner().invoke(_toy_group(), ["bug"])
+    assert r.exit_code == 1
+    assert "Traceback" not in r.output
+    assert "RuntimeError: boom" in r.output and "--debug" in r.output
+
+
+def test_ci_runs_the_readme_test_command():
+    readme = (ROOT / "README.md").read_text()
+    block = re.search(r"## Quick start.*?```bash\n(.*?)```", readme, re.S).group(1).strip().splitlines()
+    assert len(block) == 2, "Quick start must have exactly two commands: main job, tests"
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert block[1].strip() in ci
+    assert "pytest" in block[1] and "crplace demo" in block[0]
+
+
+def test_console_script_runs():
+    r = subprocess.run([sys.executable, "-m", "crplace_cli.cli", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "crplace" in r.stdout
