@@ -1,6 +1,84 @@
-"""Subcommands (to be filled in)."""
+"""`crplace train` and `crplace demo`."""
 from __future__ import annotations
+
+import click
+
+from .common import command, emit_json, info, progress
+
+TRAIN_EPILOG = """\b
+Examples:
+  crplace train cache -o run                                  # paper recipe, small CRPlace
+  crplace train cache -o run --model bevfusion-cr --epochs 20
+  crplace train cache -o run --preset paper --device cuda     # the paper's network on a GPU
+  crplace train cache -o run --mining inbatch --epochs 3      # cheap CPU budget
+  crplace train cache -o run --resume                         # continue where it stopped
+  torchrun --nproc_per_node 4 -m crplace_cli.cli train cache -o run --preset paper
+"""
+
+
+def parse_set_options(items) -> dict:
+    """`--set key=value` pairs -> dict; values parsed as JSON when they parse, `HxW` as a pair."""
+    import json
+    import re
+
+    out = {}
+    for it in items:
+        if "=" not in it:
+            raise click.BadParameter(f"{it!r}: expected key=value", param_hint="--set")
+        k, v = it.split("=", 1)
+        if re.fullmatch(r"\d+x\d+", v):
+            out[k] = tuple(int(x) for x in v.split("x"))
+            continue
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
 
 
 def register(group) -> None:
-    """Add this module's subcommands to the `crplace` group."""
+    @command(group, "train", help="Train a CRPlace model (or a baseline) on a preprocess cache.\n\n"
+             "Default is the paper's recipe (DESIGN §7): triplet loss m=0.1, best positive within 9 m, "
+             "k=10 hard negatives beyond 18 m mined from descriptors cached each epoch (--mining cached), "
+             "batch 4 tuples, SGD 0.001/0.9/0.001, lr x0.5 every 5 epochs, depth loss weight 3 when the "
+             "cache has LiDAR depth. --mining inbatch is a cheaper in-batch mode for CPU budgets (not the "
+             "paper's). RUN receives config.json, last.pt, best.pt (best validation Recall@1) and metrics.csv.",
+             epilog=TRAIN_EPILOG)
+    @click.argument("cache", type=click.Path(exists=True, file_okay=False))
+    @click.option("-o", "--output", "run_dir", required=True, type=click.Path(file_okay=False), help="Run directory.")
+    @click.option("--model", default="crplace", show_default=True, help="Variant: crplace, crplace-no-bamg, bamg-convfuser, bevfusion-cr, bevfusion-c, bevfusion-r, netvlad-front.")
+    @click.option("--preset", default="small", show_default=True, type=click.Choice(["paper", "small", "tiny"]), help="Model size preset.")
+    @click.option("--aggregator", default=None, type=click.Choice(["dft", "gem", "netvlad"]), help="Descriptor head (default: the variant's).")
+    @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Override a model config field (repeatable), e.g. --set bsf_blocks=1.")
+    @click.option("--epochs", default=10, show_default=True, type=click.IntRange(1))
+    @click.option("--batch-size", default=4, show_default=True, type=click.IntRange(1), help="Tuples per step (paper: 4).")
+    @click.option("--lr", default=1e-3, show_default=True, type=float)
+    @click.option("--mining", default="cached", show_default=True, type=click.Choice(["cached", "inbatch"]), help="cached = the paper's; inbatch = cheap.")
+    @click.option("--negatives", default=10, show_default=True, type=click.IntRange(1), help="k negatives per query.")
+    @click.option("--max-queries", default=None, type=click.IntRange(1), help="Use at most this many training queries per epoch.")
+    @click.option("--no-depth-loss", is_flag=True, help="Ignore LiDAR depth supervision.")
+    @click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda"]))
+    @click.option("--no-amp", is_flag=True, help="Disable mixed precision on CUDA.")
+    @click.option("--workers", default=0, show_default=True, type=click.IntRange(0), help="torch intra-op threads (0: torch default).")
+    @click.option("--seed", default=0, show_default=True, type=int)
+    @click.option("--resume", is_flag=True, help="Continue from RUN/last.pt.")
+    @click.option("--json", "as_json", is_flag=True, help="Print the training summary as JSON.")
+    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, mining, negatives, max_queries, no_depth_loss, device, no_amp, workers, seed, resume, as_json):
+        from . import train as T
+
+        if workers:
+            import torch
+
+            torch.set_num_threads(workers)
+        overrides = parse_set_options(sets)
+        if aggregator:
+            overrides["aggregator"] = aggregator
+        cfg = T.TrainConfig(model=model, preset=preset, overrides=overrides, epochs=epochs, batch_size=batch_size, lr=lr,
+                            mining=mining, negatives=negatives, max_queries=max_queries, depth_loss=not no_depth_loss,
+                            seed=seed, device=device, amp=not no_amp)
+        summary = T.train(cache, run_dir, cfg, resume=resume, progress=progress, log=info)
+        if as_json:
+            emit_json(summary)
+        else:
+            b = summary["best"]
+            click.echo(f"best epoch {b['epoch']}: val R@1 {b['val_r1']:.3f}  R@5 {b['val_r5']:.3f}  R@10 {b['val_r10']:.3f}  -> {summary['best_checkpoint']}")

@@ -1,0 +1,415 @@
+"""Training: the paper's recipe (§IV-B, DESIGN §7) and a cheaper in-batch mode for CPU budgets.
+
+Paper recipe (`mining="cached"`): triplet margin loss on Euclidean distance, margin 0.1; per
+training query the best (closest in descriptor space) database positive within 9 m and the
+k = 10 hardest database negatives beyond 18 m, mined from descriptors cached at the start of each
+epoch (as NetVLAD/AutoPlace do, from a random pool of negatives per query); batch 4 tuples; SGD
+lr 0.001, momentum 0.9, weight decay 0.001, lr x 0.5 every 5 epochs; BEVDepth depth loss
+(weight 3) when the cache holds LiDAR depth. After each epoch: validation Recall@1/5/10 (val
+queries against the database); `best.pt` keeps the best epoch.
+
+In-batch mode (`mining="inbatch"`): each step takes B queries and one random positive each; a
+query's negatives are the other tuples' samples beyond 18 m, the k hardest of them in the batch.
+No per-epoch database encoding, so it is much cheaper; the paper did not use it.
+
+Determinism: every epoch draws its own RNG from (seed, epoch), so `--resume` from the last
+finished epoch gives the same weights as an uninterrupted run.
+Distributed: under `torchrun` (WORLD_SIZE > 1) it trains with DistributedDataParallel; each rank
+takes a disjoint slice of the epoch's queries.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import CRPlaceError
+
+
+@dataclass
+class TrainConfig:
+    model: str = "crplace"
+    preset: str = "small"
+    overrides: dict = field(default_factory=dict)
+    epochs: int = 10
+    batch_size: int = 4            # tuples per step (paper: 4)
+    lr: float = 1e-3
+    momentum: float = 0.9
+    weight_decay: float = 1e-3
+    lr_step: int = 5
+    lr_gamma: float = 0.5
+    margin: float = 0.1
+    negatives: int = 10            # k
+    pos_radius: float = 9.0
+    neg_radius: float = 18.0
+    mining: str = "cached"         # "cached" (paper) | "inbatch"
+    negative_pool: int = 1000      # random negatives scored per query in cached mining
+    max_queries: int | None = None  # cap on training queries per epoch (None: all)
+    depth_loss: bool = True        # use LiDAR depth supervision when the cache has it
+    seed: int = 0
+    device: str = "auto"
+    amp: bool = True               # mixed precision (CUDA only)
+    eval_batch_size: int = 16
+
+
+# --------------------------------------------------------------------------- geometry of tuples
+
+
+def pairwise_within(a_xy: np.ndarray, b_xy: np.ndarray, radius: float, chunk: int = 2048) -> list[np.ndarray]:
+    """For each row of `a_xy`, the indices of `b_xy` within `radius` metres (<=), ascending."""
+    out = []
+    r2 = radius * radius
+    for s in range(0, len(a_xy), chunk):
+        d2 = ((a_xy[s:s + chunk, None, :] - b_xy[None, :, :]) ** 2).sum(-1)
+        out.extend(np.flatnonzero(row <= r2) for row in d2)
+    return out
+
+
+@dataclass
+class TupleIndex:
+    """Training queries with their database positives (<= pos_radius) and non-negatives
+    (<= neg_radius: everything else is a negative)."""
+
+    queries: list[str]
+    database: list[str]
+    positives: list[np.ndarray]
+    near: list[np.ndarray]
+
+    @classmethod
+    def build(cls, cache, cfg: TrainConfig) -> "TupleIndex":
+        q_tok, db_tok = cache.tokens("train"), cache.tokens("database")
+        q_xy, db_xy = cache.meta(q_tok)["xy"], cache.meta(db_tok)["xy"]
+        pos = pairwise_within(q_xy, db_xy, cfg.pos_radius)
+        near = pairwise_within(q_xy, db_xy, cfg.neg_radius)
+        keep = [i for i, p in enumerate(pos) if len(p) and len(near[i]) < len(db_tok)]
+        if not keep:
+            raise CRPlaceError(f"{cache.path}: no training query has a database positive within {cfg.pos_radius} m and a negative beyond {cfg.neg_radius} m")
+        return cls([q_tok[i] for i in keep], db_tok, [pos[i] for i in keep], [near[i] for i in keep])
+
+
+def negative_mask(near: np.ndarray, n: int) -> np.ndarray:
+    m = np.ones(n, bool)
+    m[near] = False
+    return m
+
+
+def mine_cached(q_desc, db_desc, positives, near, k: int, pool: int, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Best positive and k hardest negatives per query from cached descriptors.
+
+    Returns (positive db index [Q], negative db indices [Q, k]); negatives are drawn with
+    replacement when fewer than k exist."""
+    n_db = len(db_desc)
+    best_pos = np.empty(len(q_desc), np.int64)
+    negs = np.empty((len(q_desc), k), np.int64)
+    for i, q in enumerate(q_desc):
+        p = positives[i]
+        best_pos[i] = p[np.argmin(((db_desc[p] - q) ** 2).sum(1))]
+        cand = np.flatnonzero(negative_mask(near[i], n_db))
+        if len(cand) > pool:
+            cand = rng.choice(cand, pool, replace=False)
+        d = ((db_desc[cand] - q) ** 2).sum(1)
+        order = cand[np.argsort(d, kind="stable")]
+        negs[i] = order[:k] if len(order) >= k else rng.choice(order, k, replace=True)
+    return best_pos, negs
+
+
+# --------------------------------------------------------------------------- losses
+
+
+def triplet_loss(q, p, n, margin: float):
+    """Paper eq. (7): sum over the k negatives of max(|q-p| - |q-n_k| + m, 0), mean over queries.
+
+    q, p: [B, D]; n: [B, k, D]."""
+    import torch
+
+    dp = torch.linalg.vector_norm(q - p, dim=-1)                    # [B]
+    dn = torch.linalg.vector_norm(q[:, None, :] - n, dim=-1)        # [B, k]
+    return torch.clamp(dp[:, None] - dn + margin, min=0).sum(1).mean()
+
+
+def inbatch_triplet_loss(q, p, q_xy, p_xy, k: int, margin: float, neg_radius: float):
+    """In-batch variant: for query i the negatives are all other samples of the batch (queries and
+    positives) farther than `neg_radius` from it; the k hardest are used (fewer if fewer exist)."""
+    import torch
+
+    allv = torch.cat([q, p], 0)                                    # [2B, D]
+    all_xy = torch.cat([q_xy, p_xy], 0)
+    geo = torch.cdist(q_xy, all_xy)                                # [B, 2B]
+    desc = torch.cdist(q, allv)                                    # [B, 2B]
+    dp = torch.linalg.vector_norm(q - p, dim=-1)
+    valid = geo > neg_radius
+    desc_masked = desc.masked_fill(~valid, float("inf"))
+    kk = min(k, allv.shape[0])
+    dn, _ = torch.topk(desc_masked, kk, dim=1, largest=False)
+    ok = torch.isfinite(dn)
+    terms = torch.clamp(dp[:, None] - dn.masked_fill(~ok, 0) + margin, min=0) * ok
+    return terms.sum(1).mean()
+
+
+# --------------------------------------------------------------------------- encoding and validation
+
+
+def resolve_device(name: str):
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise CRPlaceError("--device cuda: no CUDA device is available")
+    return torch.device(name)
+
+
+def encode_tokens(model, cache, tokens, device, batch_size: int = 16, amp: bool = False) -> np.ndarray:
+    """Descriptors [N, D] float32 of `tokens`, model in eval mode, no gradients."""
+    import torch
+
+    was_training = model.training
+    model.eval()
+    out = []
+    with torch.no_grad(), _autocast(device, amp):
+        for s in range(0, len(tokens), batch_size):
+            batch = cache.batch(tokens[s:s + batch_size]).to(device)
+            out.append(model(batch)["descriptor"].float().cpu().numpy())
+    model.train(was_training)
+    return np.concatenate(out, 0) if out else np.zeros((0, 0), np.float32)
+
+
+def validate(model, cache, device, cfg: TrainConfig, db_desc: np.ndarray | None = None) -> dict:
+    """Recall@1/5/10 (9 m) of the validation queries against the database."""
+    from db.metrics import recall_at_n
+
+    db_tok, val_tok = cache.tokens("database"), cache.tokens("val")
+    if db_desc is None:
+        db_desc = encode_tokens(model, cache, db_tok, device, cfg.eval_batch_size, cfg.amp)
+    val_desc = encode_tokens(model, cache, val_tok, device, cfg.eval_batch_size, cfg.amp)
+    k = min(10, len(db_tok))
+    d2 = ((val_desc[:, None, :] - db_desc[None, :, :]) ** 2).sum(-1)
+    ranked = np.argsort(d2, axis=1, kind="stable")[:, :k]
+    geo = np.linalg.norm(cache.meta(val_tok)["xy"][:, None, :] - cache.meta(db_tok)["xy"][ranked], axis=-1)
+    return {f"val_r{n}": float(recall_at_n(geo, n, cfg.pos_radius)) for n in (1, 5, 10)}
+
+
+def _autocast(device, amp: bool):
+    import contextlib
+
+    import torch
+
+    if amp and device.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+def _dist_info():
+    ws = int(os.environ.get("WORLD_SIZE", "1"))
+    return ws, int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
+
+
+def _init_distributed(device_name: str):
+    import torch
+    import torch.distributed as dist
+
+    ws, rank, local = _dist_info()
+    if ws == 1:
+        return 1, 0, resolve_device(device_name)
+    use_cuda = device_name in ("auto", "cuda") and torch.cuda.is_available()
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if use_cuda else "gloo")
+    if use_cuda:
+        torch.cuda.set_device(local)
+        return ws, rank, torch.device("cuda", local)
+    return ws, rank, torch.device("cpu")
+
+
+def _gather_rows(arr: np.ndarray, ws: int) -> np.ndarray:
+    """Concatenate per-rank row blocks in rank order (identity when not distributed)."""
+    if ws == 1:
+        return arr
+    import torch.distributed as dist
+
+    parts = [None] * ws
+    dist.all_gather_object(parts, arr)
+    return np.concatenate(parts, 0)
+
+
+def _encode_sharded(model, cache, tokens, device, cfg, ws, rank):
+    n = len(tokens)
+    lo, hi = rank * n // ws, (rank + 1) * n // ws
+    return _gather_rows(encode_tokens(model, cache, tokens[lo:hi], device, cfg.eval_batch_size, cfg.amp), ws)
+
+
+def check_trainable_cache(cache) -> None:
+    for s in ("database", "train", "val"):
+        try:
+            toks = cache.tokens(s)
+        except CRPlaceError:
+            raise CRPlaceError(f"{cache.path}: the cache has no '{s}' set; rerun `crplace preprocess` (training needs database, train and val)") from None
+        if not toks:
+            raise CRPlaceError(f"{cache.path}: the '{s}' set is empty; training needs database, train and val queries")
+
+
+def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=None, log=print) -> dict:
+    """Train a model on a preprocess cache; returns a summary dict (best epoch, metrics, paths).
+
+    `run_dir` receives config.json, last.pt, best.pt and metrics.csv. `progress(total, desc)` is
+    an optional context-manager factory (the CLI passes its progress bar)."""
+    import torch
+
+    import models
+    from models.depth import depth_loss
+
+    from .cache import SampleCache
+
+    cache = SampleCache(cache_path)
+    check_trainable_cache(cache)
+    if cfg.mining not in ("cached", "inbatch"):
+        raise CRPlaceError(f"unknown mining mode {cfg.mining!r}; choose cached or inbatch")
+    run = Path(run_dir)
+    ws, rank, device = _init_distributed(cfg.device)
+    is_main = rank == 0
+
+    overrides = dict(cfg.overrides)
+    overrides.setdefault("image_size", tuple(cache.image_size))
+    last = run / "last.pt"
+    start_epoch, best, history = 0, {"epoch": -1, "val_r1": -1.0}, []
+    if resume and last.exists():
+        model = models.load_checkpoint(last, map_location="cpu")
+        state = torch.load(last, map_location="cpu", weights_only=False)
+        extra = state.get("extra", state)
+        saved_cfg = TrainConfig(**extra["train_config"])
+        if saved_cfg.model != cfg.model or saved_cfg.preset != cfg.preset:
+            raise CRPlaceError(f"{last}: run was trained as {saved_cfg.model}/{saved_cfg.preset}, not {cfg.model}/{cfg.preset}")
+        start_epoch, best, history = extra["epoch"] + 1, extra["best"], extra["history"]
+    elif resume:
+        raise CRPlaceError(f"{last}: nothing to resume (no last.pt in {run})")
+    else:
+        torch.manual_seed(cfg.seed)
+        model = models.build_model(cfg.model, preset=cfg.preset, **overrides)
+    mcfg = model.config
+    if tuple(mcfg.image_size) != tuple(cache.image_size):
+        raise CRPlaceError(f"{cache_path}: cache images are {cache.image_size[0]}x{cache.image_size[1]} but the model expects {mcfg.image_size[0]}x{mcfg.image_size[1]}; preprocess with --image-size or --set image_size=HxW")
+    model.to(device)
+    net = model
+    if ws > 1:
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
+    opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
+    if start_epoch:
+        opt.load_state_dict(extra["optimizer"])
+        sched.load_state_dict(extra["scheduler"])
+
+    idx = TupleIndex.build(cache, cfg)
+    db_xy = cache.meta(idx.database)["xy"]
+    q_xy_all = cache.meta(idx.queries)["xy"]
+    use_depth = cfg.depth_loss and cache.has_depth and getattr(model, "has_camera", True)
+    if is_main:
+        run.mkdir(parents=True, exist_ok=True)
+        (run / "config.json").write_text(json.dumps({"train": dataclasses.asdict(cfg), "model": mcfg.to_dict(), "cache": str(cache_path)}, indent=2, default=str))
+        log(f"training {cfg.model}/{cfg.preset} on {len(idx.queries)} queries, {len(idx.database)} database samples, {cfg.mining} mining, device {device}, world size {ws}")
+
+    for epoch in range(start_epoch, cfg.epochs):
+        t0 = time.time()
+        rng = np.random.default_rng([cfg.seed, epoch])
+        torch.manual_seed(cfg.seed * 100003 + epoch)
+        order = rng.permutation(len(idx.queries))
+        if cfg.max_queries:
+            order = order[: cfg.max_queries]
+        if cfg.mining == "cached":
+            db_desc = _encode_sharded(model, cache, idx.database, device, cfg, ws, rank)
+            q_desc = _encode_sharded(model, cache, [idx.queries[i] for i in order], device, cfg, ws, rank)
+            pos_i, neg_i = mine_cached(q_desc, db_desc, [idx.positives[i] for i in order], [idx.near[i] for i in order], cfg.negatives, cfg.negative_pool, rng)
+        else:
+            pos_i = np.array([rng.choice(idx.positives[i]) for i in order], np.int64)
+            neg_i = None
+        steps = math.ceil(len(order) / cfg.batch_size)
+        # each rank takes every ws-th step; all ranks run the same count so DDP's collectives line up
+        n_my = math.ceil(steps / ws)
+        my_steps = list(range(rank, steps, ws)) or [0]
+        my_steps += my_steps[-1:] * (n_my - len(my_steps))
+        net.train()
+        losses = []
+        ctx = progress(n_my, f"epoch {epoch + 1}/{cfg.epochs}") if (progress and is_main) else _null_ctx()
+        with ctx as bar:
+            for s in my_steps:
+                sl = slice(s * cfg.batch_size, (s + 1) * cfg.batch_size)
+                qs, ps = order[sl], pos_i[sl]
+                toks = [idx.queries[i] for i in qs] + [idx.database[i] for i in ps]
+                if neg_i is not None:
+                    toks += [idx.database[i] for i in neg_i[sl].reshape(-1)]
+                batch = cache.batch(toks, with_depth=use_depth).to(device)
+                with _autocast(device, cfg.amp):
+                    out = net(batch)
+                d = out["descriptor"].float()
+                b = len(qs)
+                q, p = d[:b], d[b:2 * b]
+                if neg_i is not None:
+                    loss = triplet_loss(q, p, d[2 * b:].reshape(b, cfg.negatives, -1), cfg.margin)
+                else:
+                    qxy = torch.as_tensor(q_xy_all[qs], dtype=torch.float32, device=device)
+                    pxy = torch.as_tensor(db_xy[ps], dtype=torch.float32, device=device)
+                    loss = inbatch_triplet_loss(q, p, qxy, pxy, cfg.negatives, cfg.margin, cfg.neg_radius)
+                if use_depth and out.get("depth") is not None:
+                    loss = loss + depth_loss(out["depth"].float(), batch.depth, mcfg)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                losses.append(float(loss.detach()))
+                if bar is not None:
+                    bar.advance(1)
+                    bar.update(description=f"epoch {epoch + 1}/{cfg.epochs} loss {np.mean(losses):.4f}")
+        sched.step()
+        loss_mean = float(np.mean(_gather_rows(np.array(losses, np.float64), ws))) if losses else float("nan")
+        val = None
+        if is_main:
+            val = validate(model, cache, device, cfg)
+        if ws > 1:
+            import torch.distributed as dist
+
+            box = [val]
+            dist.broadcast_object_list(box, src=0)
+            val = box[0]
+        row = {"epoch": epoch + 1, "loss": loss_mean, "lr": opt.param_groups[0]["lr"], **val, "seconds": round(time.time() - t0, 2)}
+        history.append(row)
+        improved = val["val_r1"] > best["val_r1"]
+        if improved:
+            best = {"epoch": epoch + 1, **val}
+        if is_main:
+            extra = {"train_config": dataclasses.asdict(cfg), "epoch": epoch, "best": best, "history": history, "optimizer": opt.state_dict(), "scheduler": sched.state_dict()}
+            models.save_checkpoint(last, model, **extra)
+            if improved:
+                models.save_checkpoint(run / "best.pt", model, epoch=epoch, val=val, train_config=dataclasses.asdict(cfg))
+            _write_metrics(run / "metrics.csv", history)
+            log(f"epoch {epoch + 1}: loss {loss_mean:.4f}  val R@1 {val['val_r1']:.3f}  R@5 {val['val_r5']:.3f}  R@10 {val['val_r10']:.3f}  ({row['seconds']} s)")
+    if ws > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+    return {"run": str(run), "best": best, "history": history, "best_checkpoint": str(run / "best.pt"), "last_checkpoint": str(last)}
+
+
+class _null_ctx:
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *a):
+        return False
+
+
+def _write_metrics(path: Path, history: list[dict]) -> None:
+    cols = ["epoch", "loss", "lr", "val_r1", "val_r5", "val_r10", "seconds"]
+    tmp = path.with_suffix(".csv.partial")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        for r in history:
+            w.writerow({c: r.get(c) for c in cols})
+    os.replace(tmp, path)
