@@ -1,0 +1,81 @@
+"""Camera JPEGs at model resolution, with the matching image-augmentation matrix (DESIGN §6).
+
+BEVFusion's test-time transform: resize so that the width becomes 768 for a 704-wide model input
+(1600x900 -> 768x432, scale 0.48), then keep the bottom rows and the central columns
+(rows 176..432, columns 32..736 -> 256x704). For another model width W the resized width is
+W * 768 / 704, so the same proportions hold; sizes are truncated to integers as BEVFusion does.
+"""
+from __future__ import annotations
+
+import io
+
+import numpy as np
+from PIL import Image
+
+from crplace_cli.errors import CRPlaceError
+from crplace_cli.nuscenes._files import atomic_write_bytes, read_bytes
+
+RESIZED_WIDTH_PER_MODEL_WIDTH = 768 / 704
+
+
+def resize_crop_params(src_hw, out_hw=(256, 704)) -> tuple[float, tuple[int, int], tuple[int, int]]:
+    """(scale, resized (h, w), crop offset (top, left)) for a source of size src_hw."""
+    src_h, src_w = src_hw
+    out_h, out_w = out_hw
+    scale = out_w * RESIZED_WIDTH_PER_MODEL_WIDTH / src_w
+    new_w, new_h = int(src_w * scale), int(src_h * scale)
+    top = new_h - out_h                  # bottom crop
+    left = int(max(0, new_w - out_w) / 2)  # central crop
+    return scale, (new_h, new_w), (top, left)
+
+
+def img_aug_matrix(src_hw, out_hw=(256, 704)) -> np.ndarray:
+    """3x3 homogeneous map from a source pixel (u, v) to the model-input pixel (resize, then crop)."""
+    scale, _, (top, left) = resize_crop_params(src_hw, out_hw)
+    return np.array([[scale, 0.0, -left], [0.0, scale, -top], [0.0, 0.0, 1.0]])
+
+
+def resize_crop(img: Image.Image, out_hw=(256, 704)) -> tuple[np.ndarray, np.ndarray]:
+    """(uint8 HxWx3 array at out_hw, img_aug 3x3) of a PIL image."""
+    src_hw = (img.height, img.width)
+    _, (new_h, new_w), (top, left) = resize_crop_params(src_hw, out_hw)
+    out_h, out_w = out_hw
+    img = img.convert("RGB").resize((new_w, new_h), Image.BICUBIC)
+    img = img.crop((left, top, left + out_w, top + out_h))   # outside the image is padded with black
+    return np.asarray(img, dtype=np.uint8).copy(), img_aug_matrix(src_hw, out_hw)
+
+
+def load_camera_image(path, out_hw=(256, 704)) -> tuple[np.ndarray, np.ndarray]:
+    """Load a camera JPEG and bring it to model resolution: (uint8 HxWx3, img_aug 3x3)."""
+    buf = read_bytes(path)
+    try:
+        img = Image.open(io.BytesIO(buf))
+        img.load()
+    except Exception as e:  # PIL raises several types for broken files
+        raise CRPlaceError(f"{path}: not a readable image ({type(e).__name__}: {e})") from None
+    return resize_crop(img, out_hw)
+
+
+def image_size(path) -> tuple[int, int]:
+    """(height, width) of an image file, read from its header only."""
+    try:
+        with Image.open(path) as img:
+            return img.height, img.width
+    except FileNotFoundError:
+        raise CRPlaceError(f"{path}: file not found") from None
+    except Exception as e:
+        raise CRPlaceError(f"{path}: not a readable image ({type(e).__name__})") from None
+
+
+def encode_jpeg(image, quality: int = 90) -> bytes:
+    """JPEG bytes of a uint8 HxWx3 array (or a PIL image)."""
+    img = image if isinstance(image, Image.Image) else Image.fromarray(np.asarray(image, dtype=np.uint8))
+    out = io.BytesIO()
+    img.convert("RGB").save(out, format="JPEG", quality=quality)
+    return out.getvalue()
+
+
+def write_jpeg(path, image, quality: int = 90):
+    """Write an image (uint8 HxWx3 array, PIL image, or already-encoded JPEG bytes) as a JPEG file."""
+    data = bytes(image) if isinstance(image, (bytes, bytearray, memoryview)) else encode_jpeg(image, quality)
+    return atomic_write_bytes(path, data)
