@@ -1,6 +1,133 @@
-"""Subcommands (to be filled in)."""
+"""`crplace preprocess` (nuScenes -> split + sample cache) and `crplace info` (summarise a file)."""
 from __future__ import annotations
+
+import json
+import os
+
+import click
+
+from .common import command, emit_json, info, progress, warn
+from .errors import CRPlaceError
+
+PREPROCESS_EPILOG = """\b
+Examples:
+  crplace preprocess /data/nuscenes --version v1.0-trainval --version v1.0-test -o cache
+  crplace preprocess city --version v1.0-mini -o cache --workers 2 --skip-bad --json
+  crplace preprocess /data/nuscenes --version v1.0-trainval -o cache-sg --location singapore-onenorth
+
+\b
+Rerunning the same command resumes: finished samples are kept. CACHE/split.json is written
+last, so a cache without it is unfinished.
+"""
+
+INFO_EPILOG = """\b
+Examples:
+  crplace info cache             # a sample cache made by preprocess
+  crplace info map.h5 --json     # a descriptor file made by build-db
+"""
+
+
+def _image_size(ctx, param, value):
+    try:
+        h, w = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is not HxW (e.g. 256x704)") from None
+    if h <= 0 or w <= 0 or h % 32 or w % 32:
+        raise click.BadParameter(f"{value!r}: H and W must be positive multiples of 32")
+    return (h, w)
 
 
 def register(group) -> None:
     """Add this module's subcommands to the `crplace` group."""
+
+    @command(group, "preprocess", help="Make the Boston split and the sample cache from a nuScenes-format dataset.",
+             epilog=PREPROCESS_EPILOG)
+    @click.argument("dataroot", type=click.Path(file_okay=False))
+    @click.option("--version", "versions", multiple=True, required=True, metavar="V",
+                  help="Dataset version folder (repeatable: trainval first, then test).")
+    @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Cache directory to write.")
+    @click.option("--sweeps", default=6, show_default=True, type=click.IntRange(1, 50), help="Radar sweeps per radar.")
+    @click.option("--image-size", default="256x704", show_default=True, callback=_image_size, help="Model input HxW.")
+    @click.option("--workers", default=0, show_default=True, type=click.IntRange(0, 256),
+                  help="Processes reading/encoding samples (0 or 1: in this process).")
+    @click.option("--location", default="boston-seaport", show_default=True, help="Log location to split.")
+    @click.option("--skip-bad", is_flag=True, help="Skip samples with unreadable files and list them at the end.")
+    @click.option("--json", "as_json", is_flag=True, help="Print the counts as JSON on stdout.")
+    def preprocess_cmd(dataroot, versions, out_dir, sweeps, image_size, workers, location, skip_bad, as_json):
+        from .preprocess import PreprocessConfig, preprocess
+        from .split import SplitParams
+
+        cfg = PreprocessConfig(sweeps=sweeps, image_size=image_size, split=SplitParams(location=location))
+        res = preprocess(dataroot, list(versions), out_dir, cfg, workers=workers, skip_bad=skip_bad, progress=progress)
+        for token, err in res["skipped"]:
+            warn(f"skipped sample {token}: {err}")
+        c = res["counts"]
+        rate = f", {res['samples_per_s']:.2f} samples/s" if res["samples_per_s"] else ""
+        info(f"{out_dir}: database {c['database']}, train {c['train']}, val {c['val']}, test {c['test']} "
+             f"({res['processed']} processed, {res['reused']} reused, {c['skipped']} skipped{rate})")
+        if as_json:
+            emit_json({"cache": res["cache"], "counts": c, "processed": res["processed"], "reused": res["reused"],
+                       "skipped": [{"token": t, "error": e} for t, e in res["skipped"]],
+                       "seconds": round(res["seconds"], 3), "samples_per_s": res["samples_per_s"]})
+
+    @command(group, "info", help="Summarise a sample cache directory or a descriptor file.", epilog=INFO_EPILOG)
+    @click.argument("path", type=click.Path())
+    @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
+    def info_cmd(path, as_json):
+        summary = describe_path(path)
+        if as_json:
+            emit_json(summary)
+        else:
+            click.echo(format_table(summary))
+
+
+def describe_path(path) -> dict:
+    """A dict summary of a cache dir (or its samples.h5 / split.json) or a descriptor file."""
+    if not os.path.exists(path):
+        raise CRPlaceError(f"{path}: no such file or directory")
+    if os.path.isdir(path) or os.path.basename(path) in ("samples.h5", "split.json", "samples.h5.partial"):
+        from .cache import SampleCache
+
+        cache_dir = path if os.path.isdir(path) else os.path.dirname(os.path.abspath(path))
+        with SampleCache(cache_dir) as cache:
+            return cache.summary()
+    kind = _h5_kind(path)
+    if kind == "descriptors":
+        try:
+            from db.store import describe
+        except ImportError as e:
+            raise CRPlaceError(f"{path}: descriptor files cannot be described by this build (db.store: {e})") from None
+        return describe(path)
+    if kind == "sample_cache":
+        from .cache import SampleCache
+
+        with SampleCache(os.path.dirname(os.path.abspath(path))) as cache:
+            return cache.summary()
+    raise CRPlaceError(f"{path}: not a file crplace knows (kind={kind!r}); expected a cache directory or a descriptor file")
+
+
+def _h5_kind(path):
+    import h5py
+
+    try:
+        with h5py.File(path, "r") as f:
+            k = f.attrs.get("kind")
+    except OSError:
+        raise CRPlaceError(f"{path}: not an HDF5 file") from None
+    return k.decode() if isinstance(k, bytes) else k
+
+
+def format_table(d: dict, indent: int = 0) -> str:
+    """Two-column text table of a (nested) dict: nested dicts indent, lists are shown inline."""
+    lines = []
+    width = max((len(str(k)) for k in d), default=0)
+    for k, v in d.items():
+        pad = " " * indent
+        if isinstance(v, dict):
+            lines.append(f"{pad}{k}:")
+            lines.append(format_table(v, indent + 2) if v else f"{pad}  (none)")
+        else:
+            if isinstance(v, (list, tuple)):
+                v = "x".join(map(str, v)) if k == "image_size" else json.dumps(v)
+            lines.append(f"{pad}{str(k).ljust(width)}  {v}")
+    return "\n".join(lines)
