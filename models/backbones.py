@@ -1,0 +1,100 @@
+"""Image backbones of the camera stream, built from torchvision (`weights=None`).
+
+Each backbone returns the feature maps at strides 8, 16 and 32 (NCHW) that the FPN fuses:
+ResNet layers 2-4, Swin-T stages 2-4 (the stride-32 stage through torchvision's final norm).
+The modules keep torchvision's attribute names, so a torchvision state dict of the same
+architecture loads as is (its classification head is ignored): `load_backbone_weights`.
+"""
+from __future__ import annotations
+
+import torch
+import torchvision
+from torch import nn
+
+from .errors import ModelError
+
+# Output channels at strides 8 / 16 / 32.
+CHANNELS = {"resnet18": (128, 256, 512), "resnet50": (512, 1024, 2048), "swin_t": (192, 384, 768)}
+# torchvision keys we do not use (the classifier).
+_IGNORED_PREFIXES = ("fc.", "head.")
+
+
+class ResNetBackbone(nn.Module):
+    """torchvision ResNet without its classifier; returns layer2, layer3, layer4 outputs."""
+
+    def __init__(self, name: str):
+        super().__init__()
+        net = getattr(torchvision.models, name)(weights=None)
+        for key in ("conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4"):
+            setattr(self, key, getattr(net, key))
+        self.out_channels = CHANNELS[name]
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        c2 = self.layer2(self.layer1(x))
+        c3 = self.layer3(c2)
+        c4 = self.layer4(c3)
+        return [c2, c3, c4]
+
+
+class SwinBackbone(nn.Module):
+    """torchvision Swin-T without its classifier; returns stages 2, 3, 4 (NHWC -> NCHW)."""
+
+    def __init__(self, name: str = "swin_t"):
+        super().__init__()
+        net = getattr(torchvision.models, name)(weights=None)
+        self.features = net.features
+        self.norm = net.norm
+        self.out_channels = CHANNELS[name]
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        outs = []
+        for i, layer in enumerate(self.features):
+            x = layer(x)
+            if i in (3, 5):
+                outs.append(x.permute(0, 3, 1, 2))
+        outs.append(self.norm(x).permute(0, 3, 1, 2))
+        return outs
+
+
+def build_backbone(name: str, weights: str | None = None) -> nn.Module:
+    """The backbone `name` (resnet18 / resnet50 / swin_t), with weights from a state-dict file."""
+    if name.startswith("resnet"):
+        net = ResNetBackbone(name)
+    elif name == "swin_t":
+        net = SwinBackbone(name)
+    else:
+        raise ModelError(f"unknown backbone {name!r}; choose one of {', '.join(CHANNELS)}")
+    if weights:
+        load_backbone_weights(net, weights, name)
+    return net
+
+
+def load_backbone_weights(net: nn.Module, path: str, name: str = "backbone") -> None:
+    """Load a torchvision state-dict file (e.g. `torch.save(resnet18().state_dict(), path)`).
+
+    Classifier keys are ignored; any missing or wrongly shaped key is a ModelError that names
+    the file. The only place in `models/` that reads a file: the user names it in the config.
+    """
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise ModelError(f"{path}: backbone weights file not found") from None
+    except Exception as e:  # not a torch file, or pickled objects
+        raise ModelError(f"{path}: not a torch state-dict file ({type(e).__name__})") from None
+    if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
+        state = state["state_dict"]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ModelError(f"{path}: not a state dict of tensors")
+    state = {k: v for k, v in state.items() if not k.startswith(_IGNORED_PREFIXES)}
+    own = net.state_dict()
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    wrong = [k for k in own if k in state and state[k].shape != own[k].shape]
+    if missing or unexpected or wrong:
+        parts = []
+        for label, keys in (("missing", missing), ("unexpected", unexpected), ("wrong shape", wrong)):
+            if keys:
+                parts.append(f"{len(keys)} {label} (e.g. {keys[0]})")
+        raise ModelError(f"{path}: does not fit a torchvision {name} backbone: {'; '.join(parts)}")
+    net.load_state_dict(state)
