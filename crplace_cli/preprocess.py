@@ -294,6 +294,9 @@ def preprocess(dataroot: str, versions: list, out_dir: str, cfg: PreprocessConfi
     if os.path.exists(final):
         with h5py.File(final, "r") as h5:
             _check_compatible(h5, final, cfg, dataroot)
+            indexed = set(_index_tokens(h5))
+        if all(t in indexed for t in needed):  # complete already: nothing to read, only the split to (re)write
+            return _finish(split_path, split, {}, cfg, versions, dataroot, out_dir, [], 0, len(needed), 0.0)
         if os.path.exists(split_path):
             os.remove(split_path)
         os.replace(final, partial)
@@ -346,7 +349,13 @@ def preprocess(dataroot: str, versions: list, out_dir: str, cfg: PreprocessConfi
         h5.close()
     elapsed = time.perf_counter() - t0
     os.replace(partial, final)
+    return _finish(split_path, split, sets, cfg, versions, dataroot, out_dir, skipped, done_now,
+                   len(needed) - len(todo), elapsed)
 
+
+def _finish(split_path, split, sets, cfg, versions, dataroot, out_dir, skipped, processed, reused, elapsed) -> dict:
+    """Write split.json (last, atomically) and build the summary `preprocess` returns."""
+    sets = sets or split["sets"]
     counts = dict(split["counts"])
     counts.update({s: len(sets[s]) for s in SETS})
     counts["skipped"] = len(skipped)
@@ -357,9 +366,15 @@ def preprocess(dataroot: str, versions: list, out_dir: str, cfg: PreprocessConfi
         "skipped": [{"token": t, "error": e} for t, e in skipped],
     }
     _atomic_json(split_path, doc)
-    return {"counts": counts, "skipped": skipped, "processed": done_now, "reused": len(needed) - len(todo),
-            "seconds": elapsed, "samples_per_s": (done_now / elapsed) if done_now and elapsed > 0 else None,
+    return {"counts": counts, "skipped": skipped, "processed": processed, "reused": reused,
+            "seconds": elapsed, "samples_per_s": (processed / elapsed) if processed and elapsed > 0 else None,
             "cache": os.path.abspath(out_dir)}
+
+
+def _index_tokens(h5) -> list:
+    if "index" not in h5:
+        return []
+    return [t.decode() if isinstance(t, bytes) else str(t) for t in h5["index"]["tokens"][()]]
 
 
 def _find_version(datasets: dict, token: str):

@@ -1,0 +1,252 @@
+"""`crplace preprocess` / `crplace info` end to end on a tiny writer-made dataset."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from conftest_split import CAMERAS, K, LIDAR_ROT, LIDAR_T, SRC_HW, make_dataset
+from crplace_cli.cache import SampleCache
+from crplace_cli.cli import cli
+from crplace_cli.errors import CRPlaceError
+from crplace_cli.nuscenes import img_aug_matrix, open_dataset, transform_matrix
+from crplace_cli.preprocess import RADAR_FIELDS, PreprocessConfig, preprocess
+from crplace_cli.radar import accumulate_radar
+from crplace_cli.split import Frames, SplitParams, boston_split
+
+HW = (64, 192)
+SWEEPS = 3
+CFG = PreprocessConfig(sweeps=SWEEPS, image_size=HW)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("nus")
+    return make_dataset(root)
+
+
+@pytest.fixture(scope="module")
+def cache(dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("cache") / "c"
+    res = preprocess(dataset.root, ["v1.0-mini"], out, CFG)
+    return out, res
+
+
+def test_split_matches_boston_split_of_the_radar_front_poses(dataset, cache):
+    out, res = cache
+    ds = open_dataset(dataset.root, "v1.0-mini")
+    tok, ts, xs, ys, sc = [], [], [], [], []
+    for scene in ds.scenes():
+        if ds.location(scene) != "boston-seaport":
+            continue
+        for s in ds.scene_samples(scene):
+            sd = ds.sample_data(s, "RADAR_FRONT")
+            p = ds.get("ego_pose", sd["ego_pose_token"])
+            tok.append(s["token"]); ts.append(sd["timestamp"]); xs.append(p["translation"][0]); ys.append(p["translation"][1]); sc.append(scene["name"])
+    expect = boston_split(Frames(tok, ts, xs, ys, sc))
+    doc = json.loads((out / "split.json").read_text())
+    assert doc["sets"] == expect["sets"]
+    # the singapore scene and the far scene-0005 contribute nothing; each scene lost 4 samples
+    singapore = set(dataset.sample_tokens["scene-0003"])
+    used = {t for v in doc["sets"].values() for t in v}
+    assert not used & singapore
+    assert not used & set(dataset.sample_tokens["scene-0005"])
+    for name, toks in dataset.sample_tokens.items():
+        assert not used & {toks[0], toks[1], toks[-2], toks[-1]}
+    assert doc["counts"]["frames"] == 35 and doc["counts"]["after_trim"] == 15
+    assert all(doc["counts"][s] == len(doc["sets"][s]) for s in ("database", "train", "val", "test"))
+    assert doc["params"]["sweeps"] == SWEEPS and doc["params"]["split"]["location"] == "boston-seaport"
+    assert res["processed"] == len(used) and res["reused"] == 0
+
+
+def test_cache_sample_contents(dataset, cache):
+    out, _ = cache
+    ds = open_dataset(dataset.root, "v1.0-mini")
+    c = SampleCache(out)
+    assert c.image_size == HW
+    token = c.tokens("train")[0]
+    sample = ds.get("sample", token)
+    raw = c.sample(token, with_depth=True)
+    assert raw["images"].shape == (6, *HW, 3)
+    np.testing.assert_allclose(raw["intrinsics"], np.tile(K, (6, 1, 1)), rtol=1e-6)
+    aug = img_aug_matrix(SRC_HW, HW)
+    np.testing.assert_allclose(raw["img_aug"], np.tile(aug, (6, 1, 1)), rtol=1e-6, atol=1e-5)
+    # cam2lidar by hand: lidar <- ego(lidar t) <- global <- ego(cam t) <- cam
+    lsd = ds.sample_data(sample, "LIDAR_TOP")
+    lp = ds.get("ego_pose", lsd["ego_pose_token"])
+    lidar2ego = np.eye(4); lidar2ego[:3, :3] = LIDAR_ROT; lidar2ego[:3, 3] = LIDAR_T
+    lidar2global = transform_matrix(lp["translation"], lp["rotation"]) @ lidar2ego
+    for i, cam in enumerate(CAMERAS):
+        sd = ds.sample_data(sample, cam)
+        ep = ds.get("ego_pose", sd["ego_pose_token"])
+        cs = ds.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        want = np.linalg.inv(lidar2global) @ transform_matrix(ep["translation"], ep["rotation"]) @ transform_matrix(cs["translation"], cs["rotation"])
+        np.testing.assert_allclose(raw["cam2lidar"][i], want, atol=1e-5)
+    # the LiDAR point placed on CAM_FRONT's optical axis: depth 9.9 m at the principal point
+    u, v = (aug @ np.array([K[0, 2], K[1, 2], 1.0]))[:2]
+    assert raw["depth"][0, int(np.floor(v)), int(np.floor(u))] == pytest.approx(9.9, abs=1e-4)
+    assert (raw["depth"] > 0).sum() > 10
+    # depth pixels back-project onto LiDAR points (pixel-centre accuracy at model resolution)
+    pts = dataset.lidar_points[token][:, :3].astype(np.float64)
+    vv, uu = np.nonzero(raw["depth"][3])
+    z = raw["depth"][3, vv, uu]
+    src = np.linalg.inv(aug) @ np.stack([uu + 0.5, vv + 0.5, np.ones_like(uu)])
+    cam_pts = (np.linalg.inv(K) @ src) * z
+    lid = (raw["cam2lidar"][3][:3, :3] @ cam_pts).T + raw["cam2lidar"][3][:3, 3]
+    dist = np.sqrt(((lid[:, None] - pts[None]) ** 2).sum(-1)).min(1)
+    assert dist.max() < 0.06 * z.max()  # within a pixel's footprint
+    # radar = accumulate_radar with the same sweeps, stacked in RADAR_FIELDS order
+    r = accumulate_radar(ds, token, nsweeps=SWEEPS)
+    np.testing.assert_allclose(raw["radar"], np.stack([r[k] for k in RADAR_FIELDS], 1).astype(np.float32))
+    assert len(raw["radar"]) > 0
+    # poses: RADAR_FRONT ego pose (the split's), LIDAR_TOP global pose
+    m = c.meta([token])
+    fp = ds.get("ego_pose", ds.sample_data(sample, "RADAR_FRONT")["ego_pose_token"])
+    np.testing.assert_allclose(m["poses"][0], list(fp["translation"]) + list(fp["rotation"]), atol=1e-9)
+    np.testing.assert_allclose(m["lidar_poses"][0, :3], lidar2global[:3, 3], atol=1e-9)
+    assert m["timestamps"][0] == sample["timestamp"]
+
+
+def test_conditions_and_scene_names(dataset, cache):
+    out, _ = cache
+    c = SampleCache(out)
+    toks = c.tokens("database") + c.tokens("train") + c.tokens("val") + c.tokens("test")
+    m = c.meta(toks)
+    want = {"scene-0001": 0, "scene-0002": 1, "scene-0004": 2, "scene-0006": 0}
+    for name, cond in zip(m["scene_names"], m["conditions"]):
+        assert cond == want[name], name
+    b = c.batch(toks[:2], with_depth=True)
+    assert b.images.shape == (2, 6, 3, *HW) and b.depth.shape == (2, 6, *HW)
+    assert len(b.radar_points) + len(b.dynamic_points) > 0
+
+
+def test_bad_file_stops_then_resume(dataset, tmp_path):
+    root = tmp_path / "nus"
+    shutil.copytree(dataset.root, root)
+    ds = open_dataset(root, "v1.0-mini")
+    # break a camera JPEG of a sample that the split uses (the last test query)
+    out = tmp_path / "c"
+    victim = dataset.sample_tokens["scene-0006"][3]
+    bad = ds.path(ds.sample_data(victim, "CAM_BACK"))
+    good_bytes = bad.read_bytes()
+    bad.write_bytes(b"not a jpeg")
+    with pytest.raises(CRPlaceError, match="CAM_BACK"):
+        preprocess(root, ["v1.0-mini"], out, CFG)
+    assert not (out / "split.json").exists() and not (out / "samples.h5").exists()
+    assert (out / "samples.h5.partial").exists()
+    with pytest.raises(CRPlaceError, match="incomplete"):
+        SampleCache(out)
+    with h5py.File(out / "samples.h5.partial", "r") as f:
+        done_before = len(f["samples"])
+    assert done_before > 0
+    # fixed: the rerun reuses what was finished
+    bad.write_bytes(good_bytes)
+    res = preprocess(root, ["v1.0-mini"], out, CFG)
+    assert res["reused"] == done_before and res["processed"] == 12 - done_before
+    c = SampleCache(out)
+    assert victim in c.tokens("test") + c.tokens("val")
+    # a rerun of a complete cache does no work and keeps it complete
+    res2 = preprocess(root, ["v1.0-mini"], out, CFG)
+    assert res2["processed"] == 0 and res2["reused"] == 12
+    assert SampleCache(out).split == c.split
+    # another image size into the same cache is refused
+    with pytest.raises(CRPlaceError, match="image_height"):
+        preprocess(root, ["v1.0-mini"], out, PreprocessConfig(sweeps=SWEEPS, image_size=(32, 96)))
+
+
+def test_skip_bad_lists_and_drops_the_sample(dataset, tmp_path):
+    root = tmp_path / "nus"
+    shutil.copytree(dataset.root, root)
+    ds = open_dataset(root, "v1.0-mini")
+    victim = dataset.sample_tokens["scene-0001"][3]  # a database frame
+    p = ds.path(ds.sample_data(victim, "LIDAR_TOP"))
+    p.write_bytes(p.read_bytes()[:-3])  # truncated
+    out = tmp_path / "c"
+    r = CliRunner().invoke(cli, ["preprocess", str(root), "--version", "v1.0-mini", "-o", str(out), "--sweeps", "3",
+                                 "--image-size", "64x192", "--skip-bad", "--json"])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert doc["counts"]["skipped"] == 1 and doc["skipped"][0]["token"] == victim
+    assert str(p) in doc["skipped"][0]["error"]
+    split = json.loads((out / "split.json").read_text())
+    assert victim not in {t for v in split["sets"].values() for t in v}
+    assert split["skipped"][0]["token"] == victim
+    SampleCache(out)  # loads: every listed token is in the cache
+    # without --skip-bad: one line naming the file, exit 1
+    out2 = tmp_path / "c2"
+    r = CliRunner().invoke(cli, ["preprocess", str(root), "--version", "v1.0-mini", "-o", str(out2), "--sweeps", "3",
+                                 "--image-size", "64x192"])
+    assert r.exit_code == 1
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and str(p) in err[0]
+
+
+def test_workers_give_the_same_cache(dataset, cache, tmp_path):
+    out, _ = cache
+    out2 = tmp_path / "w"
+    res = preprocess(dataset.root, ["v1.0-mini"], out2, CFG, workers=2)
+    assert res["processed"] == 12
+    a, b = SampleCache(out), SampleCache(out2)
+    assert a.split == b.split
+    for t in a.tokens("database") + a.tokens("test")[:2]:
+        sa, sb = a.sample(t, True), b.sample(t, True)
+        for k in sa:
+            np.testing.assert_array_equal(sa[k], sb[k])
+
+
+def test_two_versions_and_location(dataset, tmp_path):
+    from conftest_split import SceneSpec
+
+    root = tmp_path / "nus"
+    make_dataset(root, "v1.0-trainval", scenes=(SceneSpec("scene-0101", "boston-seaport", 0.0),
+                                                 SceneSpec("scene-0102", "singapore-onenorth", 1.0),
+                                                 SceneSpec("scene-0103", "singapore-onenorth", 200.0, y=1.0)))
+    make_dataset(root, "v1.0-test", scenes=(SceneSpec("scene-0201", "boston-seaport", 200.0, y=0.5),))
+    out = tmp_path / "c"
+    res = preprocess(root, ["v1.0-trainval", "v1.0-test"], out, CFG)
+    c = SampleCache(out)
+    assert c.counts["frames"] == 14
+    assert len(c.split["database"]) == 3 and c.split["val"] == [] and len(c.split["test"]) == 3  # int(0.2 * 3) = 0
+    with h5py.File(out / "samples.h5", "r") as f:
+        assert f["samples"][c.split["database"][0]].attrs["version"] == "v1.0-trainval"
+        assert f["samples"][c.split["test"][0]].attrs["version"] == "v1.0-test"
+    assert json.loads(f"{c.attrs['versions']}") == ["v1.0-trainval", "v1.0-test"]
+    sg = preprocess(root, ["v1.0-trainval", "v1.0-test"], tmp_path / "sg", PreprocessConfig(sweeps=2, image_size=HW, split=SplitParams(location="singapore-onenorth")))
+    assert sg["counts"]["database"] == 3 and sg["counts"]["val"] + sg["counts"]["test"] == 3
+    with pytest.raises(CRPlaceError, match="no scene in location 'nowhere'"):
+        preprocess(root, ["v1.0-trainval"], tmp_path / "x", PreprocessConfig(split=SplitParams(location="nowhere")))
+    assert res["processed"] == 6
+
+
+def test_info_command(cache, tmp_path):
+    out, _ = cache
+    r = CliRunner().invoke(cli, ["info", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["kind"] == "sample_cache" and d["image_size"] == list(HW)
+    assert d["sets"]["database"] == 3 and d["samples"] == 12
+    r = CliRunner().invoke(cli, ["info", str(out)])
+    assert r.exit_code == 0 and "database" in r.stdout and "64x192" in r.stdout
+    r = CliRunner().invoke(cli, ["info", str(tmp_path / "nothing")])
+    assert r.exit_code == 1 and "nothing" in r.stderr
+    junk = tmp_path / "junk.h5"
+    junk.write_bytes(b"xx")
+    r = CliRunner().invoke(cli, ["info", str(junk)])
+    assert r.exit_code == 1 and "not an HDF5 file" in r.stderr
+
+
+def test_info_on_a_descriptor_file(tmp_path):
+    from db import store
+
+    path = tmp_path / "d.h5"
+    w = store.DescriptorWriter(path, dim=4)
+    w.append(np.eye(4, dtype=np.float32)[:2], ["a", "b"], poses=np.zeros((2, 7)))
+    w.finish()
+    r = CliRunner().invoke(cli, ["info", str(path), "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout) == json.loads(json.dumps(store.describe(path), default=str))
