@@ -1,0 +1,60 @@
+"""The PR curve as a PNG (max-F1 point marked) and as CSV; both written atomically."""
+from __future__ import annotations
+
+import csv
+import os
+
+import numpy as np
+
+
+def _tmp(path: str) -> str:
+    d, b = os.path.split(os.path.abspath(path))
+    return os.path.join(d, f".{b}.tmp{os.getpid()}")
+
+
+def write_pr_csv(path, curve: dict) -> str:
+    """Columns threshold, precision, recall, f1 (one row per curve point)."""
+    path = os.fspath(path)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = _tmp(path)
+    with open(tmp, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["threshold", "precision", "recall", "f1"])
+        for row in zip(curve["threshold"], curve["precision"], curve["recall"], curve["f1"]):
+            w.writerow([f"{v:.9g}" for v in row])
+    os.replace(tmp, path)
+    return path
+
+
+def plot_pr(path, curves: dict, title: str = "Precision-recall (top-1)") -> str:
+    """`curves`: {label: curve dict}; each curve drawn with its max-F1 point marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = os.fspath(path)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig, ax = plt.subplots(figsize=(5, 4.5), dpi=120)
+    for label, c in curves.items():
+        r, p, f1 = np.asarray(c["recall"]), np.asarray(c["precision"]), np.asarray(c["f1"])
+        if len(r) == 0:
+            continue
+        line, = ax.plot(r, p, label=label)
+        j = int(np.argmax(f1))
+        ax.plot([r[j]], [p[j]], "o", color=line.get_color(), markersize=7,
+                label=f"max F1 = {f1[j]:.3f} ({label})")
+    ax.set_xlabel("Recall")
+    ax.set_ylabel("Precision")
+    ax.set_xlim(0, 1.02)
+    ax.set_ylim(0, 1.02)
+    ax.grid(True, alpha=0.3)
+    ax.set_title(title)
+    ax.legend(loc="lower left", fontsize=8)
+    fig.tight_layout()
+    tmp = _tmp(path)
+    ext = os.path.splitext(path)[1].lstrip(".").lower() or "png"
+    fig.savefig(tmp, format=ext if ext in ("png", "pdf", "svg") else "png")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
