@@ -18,8 +18,8 @@ A cache is a directory:
     - `radar` [P, 11] float32, columns `radar_fields` = x, y, z, vx_comp, vy_comp, rcs, dyn_prop,
       invalid_state, time_lag, dynamic (0/1), channel (index into models.batch.RADARS), in the
       LIDAR_TOP frame (DESIGN §4);
-    - `depth` [M, 3] float32 (u, v, depth m) sparse LIDAR_TOP depth at model resolution, integer
-      pixel u (column), v (row), nearest point per pixel; camera i owns rows
+    - `depth` [M, 3] uint16 (u, v, depth in cm) sparse LIDAR_TOP depth at model resolution,
+      integer pixel u (column), v (row), nearest point per pixel; camera i owns rows
       `depth_offsets[i]:depth_offsets[i+1]` (`depth_offsets` [7] int64);
     - `pose` [7] float64 (tx, ty, tz, qw, qx, qy, qz): the global ego pose of the RADAR_FRONT key
       frame -- the very pose the split uses, so the split, training positives and the metrics
@@ -265,7 +265,7 @@ class SampleCache:
 
 
 def rasterise_depth(depth: np.ndarray, offsets: np.ndarray, hw) -> np.ndarray:
-    """Sparse (u, v, depth) rows per camera -> dense [N_cam, H, W] float32, 0 where no point."""
+    """Sparse (u, v, depth cm) uint16 rows per camera -> dense [N_cam, H, W] float32 metres, 0 = none."""
     H, W = hw
     n = len(offsets) - 1
     out = np.zeros((n, H, W), np.float32)
@@ -274,7 +274,7 @@ def rasterise_depth(depth: np.ndarray, offsets: np.ndarray, hw) -> np.ndarray:
         if len(d):
             u, v = d[:, 0].astype(np.int64), d[:, 1].astype(np.int64)
             ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-            out[i, v[ok], u[ok]] = d[ok, 2]
+            out[i, v[ok], u[ok]] = d[ok, 2].astype(np.float32) / 100.0
     return out
 
 

@@ -19,7 +19,6 @@ import io
 import json
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -33,6 +32,7 @@ FORMAT_VERSION = 1
 COND_RAIN, COND_NIGHT = 1, 2
 JPEG_QUALITY = 90
 MIN_DEPTH = 0.1  # m; LiDAR points closer to (or behind) the camera plane are not depth targets
+MAX_DEPTH = 655.0  # m; the cache stores depth as uint16 centimetres
 
 
 @dataclass
@@ -83,6 +83,7 @@ def project_depth(points_lidar: np.ndarray, cam2lidar: np.ndarray, K: np.ndarray
     uv = uv @ img_aug[:2, :2].T + img_aug[:2, 2]
     u, v = np.floor(uv[:, 0]), np.floor(uv[:, 1])
     ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    ok &= z < MAX_DEPTH
     u, v, z = u[ok].astype(np.int64), v[ok].astype(np.int64), z[ok]
     pix = v * W + u
     order = np.lexsort((z, pix))          # by pixel, nearest first
@@ -91,6 +92,12 @@ def project_depth(points_lidar: np.ndarray, cam2lidar: np.ndarray, K: np.ndarray
     first[1:] = pix[1:] != pix[:-1]
     pix, z = pix[first], z[first]
     return np.stack([pix % W, pix // W, z], 1).astype(np.float32)
+
+
+def pack_depth(d: np.ndarray) -> np.ndarray:
+    """(u, v, depth m) float rows -> uint16 (u, v, depth cm): 6 bytes a point, 1 cm resolution."""
+    d = np.asarray(d, dtype=np.float64).reshape(-1, 3)
+    return np.stack([d[:, 0], d[:, 1], np.clip(np.round(d[:, 2] * 100.0), 0, 65535)], 1).astype(np.uint16)
 
 
 def encode_jpeg(img: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
@@ -198,8 +205,9 @@ def _write_sample(h5, rec: dict, version: str) -> None:
     imgs = g.create_dataset("images", (len(rec["images"]),), dtype=h5py.vlen_dtype(np.uint8))
     for i, b in enumerate(rec["images"]):
         imgs[i] = np.frombuffer(b, dtype=np.uint8)
-    for k in ("intrinsics", "cam2lidar", "img_aug", "radar", "depth", "depth_offsets", "pose", "lidar_pose"):
+    for k in ("intrinsics", "cam2lidar", "img_aug", "radar", "depth_offsets", "pose", "lidar_pose"):
         g.create_dataset(k, data=rec[k])
+    g.create_dataset("depth", data=pack_depth(rec["depth"]))
     g.attrs["token"] = rec["token"]
     g.attrs["timestamp"] = np.int64(rec["timestamp"])
     g.attrs["scene_name"] = rec["scene_name"]
@@ -221,7 +229,7 @@ def _write_index(h5, tokens: list) -> None:
     if "index" in h5:
         del h5["index"]
     idx = h5.create_group("index")
-    s = h5["samples"]
+    s = h5.require_group("samples")
     n = len(tokens)
     poses, lposes = np.zeros((n, 7)), np.zeros((n, 7))
     ts, cond = np.zeros(n, np.int64), np.zeros(n, np.uint8)
@@ -307,6 +315,7 @@ def preprocess(dataroot: str, versions: list, out_dir: str, cfg: PreprocessConfi
     skipped: list = []
     done_now = 0
     h5 = h5py.File(partial, "a", libver="latest")
+    pool = None
     try:
         if "kind" in h5.attrs:
             _check_compatible(h5, partial, cfg, dataroot)
@@ -325,11 +334,12 @@ def preprocess(dataroot: str, versions: list, out_dir: str, cfg: PreprocessConfi
         h5.attrs["params"] = json.dumps(cfg.to_dict())
         have = _complete_tokens(h5)
         todo = [t for t in needed if t not in have]
+        pool = _open_pool(datasets, dataroot, versions, cfg, workers, len(todo))
         bar = progress(len(needed), "preprocess") if progress else contextlib.nullcontext()
         with bar as pb:
             if pb is not None and len(needed) - len(todo):
                 pb.advance(len(needed) - len(todo))
-            for token, rec, err in _run(datasets, dataroot, versions, version_of, todo, cfg, workers):
+            for token, rec, err in _run(pool, datasets, version_of, todo, cfg):
                 if err is not None:
                     if not skip_bad:
                         raise CRPlaceError(f"{err} (sample {token}; --skip-bad skips such samples)")
@@ -346,6 +356,10 @@ def preprocess(dataroot: str, versions: list, out_dir: str, cfg: PreprocessConfi
         kept = [t for s in SETS for t in sets[s]]
         _write_index(h5, kept)
     finally:
+        if pool is not None:  # also on errors / Ctrl-C: stop the workers, keep what was written
+            pool.terminate()
+            pool.join()
+        _WORKER.pop("datasets", None)
         h5.close()
     elapsed = time.perf_counter() - t0
     os.replace(partial, final)
@@ -387,40 +401,28 @@ def _find_version(datasets: dict, token: str):
     return None
 
 
-def _run(datasets, dataroot, versions, version_of, todo, cfg, workers):
-    """Yield (token, record | None, error | None) for each token, in a pool when workers > 1."""
-    if workers <= 1 or len(todo) < 2:
+def _open_pool(datasets, dataroot, versions, cfg, workers: int, n_todo: int):
+    """A process pool for `process_sample` (None: work in this process). Forked before any
+    progress-bar thread starts; forked workers inherit the loaded datasets."""
+    if workers <= 1 or n_todo < 2:
+        return None
+    import multiprocessing as mp
+
+    try:
+        ctx = mp.get_context("fork")
+        _WORKER["datasets"] = datasets
+    except ValueError:  # pragma: no cover - no fork on this platform: workers reopen the datasets
+        ctx = mp.get_context("spawn")
+    return ctx.Pool(min(workers, n_todo), initializer=_worker_init, initargs=(dataroot, list(versions), cfg))
+
+
+def _run(pool, datasets, version_of, todo, cfg):
+    """Yield (token, record | None, error | None) for each token, in order."""
+    if pool is None:
         for t in todo:
             try:
                 yield t, process_sample(datasets[version_of[t]], t, cfg), None
             except BAD_FILE_ERRORS as e:
                 yield t, None, describe_error(e)
         return
-    import multiprocessing as mp
-
-    try:
-        ctx = mp.get_context("fork")
-        _WORKER["datasets"] = datasets   # inherited by the forked workers
-    except ValueError:  # pragma: no cover - no fork on this platform
-        ctx = mp.get_context("spawn")
-    try:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init,
-                                 initargs=(dataroot, list(versions), cfg)) as pool:
-            # bounded in-flight work, results in submission order
-            pending, it = [], iter(todo)
-            for t in it:
-                pending.append(pool.submit(_worker_run, (t, version_of[t])))
-                if len(pending) >= 4 * workers:
-                    break
-            try:
-                while pending:
-                    fut = pending.pop(0)
-                    yield fut.result()
-                    nxt = next(it, None)
-                    if nxt is not None:
-                        pending.append(pool.submit(_worker_run, (nxt, version_of[nxt])))
-            finally:  # stopped early (bad file, Ctrl-C): do not finish the queued work
-                for fut in pending:
-                    fut.cancel()
-    finally:
-        _WORKER.pop("datasets", None)
+    yield from pool.imap(_worker_run, [(t, version_of[t]) for t in todo], chunksize=1)

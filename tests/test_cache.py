@@ -119,7 +119,7 @@ def test_batch_contents(cache_dir):
         d = rec["depth"][rec["depth_offsets"][cam]:rec["depth_offsets"][cam + 1]]
         img = b.depth[0, cam].numpy()
         assert (img > 0).sum() == len(d)
-        np.testing.assert_array_equal(img[d[:, 1].astype(int), d[:, 0].astype(int)], d[:, 2])
+        np.testing.assert_allclose(img[d[:, 1].astype(int), d[:, 0].astype(int)], d[:, 2], atol=0.005 + 1e-6)  # cm steps
     assert c.batch(toks).depth is None
 
 
@@ -174,10 +174,11 @@ def test_empty_set_and_training_check(tmp_path):
 
 
 def test_rasterise_depth_bounds():
-    d = np.array([[0, 0, 5.0], [3, 1, 7.0], [9, 9, 1.0]], np.float32)  # last one out of a 2x4 image
+    d = pp.pack_depth(np.array([[0, 0, 5.0], [3, 1, 7.254], [9, 9, 1.0]]))  # last one out of a 2x4 image
+    assert d.dtype == np.uint16 and d[1].tolist() == [3, 1, 725]
     out = rasterise_depth(d, np.array([0, 2, 3]), (2, 4))
-    assert out.shape == (2, 2, 4)
-    assert out[0, 0, 0] == 5.0 and out[0, 1, 3] == 7.0 and out[0].sum() == 12.0
+    assert out.shape == (2, 2, 4) and out.dtype == np.float32
+    assert out[0, 0, 0] == 5.0 and out[0, 1, 3] == pytest.approx(7.25) and (out[0] > 0).sum() == 2
     assert out[1].sum() == 0
 
 

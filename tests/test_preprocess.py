@@ -89,7 +89,7 @@ def test_cache_sample_contents(dataset, cache):
         np.testing.assert_allclose(raw["cam2lidar"][i], want, atol=1e-5)
     # the LiDAR point placed on CAM_FRONT's optical axis: depth 9.9 m at the principal point
     u, v = (aug @ np.array([K[0, 2], K[1, 2], 1.0]))[:2]
-    assert raw["depth"][0, int(np.floor(v)), int(np.floor(u))] == pytest.approx(9.9, abs=1e-4)
+    assert raw["depth"][0, int(np.floor(v)), int(np.floor(u))] == pytest.approx(9.9, abs=0.005)
     assert (raw["depth"] > 0).sum() > 10
     # depth pixels back-project onto LiDAR points (pixel-centre accuracy at model resolution)
     pts = dataset.lidar_points[token][:, :3].astype(np.float64)
@@ -177,10 +177,10 @@ def test_skip_bad_lists_and_drops_the_sample(dataset, tmp_path):
     assert victim not in {t for v in split["sets"].values() for t in v}
     assert split["skipped"][0]["token"] == victim
     SampleCache(out)  # loads: every listed token is in the cache
-    # without --skip-bad: one line naming the file, exit 1
+    # without --skip-bad (here in a worker pool): one line naming the file, exit 1
     out2 = tmp_path / "c2"
     r = CliRunner().invoke(cli, ["preprocess", str(root), "--version", "v1.0-mini", "-o", str(out2), "--sweeps", "3",
-                                 "--image-size", "64x192"])
+                                 "--image-size", "64x192", "--workers", "2"])
     assert r.exit_code == 1
     err = r.stderr.strip().splitlines()
     assert len(err) == 1 and str(p) in err[0]
