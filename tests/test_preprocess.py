@@ -141,13 +141,16 @@ def test_bad_file_stops_then_resume(dataset, tmp_path):
     assert (out / "samples.h5.partial").exists()
     with pytest.raises(CRPlaceError, match="incomplete"):
         SampleCache(out)
-    with h5py.File(out / "samples.h5.partial", "r") as f:
+    with h5py.File(out / "samples.h5.partial", "a") as f:
         done_before = len(f["samples"])
-    assert done_before > 0
+        # a group cut off before its end (no `complete` mark) must be redone
+        first = next(iter(f["samples"]))
+        del f["samples"][first].attrs["complete"]
+    assert done_before > 1
     # fixed: the rerun reuses what was finished
     bad.write_bytes(good_bytes)
     res = preprocess(root, ["v1.0-mini"], out, CFG)
-    assert res["reused"] == done_before and res["processed"] == 12 - done_before
+    assert res["reused"] == done_before - 1 and res["processed"] == 12 - done_before + 1
     c = SampleCache(out)
     assert victim in c.tokens("test") + c.tokens("val")
     # a rerun of a complete cache does no work and keeps it complete
