@@ -84,7 +84,9 @@ def accumulate_radar(ds: Dataset, sample_token: str, nsweeps: int = 6, filters="
     """All radar points of a sample in the ref_channel (LIDAR_TOP) frame of its key frame.
 
     Returns 1-D arrays of equal length: x, y, z, vx_comp, vy_comp, rcs, time_lag (float64; time_lag
-    = ref key-frame time - sweep time, seconds), dyn_prop, invalid_state (int16), dynamic (bool),
+    = ref key-frame time - sweep time in seconds, from the integer µs difference, so it is exact
+    where the devkit's 1e-6*t_ref - 1e-6*t loses ~1e-7 s; slightly negative for a radar key frame
+    taken just after the LiDAR's), dyn_prop, invalid_state (int16), dynamic (bool),
     channel (int8, index into `channels`, default models.batch.RADARS order), sweep (int8, 0 = key
     frame). Points are ordered by channel, then sweep (newest first), then file order.
     filters: 'default' (devkit states), 'none', or a dict overriding invalid/dynprop/ambig_states.
@@ -98,7 +100,7 @@ def accumulate_radar(ds: Dataset, sample_token: str, nsweeps: int = 6, filters="
     sample = ds.get("sample", sample_token)
     ref_sd = ds.sample_data(sample, ref_channel)
     ref_from_global = ds.sensor_to_ego(ref_sd, inverse=True) @ ds.ego_to_global(ref_sd, inverse=True)
-    ref_time = 1e-6 * ref_sd["timestamp"]
+    ref_us = ref_sd["timestamp"]
     parts: dict[str, list[np.ndarray]] = {k: [] for k in POINT_KEYS}
     for ci, channel in enumerate(channels):
         key_sd = ds.sample_data(sample, channel)
@@ -124,7 +126,7 @@ def accumulate_radar(ds: Dataset, sample_token: str, nsweeps: int = 6, filters="
             parts["rcs"].append(pts[keep, COL["rcs"]])
             parts["dyn_prop"].append(pts[keep, COL["dyn_prop"]].astype(np.int16))
             parts["invalid_state"].append(pts[keep, COL["invalid_state"]].astype(np.int16))
-            parts["time_lag"].append(np.full(n, ref_time - 1e-6 * sd["timestamp"]))
+            parts["time_lag"].append(np.full(n, (ref_us - sd["timestamp"]) * 1e-6))
             parts["dynamic"].append(dynamic[keep])
             parts["channel"].append(np.full(n, ci, dtype=np.int8))
             parts["sweep"].append(np.full(n, si, dtype=np.int8))
