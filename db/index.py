@@ -83,10 +83,19 @@ def _pq_m(dim: int) -> int:
 def new_index(factory: str, dim: int):
     faiss = _faiss()
     try:
-        return faiss.index_factory(int(dim), factory, faiss.METRIC_L2)
+        index = faiss.index_factory(int(dim), factory, faiss.METRIC_L2)
     except (RuntimeError, ValueError) as e:
         first = str(e).strip().splitlines()[-1] if str(e).strip() else ""
         raise DBError(f"invalid FAISS index factory string {factory!r} for dim {dim} ({first[:120]})") from None
+    # Polysemous training (on by default for IVFPQ) only serves Hamming-filtered search, which
+    # we do not use, and costs seconds even on tiny sets.
+    try:
+        ivf = faiss.downcast_index(faiss.extract_index_ivf(index))
+        if hasattr(ivf, "do_polysemous_training"):
+            ivf.do_polysemous_training = False
+    except RuntimeError:
+        pass
+    return index
 
 
 def apply_search_params(index, params: dict, k: int = 1) -> None:
