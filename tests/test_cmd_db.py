@@ -1,0 +1,176 @@
+"""build-db --from-npz -> query -> eval -> merge-db through the CLI: outputs, JSON shape, exit codes."""
+import csv
+import json
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from crplace_cli.cli import cli
+from db.store import load
+
+
+def run(*args):
+    return CliRunner().invoke(cli, [str(a) for a in args])
+
+
+def _npz(path, n=120, dim=16, seed=0, prefix="m", offset=0.0, poses=None, **extra):
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, dim)).astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    xy = np.c_[np.arange(n) * 5.0, np.zeros(n)] + offset if poses is None else poses
+    arrays = dict(descriptors=d, poses=xy, sample_tokens=np.array([f"{prefix}{i:04d}" for i in range(n)]),
+                  timestamps=np.arange(n, dtype=np.int64), conditions=(np.arange(n) % 4).astype(np.uint8))
+    arrays.update(extra)
+    np.savez(path, **arrays)
+    return arrays
+
+
+@pytest.fixture()
+def mapq(tmp_path):
+    """A map of 120 places 5 m apart and 30 queries near the first 30 of them (3 with no place near)."""
+    m = _npz(tmp_path / "map.npz")
+    rng = np.random.default_rng(1)
+    qd = m["descriptors"][:30] + 0.15 * rng.normal(size=(30, 16)).astype(np.float32)
+    qxy = m["poses"][:30] + [0.0, 2.0]
+    qxy[-3:] = [5000.0, 5000.0]  # no map entry within 9 m
+    np.savez(tmp_path / "q.npz", descriptors=qd, poses=qxy, sample_tokens=np.array([f"q{i}" for i in range(30)]),
+             conditions=(np.arange(30) % 4).astype(np.uint8))
+    assert run("build-db", "--from-npz", tmp_path / "map.npz", "-o", tmp_path / "map.h5").exit_code == 0
+    r = run("build-db", "--from-npz", tmp_path / "q.npz", "-o", tmp_path / "q.h5", "--json")
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["samples"] == 30
+    return tmp_path, m, qd, qxy
+
+
+def test_query_json_lines_and_outputs(mapq):
+    tmp, m, qd, qxy = mapq
+    r = run("query", tmp / "map.h5", tmp / "q.h5", "--top-k", 3, "--json")
+    assert r.exit_code == 0, r.output
+    lines = [json.loads(x) for x in r.stdout.splitlines()]
+    assert len(lines) == 30
+    d = np.linalg.norm(qd[:, None, :] - m["descriptors"][None], axis=-1)
+    best = np.argsort(d, axis=1)[:, :3]
+    for i, rec in enumerate(lines):
+        assert rec["query"] == f"q{i}" and [x["rank"] for x in rec["matches"]] == [1, 2, 3]
+        assert [x["token"] for x in rec["matches"]] == [f"m{j:04d}" for j in best[i]]
+        mt = rec["matches"][0]
+        assert mt["distance"] == pytest.approx(d[i, best[i, 0]], abs=1e-5)
+        assert mt["x"] == pytest.approx(m["poses"][best[i, 0], 0])
+        assert mt["metric_distance"] == pytest.approx(np.linalg.norm(m["poses"][best[i, 0]] - qxy[i]))
+        assert set(mt) == {"rank", "token", "distance", "x", "y", "metric_distance", "heading_deg"}
+    # table on stdout by default; -o csv file
+    r = run("query", tmp / "map.h5", tmp / "q.h5", "--top-k", 2)
+    assert r.exit_code == 0 and "q0" in r.stdout and "m0000" in r.stdout
+    r = run("query", tmp / "map.h5", tmp / "q.h5", "--top-k", 2, "-o", tmp / "res.csv")
+    assert r.exit_code == 0
+    rows = list(csv.DictReader(open(tmp / "res.csv")))
+    assert len(rows) == 60 and rows[0]["query"] == "q0" and rows[0]["rank"] == "1"
+    # top-k larger than the map: clamped with a warning
+    r = run("query", tmp / "map.h5", tmp / "q.h5", "--top-k", 500, "--json")
+    assert r.exit_code == 0 and "larger than the map" in r.stderr
+    assert len(json.loads(r.stdout.splitlines()[0])["matches"]) == 120
+
+
+def test_eval_json_shape_and_values(mapq):
+    tmp, m, qd, qxy = mapq
+    r = run("eval", tmp / "map.h5", tmp / "q.h5", "--json", "--by-condition", "--pr-curve", tmp / "pr.png",
+            "--pr-csv", tmp / "pr.csv")
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.stdout)
+    assert set(res) == {"queries", "no_positive", "recall", "max_f1", "ap", "conditions"}
+    assert res["queries"] == 30 and res["no_positive"] == 3
+    assert set(res["recall"]) == {"1", "5", "10"}
+    d = np.linalg.norm(qd[:, None, :] - m["descriptors"][None], axis=-1)
+    ranked = np.argsort(d, axis=1)
+    for n in (1, 5, 10):
+        hits = [(np.linalg.norm(m["poses"][ranked[i, :n]] - qxy[i], axis=1) <= 9).any() for i in range(30)]
+        assert res["recall"][str(n)] == pytest.approx(np.mean(hits))
+    assert 0 <= res["recall"]["1"] <= res["recall"]["5"] <= res["recall"]["10"] <= 27 / 30
+    assert set(res["conditions"]) == {"rain", "night"} and res["conditions"]["rain"]["queries"] == 15
+    assert (tmp / "pr.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rows = list(csv.DictReader(open(tmp / "pr.csv")))
+    f1 = max(float(x["f1"]) for x in rows)
+    assert f1 == pytest.approx(res["max_f1"], abs=1e-6)
+    r = run("eval", tmp / "map.h5", tmp / "q.h5", "--recall-at", "1,3", "--radius", 4)
+    assert r.exit_code == 0 and "R@3" in r.stdout and "R@5" not in r.stdout
+
+
+def test_mismatch_and_bad_inputs_exit_1_with_one_line(mapq, tmp_path):
+    tmp, *_ = mapq
+    _npz(tmp / "other.npz", dim=8, prefix="o")
+    assert run("build-db", "--from-npz", tmp / "other.npz", "-o", tmp / "other.h5").exit_code == 0
+    r = run("eval", tmp / "map.h5", tmp / "other.h5")
+    assert r.exit_code == 1 and "dimension" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    _npz(tmp / "mdl.npz", prefix="x")
+    assert run("build-db", "--from-npz", tmp / "mdl.npz", "-o", tmp / "mdl.h5", "--model", "netvlad").exit_code == 0
+    r = run("query", tmp / "map.h5", tmp / "mdl.h5", "--json")
+    assert r.exit_code == 1 and "different model" in r.stderr and "--allow-mismatch" in r.stderr
+    r = run("query", tmp / "map.h5", tmp / "mdl.h5", "--json", "--allow-mismatch")
+    assert r.exit_code == 0 and "different model" in r.stderr
+    # missing poses
+    _npz(tmp / "nopose.npz", prefix="p", poses=np.full((120, 2), np.nan))
+    assert run("build-db", "--from-npz", tmp / "nopose.npz", "-o", tmp / "nopose.h5").exit_code == 0
+    r = run("eval", tmp / "map.h5", tmp / "nopose.h5")
+    assert r.exit_code == 1 and "no pose" in r.stderr
+    # npz without poses, empty npz, corrupted map, missing file
+    np.savez(tmp / "bad.npz", descriptors=np.zeros((3, 4), np.float32), sample_tokens=np.array(["a", "b", "c"]))
+    r = run("build-db", "--from-npz", tmp / "bad.npz", "-o", tmp / "bad.h5")
+    assert r.exit_code == 1 and "poses" in r.stderr and not (tmp / "bad.h5").exists()
+    np.savez(tmp / "empty.npz", descriptors=np.zeros((0, 4), np.float32), poses=np.zeros((0, 2)), sample_tokens=np.array([], dtype=str))
+    r = run("build-db", "--from-npz", tmp / "empty.npz", "-o", tmp / "empty.h5")
+    assert r.exit_code == 1 and "empty.npz" in r.stderr and not (tmp / "empty.h5").exists()
+    raw = (tmp / "map.h5").read_bytes()
+    (tmp / "cut.h5").write_bytes(raw[: len(raw) // 3])
+    r = run("query", tmp / "cut.h5", tmp / "q.h5")
+    assert r.exit_code == 1 and "cut.h5" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = run("eval", tmp / "nothere.h5", tmp / "q.h5")
+    assert r.exit_code == 1 and "nothere.h5" in r.stderr
+    r = run("query", tmp / "map.h5", tmp / "q.h5", "--top-k", 0)
+    assert r.exit_code == 1
+
+
+def test_shards_merge_to_the_unsharded_file(tmp_path):
+    _npz(tmp_path / "a.npz", n=101)
+    assert run("build-db", "--from-npz", tmp_path / "a.npz", "-o", tmp_path / "full.h5").exit_code == 0
+    parts = []
+    for k in (1, 2, 3):
+        out = tmp_path / f"part{k}.h5"
+        r = run("build-db", "--from-npz", tmp_path / "a.npz", "-o", out, "--shard", f"{k}/3")
+        assert r.exit_code == 0, r.output
+        parts.append(out)
+    sizes = [len(load(p)) for p in parts]
+    assert sum(sizes) == 101 and min(sizes) >= 33
+    r = run("merge-db", parts[2], parts[0], parts[1], "-o", tmp_path / "merged.h5", "--json")
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["samples"] == 101
+    full, merged = load(tmp_path / "full.h5"), load(tmp_path / "merged.h5")
+    assert merged.sample_tokens.tolist() == full.sample_tokens.tolist()  # shard order restored
+    for k in ("descriptors", "poses", "timestamps", "conditions"):
+        np.testing.assert_array_equal(getattr(merged, k), getattr(full, k))
+    with h5py.File(tmp_path / "merged.h5", "r") as f:
+        assert f.attrs["descriptors_sha256"] == load(tmp_path / "full.h5").attrs["descriptors_sha256"]
+    # overlapping tokens and other models are refused
+    r = run("merge-db", parts[0], tmp_path / "full.h5", "-o", tmp_path / "x.h5")
+    assert r.exit_code == 1 and "overlapping" in r.stderr and not (tmp_path / "x.h5").exists()
+    _npz(tmp_path / "b.npz", n=10, prefix="b")
+    assert run("build-db", "--from-npz", tmp_path / "b.npz", "-o", tmp_path / "b.h5", "--model", "other").exit_code == 0
+    r = run("merge-db", parts[0], tmp_path / "b.h5", "-o", tmp_path / "y.h5")
+    assert r.exit_code == 1 and "same model" in r.stderr
+    r = run("build-db", "--from-npz", tmp_path / "a.npz", "-o", tmp_path / "z.h5", "--shard", "0/3")
+    assert r.exit_code == 1 and "shard" in r.stderr
+
+
+def test_index_kinds_from_the_cli(tmp_path):
+    _npz(tmp_path / "a.npz", n=300)
+    for kind in ("hnsw", "ivfpq", "IVF4,Flat"):
+        r = run("build-db", "--from-npz", tmp_path / "a.npz", "-o", tmp_path / "m.h5", "--index", kind, "--json")
+        assert r.exit_code == 0, r.output
+        assert json.loads(r.stdout)["index"]["bytes"] > 0
+        r = run("query", tmp_path / "m.h5", tmp_path / "m.h5", "--top-k", 1, "--json")
+        assert r.exit_code == 0
+        top = [json.loads(x)["matches"][0]["token"] for x in r.stdout.splitlines()]
+        assert np.mean([t == f"m{i:04d}" for i, t in enumerate(top)]) > 0.9  # each finds itself
+    r = run("build-db", "--from-npz", tmp_path / "a.npz", "-o", tmp_path / "bad.h5", "--index", "Bogus12")
+    assert r.exit_code == 1 and "factory" in r.stderr and not (tmp_path / "bad.h5").exists()
