@@ -1,0 +1,190 @@
+"""Global descriptor heads (paper §III-D, after vDiSCO) and the relative-yaw estimate.
+
+DFT head (the paper's): resample the fused BEV to polar coordinates (rings x sectors, sectors at
+angles 2*pi*k/S with the endpoint excluded), apply a 1-channel conv (circular along sectors, zero
+padded along rings), take the orthonormal 2-D FFT, its magnitude, shift the zero frequency to the
+centre, crop the central `dft_crop` x `dft_crop` block and L2-normalise. A rotation of the BEV by
+a multiple of 2*pi/S is an exact circular shift of the polar map along the sector axis (for
+multiples of 90 degrees and for fields that bilinear sampling reproduces exactly), which only
+changes the FFT's phase: the descriptor is rotation invariant. The phase is what `estimate_yaw`
+reads back, by phase correlation of two `yaw_signature`s (the 1-channel polar maps).
+
+GeM (p learnable, init 3) and NetVLAD (`netvlad_clusters`) are the ablation alternatives. They
+are NOT rotation invariant: each head first applies a learnable 3x3 conv in Cartesian BEV space,
+which is not rotation equivariant, then pools without order (the pooling alone would be invariant
+to exact cell permutations such as rot90). Their `yaw_signature` is the parameter-free polar map
+of the channel mean of the BEV, so a relative yaw can still be estimated.
+
+Angles: a BEV "rotated by +theta" has its content turned counter-clockwise (from +x towards +y);
+`torch.rot90(bev, 1, dims=(-2, -1))` on a [.., NX, NY] map is exactly +90 degrees.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .errors import ModelError
+
+
+def polar_sampling_grid(rings: int, sectors: int) -> torch.Tensor:
+    """[1, rings, sectors, 2] grid_sample coordinates of the polar samples on a [NX, NY] map.
+
+    Ring i is at radius (i + 0.5) / rings of the half range, sector k at angle 2*pi*k/S from +x
+    towards +y. grid_sample's last dim is (NY, NX) order, i.e. (y, x). When S is a multiple of
+    4 the grid is built from its first quadrant by exact 90-degree turns, so that rot90 of the
+    map is an exact circular shift by S/4.
+    """
+    if sectors % 4 == 0:
+        q = sectors // 4
+        ang = torch.arange(q, dtype=torch.float64) * (2.0 * math.pi / sectors)
+        c, s = ang.cos(), ang.sin()
+        cos = torch.cat([c, -s, -c, s])
+        sin = torch.cat([s, c, -s, -c])
+    else:
+        ang = torch.arange(sectors, dtype=torch.float64) * (2.0 * math.pi / sectors)
+        cos, sin = ang.cos(), ang.sin()
+    rho = (torch.arange(rings, dtype=torch.float64) + 0.5) / rings
+    x = rho[:, None] * cos[None, :]
+    y = rho[:, None] * sin[None, :]
+    return torch.stack([y, x], dim=-1)[None].to(torch.float32)
+
+
+def polar_resample(bev: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """[B, C, NX, NY] -> [B, C, rings, sectors] by bilinear sampling."""
+    return F.grid_sample(bev, grid.expand(bev.shape[0], -1, -1, -1).to(bev.dtype), mode="bilinear",
+                         padding_mode="zeros", align_corners=False)
+
+
+def centre_crop(x: torch.Tensor, size: int) -> torch.Tensor:
+    """Central size x size block of the last two dims (after fftshift the zero frequency is at n // 2)."""
+    h, w = x.shape[-2:]
+    top, left = h // 2 - size // 2, w // 2 - size // 2
+    return x[..., top:top + size, left:left + size]
+
+
+class DFTHead(nn.Module):
+    """Fused BEV [B, C, NX, NY] -> (descriptor [B, crop^2], yaw_signature [B, rings, S])."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        if cfg.dft_crop > min(cfg.polar_rings, cfg.polar_sectors):
+            raise ModelError(f"dft_crop {cfg.dft_crop} exceeds polar map {cfg.polar_rings}x{cfg.polar_sectors}")
+        self.crop = cfg.dft_crop
+        self.conv = nn.Conv2d(cfg.bev_channels, 1, kernel_size=3, padding=(1, 0))
+        self.register_buffer("grid", polar_sampling_grid(cfg.polar_rings, cfg.polar_sectors), persistent=False)
+
+    @property
+    def dim(self) -> int:
+        return self.crop * self.crop
+
+    def polar_map(self, bev: torch.Tensor) -> torch.Tensor:
+        """1-channel polar map [B, rings, S]; circular padding keeps the conv shift-equivariant."""
+        polar = polar_resample(bev, self.grid)
+        return self.conv(F.pad(polar, (1, 1, 0, 0), mode="circular"))[:, 0]
+
+    def from_polar_map(self, pm: torch.Tensor) -> torch.Tensor:
+        spec = torch.fft.fft2(pm, norm="ortho").abs()
+        spec = torch.fft.fftshift(spec, dim=(-2, -1))
+        return F.normalize(centre_crop(spec, self.crop).flatten(1), dim=1)
+
+    def forward(self, bev: torch.Tensor):
+        pm = self.polar_map(bev)
+        return self.from_polar_map(pm), pm
+
+
+class GeMHead(nn.Module):
+    """3x3 conv + ReLU, generalised-mean pooling over cells (p learnable), L2. Not rotation invariant."""
+
+    def __init__(self, cfg, in_channels: int | None = None):
+        super().__init__()
+        c = cfg.bev_channels
+        self.proj = nn.Conv2d(in_channels or c, c, 3, padding=1)
+        self.p = nn.Parameter(torch.tensor(float(cfg.gem_p)))
+        self.eps = 1e-6
+        self.register_buffer("grid", polar_sampling_grid(cfg.polar_rings, cfg.polar_sectors), persistent=False)
+        self.dim = c
+
+    def pool(self, x: torch.Tensor) -> torch.Tensor:
+        return x.clamp(min=self.eps).pow(self.p).mean(dim=(-2, -1)).pow(1.0 / self.p)
+
+    def forward(self, bev: torch.Tensor):
+        d = F.normalize(self.pool(F.relu(self.proj(bev))), dim=1)
+        return d, polar_resample(bev.mean(1, keepdim=True), self.grid)[:, 0]
+
+
+class NetVLAD(nn.Module):
+    """NetVLAD over a feature map [B, C, H, W] -> [B, K * C] (intra- then L2-normalised)."""
+
+    def __init__(self, channels: int, clusters: int):
+        super().__init__()
+        self.assign = nn.Conv2d(channels, clusters, kernel_size=1)
+        self.centroids = nn.Parameter(torch.randn(clusters, channels) * 0.1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = F.normalize(x, dim=1)
+        a = self.assign(x).flatten(2).softmax(dim=1)  # [B, K, N]
+        feats = x.flatten(2)  # [B, C, N]
+        vlad = torch.einsum("bkn,bcn->bkc", a, feats) - a.sum(-1)[..., None] * self.centroids[None]
+        return F.normalize(F.normalize(vlad, dim=2).flatten(1), dim=1)
+
+
+class NetVLADHead(nn.Module):
+    """3x3 conv to C channels, NetVLAD with K clusters -> [B, K * C]. Not rotation invariant."""
+
+    def __init__(self, cfg, in_channels: int | None = None):
+        super().__init__()
+        c = cfg.bev_channels
+        self.proj = nn.Conv2d(in_channels or c, c, 3, padding=1)
+        self.vlad = NetVLAD(c, cfg.netvlad_clusters)
+        self.register_buffer("grid", polar_sampling_grid(cfg.polar_rings, cfg.polar_sectors), persistent=False)
+        self.dim = c * cfg.netvlad_clusters
+
+    def forward(self, bev: torch.Tensor, with_signature: bool = True):
+        d = self.vlad(self.proj(bev))
+        sig = polar_resample(bev.mean(1, keepdim=True), self.grid)[:, 0] if with_signature else None
+        return d, sig
+
+
+def build_head(cfg, in_channels: int | None = None) -> nn.Module:
+    if cfg.aggregator == "dft":
+        return DFTHead(cfg)
+    if cfg.aggregator == "gem":
+        return GeMHead(cfg, in_channels)
+    if cfg.aggregator == "netvlad":
+        return NetVLADHead(cfg, in_channels)
+    raise ModelError(f"unknown aggregator {cfg.aggregator!r}")
+
+
+def estimate_yaw(sig_a, sig_b) -> torch.Tensor:
+    """Heading of sample a relative to sample b (degrees, in [-180, 180)) at the same place.
+
+    sig_a, sig_b: yaw signatures [..., rings, S] (torch or numpy, broadcastable). Phase
+    correlation over the sector axis (cross-power spectrum summed over rings, phase only, with
+    frequencies weaker than 1e-3 of the strongest damped) finds
+    the circular shift s (with parabolic sub-sector refinement) such that a's polar map is b's
+    rolled by s sectors, i.e. a's BEV content is b's turned by +s * 360 / S degrees
+    (counter-clockwise). Content turning counter-clockwise means the ego turned clockwise, so the
+    returned heading is psi = yaw_a - yaw_b = -s * 360 / S. Example: a = rot90(b) -> -90.
+    """
+    a = torch.as_tensor(np.asarray(sig_a) if not isinstance(sig_a, torch.Tensor) else sig_a).detach().double()
+    b = torch.as_tensor(np.asarray(sig_b) if not isinstance(sig_b, torch.Tensor) else sig_b).detach().double()
+    s = a.shape[-1]
+    cross = (torch.fft.fft(a, dim=-1) * torch.fft.fft(b, dim=-1).conj()).sum(dim=-2)  # [..., S]
+    # Phase only (PHAT), but frequencies far below the strongest are damped rather than blown up
+    # to unit magnitude, so that numerically empty frequencies do not add noise.
+    mag = cross.abs()
+    cross = cross / torch.maximum(mag, 1e-3 * mag.amax(dim=-1, keepdim=True)).clamp(min=1e-30)
+    corr = torch.fft.ifft(cross, dim=-1).real
+    k = corr.argmax(dim=-1, keepdim=True)
+    c0 = corr.gather(-1, k)
+    cm = corr.gather(-1, (k - 1) % s)
+    cp = corr.gather(-1, (k + 1) % s)
+    denom = cm - 2.0 * c0 + cp
+    delta = torch.where(denom.abs() > 1e-12, 0.5 * (cm - cp) / denom, torch.zeros_like(denom)).clamp(-0.5, 0.5)
+    shift = (k.double() + delta)[..., 0]
+    psi = -shift * (360.0 / s)
+    return (psi + 180.0) % 360.0 - 180.0

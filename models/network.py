@@ -1,0 +1,114 @@
+"""The assembled network for every variant (paper Fig. 2 and the baselines of Tables I-III).
+
+| variant          | camera | radar | BAMG | fusion                         |
+|------------------|--------|-------|------|--------------------------------|
+| crplace          | yes    | yes   | yes  | BSF with the background mask   |
+| crplace-no-bamg  | yes    | yes   | no   | BSF, all-ones mask             |
+| bamg-convfuser   | yes    | yes   | yes  | mask x both maps, ConvFuser    |
+| bevfusion-cr     | yes    | yes   | no   | ConvFuser                      |
+| bevfusion-c      | yes    | no    | no   | camera BEV                     |
+| bevfusion-r      | no     | yes   | no   | radar BEV                      |
+| netvlad-front    | front camera backbone features + NetVLAD, no BEV               |
+
+`forward(batch)` returns a dict: `descriptor` [B, D] (L2-normalised), `yaw_signature`
+[B, rings, S] (None for netvlad-front, which has no BEV), `depth` (depth logits [B*N, D, h, w],
+None without a camera BEV stream), `mask` ([B, 1, G, G] background mask, None without BAMG) and
+`bev` (the fused BEV [B, C, G, G], None for netvlad-front).
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .bamg import BAMG
+from .batch import Batch
+from .bsf import BSF
+from .config import ModelConfig
+from .descriptor import NetVLADHead, build_head
+from .fusers import ConvFuser
+from .radar import RadarStream
+
+USES_CAMERA = {"crplace", "crplace-no-bamg", "bamg-convfuser", "bevfusion-cr", "bevfusion-c"}
+USES_RADAR = {"crplace", "crplace-no-bamg", "bamg-convfuser", "bevfusion-cr", "bevfusion-r"}
+USES_BAMG = {"crplace", "bamg-convfuser"}
+USES_BSF = {"crplace", "crplace-no-bamg"}
+USES_CONVFUSER = {"bamg-convfuser", "bevfusion-cr"}
+
+
+class FrontCameraNetVLAD(nn.Module):
+    """netvlad-front: backbone features (stride 32) of CAM_FRONT -> 3x3 conv -> NetVLAD."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        from .backbones import build_backbone
+        from .camera import IMAGENET_MEAN, IMAGENET_STD
+
+        self.backbone = build_backbone(cfg.backbone, cfg.backbone_weights)
+        self.head = NetVLADHead(cfg, in_channels=self.backbone.out_channels[-1])
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = (images[:, 0] - self.mean.to(images.dtype)) / self.std.to(images.dtype)
+        return self.head(self.backbone(x)[-1], with_signature=False)[0]
+
+
+class CRPlaceNet(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        cfg.validate()
+        self.config = cfg
+        v = cfg.variant
+        self.has_camera = v in USES_CAMERA          # camera BEV stream (depth logits, depth loss)
+        self.uses_images = self.has_camera or v == "netvlad-front"
+        self.front = FrontCameraNetVLAD(cfg) if v == "netvlad-front" else None
+        if v in USES_CAMERA:
+            from .camera import CameraStream
+
+            self.camera = CameraStream(cfg)
+        else:
+            self.camera = None
+        self.radar = RadarStream(cfg) if v in USES_RADAR else None
+        self.bamg = BAMG(cfg) if v in USES_BAMG else None
+        self.bsf = BSF(cfg) if v in USES_BSF else None
+        self.fuser = ConvFuser(2 * cfg.bev_channels, cfg.bev_channels) if v in USES_CONVFUSER else None
+        self.head = build_head(cfg) if self.front is None else None
+
+    @property
+    def descriptor_dim(self) -> int:
+        return self.front.head.dim if self.front is not None else self.head.dim
+
+    # -- stages (kept separate for benchmarks) -----------------------------------------------
+    def radar_bev(self, batch: Batch) -> torch.Tensor:
+        return self.radar(batch.radar_points, batch.radar_batch, batch.batch_size)
+
+    def background_mask(self, batch: Batch) -> torch.Tensor:
+        return self.bamg(batch.dynamic_points[:, :2], batch.dynamic_batch, batch.batch_size)
+
+    def fuse(self, cam: torch.Tensor | None, radar: torch.Tensor | None, mask: torch.Tensor | None) -> torch.Tensor:
+        if self.bsf is not None:
+            return self.bsf(cam, radar, mask)
+        if self.fuser is not None:
+            if mask is not None:
+                cam, radar = cam * mask, radar * mask
+            return self.fuser(cam, radar)
+        return cam if cam is not None else radar
+
+    def forward(self, batch: Batch) -> dict:
+        if self.front is not None:
+            return {"descriptor": self.front(batch.images), "yaw_signature": None, "depth": None, "mask": None, "bev": None}
+        cam = depth = radar = mask = None
+        if self.camera is not None:
+            out = self.camera(batch)
+            cam, depth = out["bev"], out["depth"]
+        if self.radar is not None:
+            radar = self.radar_bev(batch)
+        if self.bamg is not None:
+            mask = self.background_mask(batch)
+        bev = self.fuse(cam, radar, mask)
+        descriptor, signature = self.head(bev)
+        return {"descriptor": descriptor, "yaw_signature": signature, "depth": depth, "mask": mask, "bev": bev}
+
+
+def build_network(cfg: ModelConfig) -> CRPlaceNet:
+    return CRPlaceNet(cfg)

@@ -1,0 +1,126 @@
+"""BAMG: mask equals brute-force distances, r learns, and the radar BEV stream sees no dynamic points."""
+import itertools
+
+import torch
+
+import models
+from models.bamg import BAMG, distance_to_occupied, voxelize
+from models.grid import BEVGrid
+from models.radar import RadarStream
+
+
+def brute_distance(occ):
+    b, nx, ny = occ.shape
+    out = torch.full((b, nx, ny), float("inf"))
+    for bi in range(b):
+        cells = occ[bi].nonzero().tolist()
+        for x, y in itertools.product(range(nx), range(ny)):
+            for cx, cy in cells:
+                out[bi, x, y] = min(out[bi, x, y], ((x - cx) ** 2 + (y - cy) ** 2) ** 0.5)
+    return out
+
+
+def test_distance_transform_equals_brute_force():
+    g = torch.Generator().manual_seed(0)
+    occ = torch.rand(5, 9, 13, generator=g) < torch.tensor([0.0, 0.01, 0.05, 0.2, 0.9])[:, None, None]
+    occ[1] = False
+    occ[1, 8, 0] = True  # a single corner cell
+    got = distance_to_occupied(occ, chunk=2)
+    want = brute_distance(occ)
+    assert torch.isinf(got[0]).all() and torch.isinf(want[0]).all()
+    torch.testing.assert_close(got[1:], want[1:])
+
+
+def test_voxelize_drops_outside_points():
+    grid = BEVGrid(8.0, 1.0)
+    xy = torch.tensor([[0.5, 0.5], [-8.0, 7.99], [8.0, 0.0], [0.0, -9.0]])
+    occ = voxelize(xy, torch.tensor([0, 1, 0, 1]), grid, 2)
+    assert occ.sum() == 2 and occ[0, 8, 8] and occ[1, 0, 15]
+
+
+TINY = models.PRESETS["tiny"].replace(cameras=2, image_size=(32, 96))
+
+
+def _cfg(**kw):
+    return models.config_for("crplace", "tiny", **kw)
+
+
+def test_hard_mask_equals_brute_force_for_several_radii():
+    cfg = _cfg()
+    bamg = BAMG(cfg).eval()
+    grid, n = cfg.grid, cfg.grid.size
+    g = torch.Generator().manual_seed(1)
+    xy = (torch.rand(9, 2, generator=g) * 2 - 1) * cfg.half_range
+    bidx = torch.tensor([0, 0, 0, 0, 1, 1, 1, 1, 1])
+    ix, iy, _ = grid.cell_index(xy)
+    for r in (0.5, 1.0, 1.5, 2.3):
+        with torch.no_grad():
+            bamg.radius.fill_(r)
+        mask = bamg(xy, bidx, 3)
+        assert mask.shape == (3, 1, n, n)
+        want = torch.ones(3, 1, n, n)
+        for b, x, y in itertools.product(range(3), range(n), range(n)):
+            for k in range(len(xy)):
+                if bidx[k] == b and ((x - ix[k]) ** 2 + (y - iy[k]) ** 2) ** 0.5 <= r:
+                    want[b, 0, x, y] = 0
+        torch.testing.assert_close(mask, want)
+    assert (mask[2] == 1).all()  # a sample without dynamic points is all background
+
+
+def test_soft_mask_gives_radius_a_gradient():
+    cfg = _cfg()
+    bamg = BAMG(cfg).train()
+    xy = torch.tensor([[1.0, 2.0], [-10.0, 5.0]])
+    mask = bamg(xy, torch.tensor([0, 0]), 1)
+    assert ((mask > 0) & (mask < 1)).any()
+    mask.sum().backward()
+    assert bamg.radius.grad is not None and bamg.radius.grad.abs() > 0
+    # soft and hard masks agree away from the boundary d = r
+    d = bamg.distances(xy, torch.tensor([0, 0]), 1)[:, None]
+    far = (d - bamg.radius.detach()).abs() > 4 * cfg.bamg_temperature
+    hard = bamg.eval()(xy, torch.tensor([0, 0]), 1)
+    assert ((mask.detach() - hard).abs()[far] < 0.02).all()
+
+
+def test_radar_stream_sees_no_dynamic_points():
+    net = models.build_model("crplace", TINY).eval()
+    batch = models.example_batch(TINY, batch_size=2, seed=3)
+    with torch.no_grad():
+        f_r, mask = net.radar_bev(batch), net.background_mask(batch)
+        batch.dynamic_points = batch.dynamic_points + 7.0  # move every dynamic point
+        f_r2, mask2 = net.radar_bev(batch), net.background_mask(batch)
+    torch.testing.assert_close(f_r2, f_r)
+    assert not torch.equal(mask, mask2)  # control: BAMG does see them
+    # and the radar-only baseline's descriptor ignores them entirely
+    rnet = models.build_model("bevfusion-r", TINY).eval()
+    with torch.no_grad():
+        d1 = rnet(batch)["descriptor"]
+        batch.dynamic_points = batch.dynamic_points - 20.0
+        torch.testing.assert_close(rnet(batch)["descriptor"], d1)
+
+
+def test_pillar_features_equal_naive_per_pillar_max():
+    cfg = _cfg()
+    torch.manual_seed(0)
+    rs = RadarStream(cfg).eval()
+    with torch.no_grad():
+        rs.norm.running_mean.normal_()
+        rs.norm.running_var.uniform_(0.5, 2)
+    batch = models.example_batch(TINY, batch_size=2, seed=4)
+    pts, bidx = batch.radar_points, batch.radar_batch
+    pts = torch.cat([pts, torch.tensor([[99.0, 0, 0, 0, 0, 0, 0, 0]])])  # outside: dropped
+    bidx = torch.cat([bidx, torch.tensor([0])])
+    got = rs(pts, bidx, 2)
+    grid, n, c = cfg.grid, cfg.grid.size, cfg.pillar_channels
+    ix, iy, inside = grid.cell_index(pts[:, :2])
+    pillars = torch.zeros(2, c, n, n)
+    with torch.no_grad():
+        for b, x, y in set(zip(bidx[inside].tolist(), ix[inside].tolist(), iy[inside].tolist())):
+            sel = inside & (bidx == b) & (ix == x) & (iy == y)
+            p = pts[sel]
+            centre = torch.tensor([(x + 0.5) * grid.cell - grid.half_range, (y + 0.5) * grid.cell - grid.half_range])
+            feats = torch.cat([p, p[:, :2] - centre, p[:, :2] - p[:, :2].mean(0)], 1)
+            h = torch.relu(rs.norm(rs.linear(feats)))
+            pillars[b, :, x, y] = h.max(0).values
+        want = rs.project(pillars)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)

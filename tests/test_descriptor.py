@@ -1,0 +1,111 @@
+"""Descriptor heads: DFT head rotation invariance + yaw by phase correlation; GeM/NetVLAD are not invariant."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import models
+from models.descriptor import DFTHead, GeMHead, NetVLADHead, estimate_yaw
+
+CFG = models.config_for("crplace", "tiny", polar_sectors=24, polar_rings=8, dft_crop=8)
+
+
+def _close_deg(got, want, tol=1e-3):
+    """Angles equal modulo 360 (so -180 == 180)."""
+    diff = (torch.as_tensor(got, dtype=torch.float64) - torch.as_tensor(want, dtype=torch.float64) + 180.0) % 360.0 - 180.0
+    assert diff.abs().max() < tol, (got, want)
+
+
+def _head(cls=DFTHead, seed=0):
+    torch.manual_seed(seed)
+    return cls(CFG).eval()
+
+
+def _linear_field(theta: float, n: int, channels: int, seed: int = 0) -> torch.Tensor:
+    """A multi-channel BEV a_c + w_c . R(-theta) p (p = cell centre), i.e. the field turned by +theta.
+
+    Bilinear sampling reproduces affine fields exactly, so for theta = 2*pi*m/S the polar map of
+    the turned field is exactly the original one rolled by m sectors."""
+    g = torch.Generator().manual_seed(seed)
+    a = torch.randn(channels, generator=g, dtype=torch.float64)
+    wv = torch.randn(channels, 2, generator=g, dtype=torch.float64)
+    c = (torch.arange(n, dtype=torch.float64) + 0.5) / n * 2 - 1
+    x, y = torch.meshgrid(c, c, indexing="ij")
+    ct, st = math.cos(theta), math.sin(theta)
+    xr, yr = ct * x + st * y, -st * x + ct * y  # R(-theta) p
+    return (a[:, None, None] + wv[:, 0, None, None] * xr + wv[:, 1, None, None] * yr)[None].float()
+
+
+def test_rot90_is_exact_invariance_and_yaw():
+    head = _head()
+    bev = torch.rand(2, CFG.bev_channels, CFG.grid.size, CFG.grid.size)
+    with torch.no_grad():
+        d0, s0 = head(bev)
+        assert d0.shape == (2, CFG.dft_crop ** 2)
+        torch.testing.assert_close(d0.norm(dim=1), torch.ones(2))
+        for k in (1, 2, 3):
+            dk, sk = head(torch.rot90(bev, k, dims=(-2, -1)))
+            torch.testing.assert_close(dk, d0, atol=1e-5, rtol=0)
+            # content turned +90k degrees -> the ego of sk is headed -90k relative to s0's
+            yaw = estimate_yaw(sk, s0)
+            assert yaw.shape == (2,) and ((yaw >= -180) & (yaw < 180)).all()
+            _close_deg(yaw, torch.full((2,), -90.0 * k))
+            _close_deg(estimate_yaw(s0, sk), torch.full((2,), 90.0 * k))
+
+
+@pytest.mark.parametrize("m", [1, 7, 13])
+def test_rotation_by_multiple_of_sector_is_exact_shift(m):
+    head = _head()
+    theta = 2 * math.pi * m / CFG.polar_sectors
+    n = CFG.grid.size
+    bev0, bev1 = _linear_field(0.0, n, CFG.bev_channels), _linear_field(theta, n, CFG.bev_channels)
+    with torch.no_grad():
+        p0, p1 = head.polar_map(bev0), head.polar_map(bev1)
+        torch.testing.assert_close(p1, torch.roll(p0, m, dims=-1), atol=1e-5, rtol=0)
+        torch.testing.assert_close(head(bev1)[0], head(bev0)[0], atol=1e-5, rtol=0)
+        yaw = float(estimate_yaw(p1, p0))
+    _close_deg(yaw, -math.degrees(theta))
+
+
+def test_descriptor_from_any_circular_shift_of_polar_map_is_equal():
+    head = _head()
+    pm = torch.randn(3, CFG.polar_rings, CFG.polar_sectors)
+    d = head.from_polar_map(pm)
+    for m in range(CFG.polar_sectors):
+        torch.testing.assert_close(head.from_polar_map(torch.roll(pm, m, dims=-1)), d, atol=1e-5, rtol=0)
+    # yaw recovery per batch element, numpy input accepted
+    shifts = torch.tensor([0, 5, 23])
+    rolled = torch.stack([torch.roll(pm[i], int(s), dims=-1) for i, s in enumerate(shifts)])
+    got = estimate_yaw(rolled.numpy(), pm.numpy())
+    _close_deg(got, -shifts.double() * 360.0 / CFG.polar_sectors)
+
+
+def test_yaw_subsector_estimate_is_close_for_smooth_signature():
+    s = CFG.polar_sectors
+    phi = torch.arange(s, dtype=torch.float64) * 2 * math.pi / s
+    delta = 0.4 * 2 * math.pi / s  # 0.4 sector
+    b = torch.stack([torch.cos(phi) + 0.5 * torch.sin(2 * phi), torch.sin(3 * phi)])
+    a = torch.stack([torch.cos(phi - delta) + 0.5 * torch.sin(2 * (phi - delta)), torch.sin(3 * (phi - delta))])
+    assert abs(float(estimate_yaw(a, b)) + math.degrees(delta)) < 0.5 * 360 / s
+
+
+@pytest.mark.parametrize("cls", [GeMHead, NetVLADHead])
+def test_gem_and_netvlad_are_not_rotation_invariant(cls):
+    dft, other = _head(DFTHead), _head(cls)
+    bev = torch.rand(1, CFG.bev_channels, CFG.grid.size, CFG.grid.size)
+    rot = torch.rot90(bev, 1, dims=(-2, -1))
+    with torch.no_grad():
+        d0, d1 = other(bev)[0], other(rot)[0]
+        torch.testing.assert_close(d0.norm(dim=1), torch.ones(1))
+        assert (d0 - d1).abs().max() > 1e-3  # documented: not invariant
+        torch.testing.assert_close(dft(rot)[0], dft(bev)[0], atol=1e-5, rtol=0)  # same input, DFT head is
+        # their yaw signature still tracks the rotation
+        _close_deg(estimate_yaw(other(rot)[1], other(bev)[1]), -90.0)
+    assert "NOT rotation invariant" in models.descriptor.__doc__
+
+
+def test_gem_p_is_learnable():
+    head = _head(GeMHead).train()
+    head(torch.rand(2, CFG.bev_channels, 8, 8))[0].sum().backward()
+    assert head.p.grad is not None and head.p.grad != 0

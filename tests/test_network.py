@@ -1,0 +1,97 @@
+"""Every variant and aggregator builds, runs forward and backward; the paper preset runs once."""
+import pytest
+import torch
+
+import models
+from models.depth import depth_loss
+
+# tiny, cut further for speed (the backbone dominates): 2 cameras of 32 x 96.
+TINY = models.PRESETS["tiny"].replace(cameras=2, image_size=(32, 96))
+COMBOS = [(v, a) for v in models.VARIANTS if v != "netvlad-front" for a in models.AGGREGATORS] + [("netvlad-front", "netvlad")]
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return models.example_batch(TINY, batch_size=2, seed=0)
+
+
+@pytest.mark.parametrize("variant,aggregator", COMBOS)
+def test_forward_backward_tiny(variant, aggregator, batch):
+    torch.manual_seed(0)
+    net = models.build_model(variant, TINY, aggregator=aggregator).train()
+    out = net(batch)
+    d = out["descriptor"]
+    assert d.shape == (2, net.descriptor_dim) and torch.isfinite(d).all()
+    torch.testing.assert_close(d.norm(dim=1), torch.ones(2))
+    g = net.config.grid.size
+    if variant == "netvlad-front":
+        assert out["bev"] is None and out["yaw_signature"] is None and out["depth"] is None
+    else:
+        assert out["bev"].shape == (2, net.config.bev_channels, g, g)
+        assert out["yaw_signature"].shape == (2, net.config.polar_rings, net.config.polar_sectors)
+    assert (out["mask"] is not None) == (variant in ("crplace", "bamg-convfuser"))
+    assert (out["depth"] is not None) == net.has_camera
+    loss = (d[0] - d[1]).square().sum()
+    if out["depth"] is not None:
+        loss = loss + depth_loss(out["depth"], batch.depth, net.config)
+    loss.backward()
+    missing = [n for n, p in net.named_parameters() if p.requires_grad and (p.grad is None or not torch.isfinite(p.grad).all())]
+    assert not missing, missing  # every parameter takes part
+
+
+def test_mask_is_soft_in_training_and_hard_at_inference(batch):
+    net = models.build_model("crplace", TINY)
+    soft = net.train()(batch)["mask"]
+    with torch.no_grad():
+        hard = net.eval()(batch)["mask"]
+    assert ((soft > 0) & (soft < 1)).any()
+    assert set(hard.unique().tolist()) == {0.0, 1.0}
+
+
+def test_bamg_mask_changes_crplace_descriptor_but_not_no_bamg(batch):
+    with torch.no_grad():
+        for variant, should_change in (("crplace", True), ("crplace-no-bamg", False)):
+            torch.manual_seed(0)
+            net = models.build_model(variant, TINY).eval()
+            d0 = net(batch)["descriptor"]
+            moved = models.example_batch(TINY, batch_size=2, seed=0)
+            moved.dynamic_points = moved.dynamic_points * 0.5
+            changed = not torch.allclose(net(moved)["descriptor"], d0)
+            assert changed == should_change, variant
+
+
+def test_example_batch_geometry():
+    cfg = models.PRESETS["tiny"]
+    b = models.example_batch("tiny", batch_size=3, seed=1)
+    assert b.images.shape == (3, cfg.cameras, 3, *cfg.image_size)
+    assert b.depth.shape == (3, cfg.cameras, *cfg.image_size)
+    has = b.depth > 0
+    assert has.any(dim=(-2, -1)).all()  # every camera sees some depth
+    lo, hi, _ = cfg.dbound
+    assert (b.depth[has] >= lo).all() and (b.depth[has] < hi).all()
+    assert b.radar_points.shape[1] == len(models.RADAR_FEATURES)
+    assert set(b.radar_batch.tolist()) == set(b.dynamic_batch.tolist()) == {0, 1, 2}
+    # the same seed gives the same batch
+    torch.testing.assert_close(models.example_batch("tiny", batch_size=3, seed=1).dynamic_points, b.dynamic_points)
+
+
+def test_unknown_names_are_model_errors():
+    with pytest.raises(models.ModelError, match="unknown model"):
+        models.build_model("nope", "tiny")
+    with pytest.raises(models.ModelError, match="unknown preset"):
+        models.build_model("crplace", "huge")
+    with pytest.raises(models.ModelError, match="unknown config keys"):
+        models.build_model("crplace", "tiny", not_a_field=1)
+
+
+def test_paper_preset_forward_once():
+    torch.manual_seed(0)
+    net = models.build_model("crplace", "paper").eval()
+    cfg = net.config
+    assert (cfg.image_size, cfg.backbone, cfg.depth_bins, cfg.grid.size, cfg.bev_channels, cfg.bsf_blocks) == ((256, 704), "swin_t", 118, 128, 80, 3)
+    with torch.no_grad():
+        out = net(models.example_batch("paper", batch_size=1))
+    assert out["descriptor"].shape == (1, 256)
+    assert out["bev"].shape == (1, 80, 128, 128) and out["mask"].shape == (1, 1, 128, 128)
+    assert out["depth"].shape == (6, 118, 32, 88)
+    assert torch.isfinite(out["descriptor"]).all()
