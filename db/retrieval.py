@@ -1,8 +1,8 @@
 """Retrieval: top-k database entries per query, with positions, metric distances and heading.
 
 `retrieve(map_set, index, query_descriptors, k)` -> `Matches` (arrays). `relative_heading`
-turns two yaw signatures into the rotation between the two scans, in numpy (db/ has no torch),
-by circular cross-correlation over the last axis (sectors spanning 360 deg); `yaw_fn` may be
+turns two yaw signatures into the heading between the two scans, in numpy (db/ has no torch):
+the twin of `models.estimate_yaw` (phase correlation over the sector axis); `yaw_fn` may be
 passed in instead (e.g. the model's own estimator).
 """
 from __future__ import annotations
@@ -31,33 +31,36 @@ def top_k(index, query_descriptors: np.ndarray, k: int, params: dict | None = No
 
 
 def relative_heading(sig_q: np.ndarray, sig_m: np.ndarray) -> np.ndarray:
-    """Yaw (degrees, in (-180, 180]) of the query scan relative to the matched one.
+    """Heading of the query relative to the matched sample (degrees, in [-180, 180)).
 
-    Signatures are [..., S] with the last axis sampled over 360 deg of azimuth (leading axes,
-    e.g. rings or channels, are summed over). The answer is the circular shift s maximising
-    sum_i q[..., i] m[..., i - s] (phase correlation, normalised cross-power spectrum), so a
-    query equal to the match rolled by +s sectors gives +s * 360 / S.
-    Broadcasts over a shared leading batch axis: sig_q [B, ...], sig_m [B, ...] -> [B].
+    The numpy twin of `models.estimate_yaw` (same convention, checked by a test): signatures are
+    [..., rings, S] polar maps with S sectors over 360 deg (broadcastable). Phase correlation
+    over the sector axis: cross-power spectrum summed over rings, phase only with frequencies
+    weaker than 1e-3 of the strongest damped, argmax with parabolic sub-sector refinement gives
+    the shift s such that the query's map is the match's rolled by s sectors (its BEV content
+    turned by +s * 360 / S, counter-clockwise, i.e. the ego turned clockwise), so the heading is
+    -s * 360 / S.
     """
-    a = np.asarray(sig_q)
-    b = np.asarray(sig_m)
-    if a.shape != b.shape:
-        raise DBError(f"yaw signatures of shapes {a.shape} and {b.shape} differ")
+    a = np.asarray(sig_q, np.float64)
+    b = np.asarray(sig_m, np.float64)
+    if a.ndim < 2 or b.ndim < 2 or a.shape[-1] != b.shape[-1] or a.shape[-2] != b.shape[-2]:
+        raise DBError(f"yaw signatures of shapes {a.shape} and {b.shape} are not [..., rings, sectors] alike")
     s = a.shape[-1]
-    fa = np.fft.fft(a, axis=-1)
-    fb = np.fft.fft(b, axis=-1)
-    cross = fa * np.conj(fb)
+    cross = (np.fft.fft(a, axis=-1) * np.conj(np.fft.fft(b, axis=-1))).sum(axis=-2)
     mag = np.abs(cross)
-    cross = np.where(mag > 1e-12, cross / np.where(mag > 1e-12, mag, 1), 0)
-    if a.ndim > 2:
-        # sum the normalised spectra over every axis except the leading batch axis and sectors
-        axes = tuple(range(1, a.ndim - 1))
-        cross = cross.sum(axis=axes)
+    floor = 1e-3 * mag.max(axis=-1, keepdims=True)
+    cross = cross / np.maximum(np.maximum(mag, floor), 1e-30)
     corr = np.real(np.fft.ifft(cross, axis=-1))
-    shift = np.argmax(corr, axis=-1)
-    deg = shift * (360.0 / s)
-    deg = np.where(deg > 180.0, deg - 360.0, deg)
-    return deg
+    k = corr.argmax(axis=-1)[..., None]
+    c0 = np.take_along_axis(corr, k, -1)
+    cm = np.take_along_axis(corr, (k - 1) % s, -1)
+    cp = np.take_along_axis(corr, (k + 1) % s, -1)
+    denom = cm - 2.0 * c0 + cp
+    safe = np.where(np.abs(denom) > 1e-12, denom, 1.0)
+    delta = np.clip(np.where(np.abs(denom) > 1e-12, 0.5 * (cm - cp) / safe, 0.0), -0.5, 0.5)
+    shift = (k + delta)[..., 0]
+    psi = -shift * (360.0 / s)
+    return (psi + 180.0) % 360.0 - 180.0
 
 
 def retrieve(index, map_xy: np.ndarray, query_descriptors: np.ndarray, k: int, query_xy: np.ndarray | None = None,

@@ -102,6 +102,7 @@ def test_retrieve_metric_distance_and_heading():
     rng = np.random.default_rng(1)
     myaw = rng.normal(size=(50, 4, 24))
     res = retrieve(build_index(x), mxy, q, 3, query_xy=qxy, map_yaw=myaw, query_yaw=np.roll(myaw[:5], 3, axis=-1))
+    np.testing.assert_allclose(res.heading[:, 0][res.indices[:, 0] == np.arange(5)], -45.0, atol=1.0)
     bd, bi = _brute(x, q, 3)
     np.testing.assert_array_equal(res.indices, bi)
     want = np.linalg.norm(mxy[bi] - qxy[:, None, :], axis=-1)
@@ -114,9 +115,28 @@ def test_retrieve_metric_distance_and_heading():
 def test_relative_heading_recovers_circular_shift(shift):
     rng = np.random.default_rng(shift)
     m = rng.normal(size=(3, 6, 24))
-    q = np.roll(m, shift, axis=-1) + 0.05 * rng.normal(size=m.shape)
-    deg = relative_heading(q, m)
-    want = shift * 15.0
-    want = want - 360 if want > 180 else want
-    np.testing.assert_allclose(deg, want)
-    np.testing.assert_allclose(relative_heading(m, q), -want if abs(want) != 180 else 180)
+    q = np.roll(m, shift, axis=-1) + 0.01 * rng.normal(size=m.shape)
+    want = (-shift * 15.0 + 180.0) % 360.0 - 180.0  # query content turned +s sectors: heading -s * 15 deg
+    assert (_angdiff(relative_heading(q, m), want) < 1.0).all()
+    assert (_angdiff(relative_heading(m, q), -want) < 1.0).all()
+
+
+def _angdiff(a, b):
+    return np.abs((np.asarray(a) - b + 180.0) % 360.0 - 180.0)
+
+
+def test_relative_heading_agrees_with_the_model_estimator():
+    import models
+
+    rng = np.random.default_rng(7)
+    m = rng.normal(size=(8, 5, 30))
+    # sub-sector shifts: resample each ring at shifted angles (band-limited interpolation)
+    shifts = rng.uniform(-15, 15, 8)
+    f = np.fft.fft(m, axis=-1)
+    freq = np.fft.fftfreq(30) * 30
+    q = np.real(np.fft.ifft(f * np.exp(-2j * np.pi * freq * shifts[:, None, None] / 30), axis=-1))
+    q += 0.05 * rng.normal(size=q.shape)
+    ours = relative_heading(q, m)
+    theirs = models.estimate_yaw(q, m).numpy()
+    np.testing.assert_allclose(ours, theirs, atol=1e-6)
+    assert (_angdiff(ours, -shifts * 12.0) < 3.0).all()
