@@ -16,8 +16,11 @@ import torch
 
 from .grid import BEVGrid
 
-# Elements of one outer-product chunk in `lss_pool` (16 M floats = 64 MB in float32).
-CHUNK_ELEMENTS = 1 << 24
+# Elements of one outer-product chunk in `lss_pool` (2 M floats = 8 MB): small chunks stay in
+# cache between the product and the `index_add_`. Measured at `paper` size (2 M frustum points
+# x 80 channels, 2 threads): one depth bin per chunk 0.09 s, 64 MB chunks 0.4 s; a CSR sparse
+# matmul (sort by cell + `S @ context`) was no faster (0.085 s) and needs a custom backward.
+CHUNK_ELEMENTS = 1 << 21
 
 
 def flat_cell_index(xy: torch.Tensor, batch_idx: torch.Tensor, grid: BEVGrid,
@@ -36,13 +39,14 @@ def flat_cell_index(xy: torch.Tensor, batch_idx: torch.Tensor, grid: BEVGrid,
 
 
 def _to_dump(flat: torch.Tensor, dump: int) -> torch.Tensor:
-    return torch.where(flat < 0, torch.full_like(flat, dump), flat)
+    return flat.masked_fill(flat < 0, dump)
 
 
 def _unflatten(acc: torch.Tensor, batch_size: int, n: int) -> torch.Tensor:
-    """[B * NX * NY + 1, C] accumulator -> [B, C, NX, NY] (drops the dump row)."""
+    """[B * NX * NY + 1, C] accumulator -> [B, C, NX, NY] view, channels last in memory
+    (drops the dump row; no copy)."""
     c = acc.shape[1]
-    return acc[: batch_size * n * n].view(batch_size, n, n, c).permute(0, 3, 1, 2).contiguous()
+    return acc[: batch_size * n * n].view(batch_size, n, n, c).permute(0, 3, 1, 2)
 
 
 def bev_pool(feats: torch.Tensor, coords: torch.Tensor, batch_idx: torch.Tensor, grid: BEVGrid,
@@ -66,7 +70,7 @@ def bev_pool(feats: torch.Tensor, coords: torch.Tensor, batch_idx: torch.Tensor,
     flat = torch.where(inside, (b * n + ix) * n + iy, torch.full_like(ix, dump))
     acc = feats.new_zeros(dump + 1, feats.shape[1])
     acc.index_add_(0, flat, feats)
-    return _unflatten(acc, batch_size, n)
+    return _unflatten(acc, batch_size, n).contiguous()
 
 
 def lss_pool(depth_prob: torch.Tensor, context: torch.Tensor, flat_index: torch.Tensor, grid: BEVGrid,
@@ -76,7 +80,8 @@ def lss_pool(depth_prob: torch.Tensor, context: torch.Tensor, flat_index: torch.
     depth_prob: [L, D, h, w] depth distribution of each of the L = B * N images.
     context:    [L, h, w, C] context features (channels last).
     flat_index: [L, D, h, w] long, output of `flat_cell_index` (-1 = dropped).
-    Returns [B, C, NX, NY] = sum over frustum points of depth_prob * context in each cell.
+    Returns [B, C, NX, NY] = sum over frustum points of depth_prob * context in each cell, as a
+    channels-last view (convs take it as is; `.contiguous()` if a plain layout is needed).
 
     The outer product is built `chunk_elements` at a time over the depth axis, and each chunk is
     freed after its `index_add_`; autograd keeps only depth_prob and context, so the peak memory
@@ -86,12 +91,14 @@ def lss_pool(depth_prob: torch.Tensor, context: torch.Tensor, flat_index: torch.
     C = context.shape[-1]
     n = grid.size
     dump = batch_size * n * n
-    index = _to_dump(flat_index, dump)
+    # depth axis first, so each chunk's index is a contiguous slice (one 2 M-element copy here
+    # instead of one per chunk)
+    index = _to_dump(flat_index, dump).transpose(0, 1).contiguous()   # [D, L, h, w]
+    prob = depth_prob.transpose(0, 1)                                  # [D, L, h, w] view
     acc = context.new_zeros(dump + 1, C, dtype=torch.float32)
     step = max(1, chunk_elements // max(1, L * h * w * C))
-    ctx = context.unsqueeze(1)                                   # [L, 1, h, w, C]
     for d0 in range(0, D, step):
         d1 = min(D, d0 + step)
-        src = depth_prob[:, d0:d1].unsqueeze(-1) * ctx          # [L, d, h, w, C]
-        acc.index_add_(0, index[:, d0:d1].reshape(-1), src.reshape(-1, C).float())
+        src = prob[d0:d1].unsqueeze(-1) * context                     # [d, L, h, w, C]
+        acc.index_add_(0, index[d0:d1].reshape(-1), src.reshape(-1, C).float())
     return _unflatten(acc, batch_size, n)

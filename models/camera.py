@@ -168,12 +168,13 @@ class CameraStream(nn.Module):
 
     def pool(self, depth_logits: torch.Tensor, context: torch.Tensor, index: torch.Tensor,
              batch_size: int) -> torch.Tensor:
-        """Lift (softmax depth x context) and splat: [B, C, NX, NY] on `cfg.camera_grid`."""
+        """Lift (softmax depth x context) and splat: [B, C, NX, NY] on `cfg.camera_grid`
+        (a channels-last view, which the downsampling convs take as is)."""
         return lss_pool(depth_logits.softmax(1), context, index, self.cfg.camera_grid, batch_size)
 
     def downsample(self, bev: torch.Tensor) -> torch.Tensor:
-        """Camera grid -> fused grid `cfg.grid`, `cfg.bev_channels` channels."""
-        return self.bev_down(bev)
+        """Camera grid -> fused grid `cfg.grid`, `cfg.bev_channels` channels (contiguous NCHW)."""
+        return self.bev_down(bev).contiguous()
 
     def forward(self, batch: Batch) -> dict:
         B = batch.images.shape[0]
@@ -198,8 +199,10 @@ class CameraStream(nn.Module):
                                   batch.img_aug.flatten(0, 1))
             uv1 = torch.cat([uv, torch.ones_like(uv[..., :1])], -1)                     # [h, w, 3]
             rays = torch.einsum("lij,hwj->lhwi", M, uv1)                                # [L, h, w, 3]
-            d = self.depths.float().view(1, -1, 1, 1, 1)
-            return rays.unsqueeze(1) * d + t.view(-1, 1, 1, 1, 3)
+            d = self.depths.float().view(-1, 1, 1, 1, 1)
+            # built depth-first in memory ([D, L, h, w, 3]) and returned as a [L, D, ...] view:
+            # the cell index inherits that layout, which is the order `lss_pool` walks
+            return (rays * d + t.view(-1, 1, 1, 3)).transpose(0, 1)
 
     def frustum_cells(self, batch: Batch, hw) -> torch.Tensor:
         """[L, D, h, w] flattened (b, ix, iy) camera-grid cell of each frustum point, -1 = dropped."""
