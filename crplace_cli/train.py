@@ -182,18 +182,17 @@ def encode_tokens(model, cache, tokens, device, batch_size: int = 16, amp: bool 
 
 
 def validate(model, cache, device, cfg: TrainConfig, db_desc: np.ndarray | None = None) -> dict:
-    """Recall@1/5/10 (9 m) of the validation queries against the database."""
-    from db.metrics import recall_at_n
+    """Recall@1/5/10 (within `pos_radius`) of the validation queries against the database."""
+    from db.metrics import planar_distances, recall_at
 
     db_tok, val_tok = cache.tokens("database"), cache.tokens("val")
     if db_desc is None:
         db_desc = encode_tokens(model, cache, db_tok, device, cfg.eval_batch_size, cfg.amp)
     val_desc = encode_tokens(model, cache, val_tok, device, cfg.eval_batch_size, cfg.amp)
-    k = min(10, len(db_tok))
     d2 = ((val_desc[:, None, :] - db_desc[None, :, :]) ** 2).sum(-1)
-    ranked = np.argsort(d2, axis=1, kind="stable")[:, :k]
-    geo = np.linalg.norm(cache.meta(val_tok)["xy"][:, None, :] - cache.meta(db_tok)["xy"][ranked], axis=-1)
-    return {f"val_r{n}": float(recall_at_n(geo, n, cfg.pos_radius)) for n in (1, 5, 10)}
+    ranked = np.argsort(d2, axis=1, kind="stable")[:, :10]
+    hits = planar_distances(cache.meta(val_tok)["xy"], cache.meta(db_tok)["xy"], ranked) <= cfg.pos_radius
+    return {f"val_r{n}": v for n, v in recall_at(hits, (1, 5, 10)).items()}
 
 
 def _autocast(device, amp: bool):
@@ -247,16 +246,6 @@ def _encode_sharded(model, cache, tokens, device, cfg, ws, rank):
     return _gather_rows(encode_tokens(model, cache, tokens[lo:hi], device, cfg.eval_batch_size, cfg.amp), ws)
 
 
-def check_trainable_cache(cache) -> None:
-    for s in ("database", "train", "val"):
-        try:
-            toks = cache.tokens(s)
-        except CRPlaceError:
-            raise CRPlaceError(f"{cache.path}: the cache has no '{s}' set; rerun `crplace preprocess` (training needs database, train and val)") from None
-        if not toks:
-            raise CRPlaceError(f"{cache.path}: the '{s}' set is empty; training needs database, train and val queries")
-
-
 def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=None, log=print) -> dict:
     """Train a model on a preprocess cache; returns a summary dict (best epoch, metrics, paths).
 
@@ -265,12 +254,13 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     import torch
 
     import models
+    from models.checkpoint import read_checkpoint
     from models.depth import depth_loss
 
-    from .cache import SampleCache
+    from .cache import SampleCache, check_training_cache
 
     cache = SampleCache(cache_path)
-    check_trainable_cache(cache)
+    check_training_cache(cache)
     if cfg.mining not in ("cached", "inbatch"):
         raise CRPlaceError(f"unknown mining mode {cfg.mining!r}; choose cached or inbatch")
     run = Path(run_dir)
@@ -283,8 +273,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     start_epoch, best, history = 0, {"epoch": -1, "val_r1": -1.0}, []
     if resume and last.exists():
         model = models.load_checkpoint(last, map_location="cpu")
-        state = torch.load(last, map_location="cpu", weights_only=False)
-        extra = state.get("extra", state)
+        extra = read_checkpoint(last)["extra"]
         saved_cfg = TrainConfig(**extra["train_config"])
         if saved_cfg.model != cfg.model or saved_cfg.preset != cfg.preset:
             raise CRPlaceError(f"{last}: run was trained as {saved_cfg.model}/{saved_cfg.preset}, not {cfg.model}/{cfg.preset}")

@@ -1,0 +1,157 @@
+"""`crplace train`: the loss functions, mining, and short real runs on a tiny cache (resume, DDP)."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from conftest_split import SceneSpec, make_dataset
+from crplace_cli.cli import cli
+from crplace_cli.errors import CRPlaceError
+from crplace_cli.preprocess import PreprocessConfig, preprocess
+from crplace_cli.train import TrainConfig, inbatch_triplet_loss, mine_cached, pairwise_within, train, triplet_loss
+
+HW = (64, 160)
+# Two early drives (database + training queries) and two late ones (val/test), 25 m/s apart in x
+# so that every query has negatives beyond 18 m.
+SCENES = (
+    SceneSpec("scene-0101", "boston-seaport", 0.0, speed=6.0, n_samples=14),
+    SceneSpec("scene-0102", "boston-seaport", 5.0, y=0.5, speed=6.0, n_samples=14),
+    SceneSpec("scene-0103", "boston-seaport", 120.0, y=1.0, speed=6.0, n_samples=14, description="Rain"),
+    SceneSpec("scene-0104", "boston-seaport", 130.0, y=-1.0, speed=6.0, n_samples=14, description="Night"),
+)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    root = tmp_path_factory.mktemp("nus")
+    make_dataset(root, scenes=SCENES, lidar_points=200)
+    out = tmp_path_factory.mktemp("cache") / "c"
+    preprocess(root, ["v1.0-mini"], out, PreprocessConfig(sweeps=2, image_size=HW))
+    return out
+
+
+def _cfg(**kw):
+    base = dict(model="crplace", preset="tiny", epochs=2, batch_size=2, negatives=2, max_queries=4, eval_batch_size=8, seed=3)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_triplet_loss_matches_the_paper_formula():
+    g = torch.Generator().manual_seed(0)
+    q, p, n = torch.randn(3, 5, generator=g), torch.randn(3, 5, generator=g), torch.randn(3, 4, 5, generator=g)
+    ref = 0.0
+    for i in range(3):
+        for k in range(4):
+            ref += max(float((q[i] - p[i]).norm() - (q[i] - n[i, k]).norm()) + 0.1, 0.0)
+    assert float(triplet_loss(q, p, n, 0.1)) == pytest.approx(ref / 3, rel=1e-5)
+
+
+def test_inbatch_loss_uses_only_geographic_negatives():
+    q = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    p = torch.tensor([[0.9, 0.1], [0.1, 0.9]])
+    near = torch.tensor([[0.0, 0.0], [5.0, 0.0]])          # both queries within 18 m: no negatives
+    assert float(inbatch_triplet_loss(q, p, near, near, 2, 0.1, 18.0)) == 0.0
+    far = torch.tensor([[0.0, 0.0], [100.0, 0.0]])
+    loss = inbatch_triplet_loss(q, p, far, far, 1, 5.0, 18.0)  # huge margin: every triplet active
+    # query 0's hardest negative is p1 (closest of q1, p1 in descriptor space)
+    d = lambda a, b: float((a - b).norm())
+    ref = ((d(q[0], p[0]) - d(q[0], p[1]) + 5.0) + (d(q[1], p[1]) - d(q[1], p[0]) + 5.0)) / 2
+    assert float(loss) == pytest.approx(ref, rel=1e-5)
+
+
+def test_mining_picks_closest_positive_and_hardest_negatives():
+    db = np.array([[0.0, 0], [1, 0], [0, 1], [5, 5], [0.2, 0.1]], np.float32)
+    q = np.array([[0.1, 0.1]], np.float32)
+    pos, neg = mine_cached(q, db, [np.array([1, 4])], [np.array([1, 4])], 2, 100, np.random.default_rng(0))
+    assert pos[0] == 4
+    assert list(neg[0]) == [0, 2]
+
+
+def test_pairwise_within_is_inclusive():
+    a = np.array([[0.0, 0.0]])
+    b = np.array([[9.0, 0.0], [9.0001, 0.0], [-3.0, 4.0]])
+    assert list(pairwise_within(a, b, 9.0)[0]) == [0, 2]
+
+
+def _weights(path):
+    import models
+
+    return {k: v.clone() for k, v in models.load_checkpoint(path).state_dict().items()}
+
+
+def test_train_writes_run_and_resume_equals_uninterrupted(cache, tmp_path):
+    full = tmp_path / "full"
+    res = train(cache, full, _cfg())
+    for f in ("config.json", "last.pt", "best.pt", "metrics.csv"):
+        assert (full / f).exists(), f
+    rows = list(csv.DictReader(open(full / "metrics.csv")))
+    assert [int(r["epoch"]) for r in rows] == [1, 2]
+    assert all(np.isfinite(float(r["loss"])) for r in rows)
+    assert 0.0 <= float(rows[-1]["val_r1"]) <= 1.0
+    assert res["best"]["epoch"] in (1, 2)
+    cfgj = json.loads((full / "config.json").read_text())
+    assert cfgj["train"]["margin"] == 0.1 and cfgj["model"]["variant"] == "crplace"
+
+    part = tmp_path / "part"
+    train(cache, part, _cfg(epochs=1))
+    train(cache, part, _cfg(epochs=2), resume=True)
+    a, b = _weights(full / "last.pt"), _weights(part / "last.pt")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    # training really changed the weights
+    import models
+
+    torch.manual_seed(3)
+    init = models.build_model("crplace", preset="tiny", image_size=HW).state_dict()
+    assert any(not torch.equal(init[k], a[k]) for k in a if a[k].dtype.is_floating_point)
+
+
+def test_inbatch_mode_trains(cache, tmp_path):
+    res = train(cache, tmp_path / "ib", _cfg(mining="inbatch", epochs=1, batch_size=4))
+    assert np.isfinite(res["history"][0]["loss"])
+
+
+def test_cli_train_errors_are_one_line(cache, tmp_path):
+    r = CliRunner().invoke(cli, ["train", str(cache), "-o", str(tmp_path / "r"), "--resume", "--preset", "tiny"])
+    assert r.exit_code == 1 and "nothing to resume" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(cli, ["train", str(cache), "-o", str(tmp_path / "r"), "--model", "nope", "--preset", "tiny"])
+    assert r.exit_code == 1 and "unknown model" in r.output
+    with pytest.raises(CRPlaceError, match="no such cache"):
+        train(tmp_path / "missing", tmp_path / "r", _cfg())
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_distributed_training_two_cpu_processes(cache, tmp_path):
+    """torchrun-style launch (WORLD_SIZE/RANK env): 2 gloo processes train one epoch together."""
+    script = tmp_path / "ddp.py"
+    script.write_text(
+        "import os, sys, torch\n"
+        "torch.set_num_threads(1)\n"
+        "from crplace_cli.train import TrainConfig, train\n"
+        f"cfg = TrainConfig(model='crplace', preset='tiny', epochs=1, batch_size=2, negatives=2, max_queries=4, eval_batch_size=8, seed=3)\n"
+        "train(sys.argv[1], sys.argv[2], cfg)\n"
+    )
+    env = dict(os.environ, MASTER_ADDR="127.0.0.1", MASTER_PORT=str(_free_port()), WORLD_SIZE="2")
+    procs = [subprocess.Popen([sys.executable, str(script), str(cache), str(tmp_path / "ddp")],
+                              env=dict(env, RANK=str(r), LOCAL_RANK=str(r)), cwd=Path(__file__).parent,
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for r in range(2)]
+    outs = [p.communicate(timeout=300)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs), outs
+    rows = list(csv.DictReader(open(tmp_path / "ddp" / "metrics.csv")))
+    assert len(rows) == 1 and np.isfinite(float(rows[0]["loss"]))
