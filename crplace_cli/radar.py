@@ -17,6 +17,8 @@ Dynamic points (they feed BAMG; the radar BEV stream sees the static ones):
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from crplace_cli.errors import CRPlaceError
@@ -50,9 +52,11 @@ def _filter_states(filters) -> dict | None:
 def radial_velocity(x, y, vx, vy) -> np.ndarray:
     """Component of (vx, vy) along the direction from the sensor to (x, y) (sensor frame)."""
     r = np.hypot(x, y)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        vr = (vx * x + vy * y) / r
-    return np.where(r > 0, vr, np.hypot(vx, vy))
+    zero = r == 0
+    vr = (vx * x + vy * y) / np.where(zero, 1.0, r)
+    if zero.any():                      # a point at the sensor origin: take the speed itself
+        vr[zero] = np.hypot(vx, vy)[zero]
+    return vr
 
 
 def ransac_static_mask(theta, vr, *, iterations: int = 10, sample_size: int = 5, tolerance: float = 0.15,
@@ -101,36 +105,52 @@ def accumulate_radar(ds: Dataset, sample_token: str, nsweeps: int = 6, filters="
     ref_sd = ds.sample_data(sample, ref_channel)
     ref_from_global = ds.sensor_to_ego(ref_sd, inverse=True) @ ds.ego_to_global(ref_sd, inverse=True)
     ref_us = ref_sd["timestamp"]
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in POINT_KEYS}
+    root = str(ds.dataroot)
+    clouds, mats, lags, chans, sweeps, counts = [], [], [], [], [], []
     for ci, channel in enumerate(channels):
-        key_sd = ds.sample_data(sample, channel)
-        for si, sd in enumerate(ds.sweeps(key_sd, nsweeps)):
-            pts = read_radar_pcd(ds.path(sd), filtered=False) if states is None else \
-                read_radar_pcd(ds.path(sd), filtered=True, **states)
-            M = ref_from_global @ ds.ego_to_global(sd) @ ds.sensor_to_ego(sd)
-            R, t = M[:3, :3], M[:3, 3]
-            xyz = pts[:, :3] @ R.T + t
-            v = np.stack([pts[:, COL["vx_comp"]], pts[:, COL["vy_comp"]], np.zeros(len(pts))], axis=1) @ R.T
-            if dynamic_rule == "speed":
-                vr = radial_velocity(pts[:, 0], pts[:, 1], pts[:, COL["vx_comp"]], pts[:, COL["vy_comp"]])
-                dynamic = np.abs(vr) > speed_threshold
-            else:
-                vr = radial_velocity(pts[:, 0], pts[:, 1], pts[:, COL["vx"]], pts[:, COL["vy"]])
-                dynamic = ~ransac_static_mask(np.arctan2(pts[:, 1], pts[:, 0]), vr, seed=si)
-            keep = slice(None)
-            if min_distance > 0:
-                keep = ~((np.abs(xyz[:, 0]) < min_distance) & (np.abs(xyz[:, 1]) < min_distance))
-            n = len(pts) if isinstance(keep, slice) else int(keep.sum())
-            parts["x"].append(xyz[keep, 0]); parts["y"].append(xyz[keep, 1]); parts["z"].append(xyz[keep, 2])
-            parts["vx_comp"].append(v[keep, 0]); parts["vy_comp"].append(v[keep, 1])
-            parts["rcs"].append(pts[keep, COL["rcs"]])
-            parts["dyn_prop"].append(pts[keep, COL["dyn_prop"]].astype(np.int16))
-            parts["invalid_state"].append(pts[keep, COL["invalid_state"]].astype(np.int16))
-            parts["time_lag"].append(np.full(n, (ref_us - sd["timestamp"]) * 1e-6))
-            parts["dynamic"].append(dynamic[keep])
-            parts["channel"].append(np.full(n, ci, dtype=np.int8))
-            parts["sweep"].append(np.full(n, si, dtype=np.int8))
-    dtypes = {**{k: np.float64 for k in _FLOAT_KEYS}, "dyn_prop": np.int16, "invalid_state": np.int16,
-              "dynamic": bool, "channel": np.int8, "sweep": np.int8}
-    return {k: (np.concatenate(v).astype(dtypes[k], copy=False) if v else np.zeros(0, dtypes[k]))
-            for k, v in parts.items()}
+        for si, sd in enumerate(ds.sweeps(ds.sample_data(sample, channel), nsweeps)):
+            path = os.path.join(root, sd["filename"])         # = ds.path(sd), without pathlib's cost
+            pts = read_radar_pcd(path, filtered=False) if states is None else \
+                read_radar_pcd(path, filtered=True, **states)
+            clouds.append(pts)
+            # the devkit's order: ref <- ego(key frame) <- global <- ego(sweep) <- sensor
+            mats.append(ref_from_global @ ds.ego_to_global(sd) @ ds.sensor_to_ego(sd))
+            lags.append((ref_us - sd["timestamp"]) * 1e-6)
+            chans.append(ci)
+            sweeps.append(si)
+            counts.append(len(pts))
+    if not clouds:
+        return _empty()
+    pts = np.concatenate(clouds)
+    which = np.repeat(np.arange(len(clouds)), counts)          # sweep index of every point
+    M = np.stack(mats)[which]                                  # (N, 4, 4)
+    R = M[:, :3, :3]
+    xyz = np.einsum("nij,nj->ni", R, pts[:, :3]) + M[:, :3, 3]
+    vxy = np.einsum("nij,nj->ni", R[:, :2, :2], pts[:, [COL["vx_comp"], COL["vy_comp"]]])
+    if dynamic_rule == "speed":
+        vr = radial_velocity(pts[:, 0], pts[:, 1], pts[:, COL["vx_comp"]], pts[:, COL["vy_comp"]])
+        dynamic = np.abs(vr) > speed_threshold
+    else:
+        vr = radial_velocity(pts[:, 0], pts[:, 1], pts[:, COL["vx"]], pts[:, COL["vy"]])
+        theta = np.arctan2(pts[:, 1], pts[:, 0])
+        dynamic = np.zeros(len(pts), bool)
+        bounds = np.concatenate([[0], np.cumsum(counts)])
+        for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
+            dynamic[a:b] = ~ransac_static_mask(theta[a:b], vr[a:b], seed=sweeps[k])
+    out = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "vx_comp": vxy[:, 0], "vy_comp": vxy[:, 1],
+           "rcs": pts[:, COL["rcs"]], "dyn_prop": pts[:, COL["dyn_prop"]].astype(np.int16),
+           "invalid_state": pts[:, COL["invalid_state"]].astype(np.int16),
+           "time_lag": np.asarray(lags)[which], "dynamic": dynamic,
+           "channel": np.asarray(chans, np.int8)[which], "sweep": np.asarray(sweeps, np.int8)[which]}
+    if min_distance > 0:
+        keep = ~((np.abs(out["x"]) < min_distance) & (np.abs(out["y"]) < min_distance))
+        out = {k: v[keep] for k, v in out.items()}
+    return {k: np.ascontiguousarray(v) for k, v in out.items()}
+
+
+_DTYPES = {**{k: np.float64 for k in _FLOAT_KEYS}, "dyn_prop": np.int16, "invalid_state": np.int16,
+           "dynamic": bool, "channel": np.int8, "sweep": np.int8}
+
+
+def _empty() -> dict[str, np.ndarray]:
+    return {k: np.zeros(0, _DTYPES[k]) for k in POINT_KEYS}

@@ -5,12 +5,16 @@ a unit quaternion. These helpers turn them into homogeneous matrices (float64) w
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
 def quat_to_rot(q) -> np.ndarray:
     """3x3 rotation matrix of a quaternion (w, x, y, z); the quaternion is normalised first."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(np.asarray(q, dtype=np.float64))
+    w, x, y, z = (float(v) for v in q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
@@ -54,7 +58,8 @@ def transform_matrix(translation, rotation, inverse: bool = False) -> np.ndarray
     """4x4 matrix of (translation, quaternion w,x,y,z): child frame -> parent frame, or its inverse."""
     R = quat_to_rot(rotation)
     t = np.asarray(translation, dtype=np.float64).reshape(3)
-    T = np.eye(4)
+    T = np.zeros((4, 4))
+    T[3, 3] = 1.0
     if inverse:
         T[:3, :3] = R.T
         T[:3, 3] = -R.T @ t

@@ -56,6 +56,7 @@ class Dataset:
         self.dataroot = Path(dataroot)
         self.version = version
         self._tables = tables
+        self._calib_cache: dict[tuple[str, bool], np.ndarray] = {}
         self._index = {name: {r["token"]: r for r in recs} for name, recs in tables.items()}
         self._check()
         self._reverse_index()
@@ -165,8 +166,12 @@ class Dataset:
 
     def sensor_to_ego(self, sd, inverse: bool = False) -> np.ndarray:
         """4x4 sensor -> ego frame of a sample_data (from calibrated_sensor); inverse=True: ego -> sensor."""
-        cs = self.calibrated_sensor(sd)
-        return transform_matrix(cs["translation"], cs["rotation"], inverse=inverse)
+        key = (self._rec("sample_data", sd)["calibrated_sensor_token"], inverse)
+        T = self._calib_cache.get(key)
+        if T is None:
+            cs = self.get("calibrated_sensor", key[0])
+            T = self._calib_cache[key] = transform_matrix(cs["translation"], cs["rotation"], inverse=inverse)
+        return T.copy()
 
     def ego_to_global(self, sd, inverse: bool = False) -> np.ndarray:
         """4x4 ego (at that sample_data's time) -> global frame; inverse=True: global -> ego."""
