@@ -1,0 +1,495 @@
+"""Camera images by 2.5-D column ray casting.
+
+All solids are vertical prisms and the cameras are level (no pitch or roll), so every image column
+is a vertical plane through the camera centre: one horizontal ray per column finds the walls it
+crosses (`ray_walls`), and a wall at forward depth s with heights [zlo, zhi] covers the rows
+`cy + f (cam_h - zhi) / s .. cy + f (cam_h - zlo) / s`. Walls are stacked far to near (painter's
+order), the ground is what lies below the horizon in front of the nearest wall, the sky the rest.
+Colours come from procedural textures in wall-local (u, height) and ground (x, y) coordinates.
+
+`Look` holds what changes between scenes (sun, sky, exposure, rain, night); rain lowers contrast,
+adds fog, streaks, droplets and blur; night darkens everything and lights windows and street lamps.
+"""
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+
+import numpy as np
+from PIL import Image, ImageDraw, ImageFilter
+
+from . import world as W
+
+
+@dataclass(frozen=True)
+class Look:
+    """Appearance of one scene."""
+
+    sun_azimuth: float = 0.8       # rad, global frame
+    sun_elevation: float = 0.8
+    exposure: float = 1.0
+    cloud_phase: float = 0.0
+    rain: bool = False
+    night: bool = False
+    seed: int = 0                  # per-scene seed for droplets / streaks / lit windows
+
+
+def look_for_scene(rng: np.random.Generator, rain: bool, night: bool, hour: float) -> Look:
+    """A scene's appearance from its conditions and time of day (sun moves with the hour)."""
+    az = (hour - 6.0) / 12.0 * np.pi + rng.normal(0, 0.15)        # east in the morning, west at dusk
+    el = max(0.15, np.sin(np.clip((hour - 6.0) / 12.0, 0.05, 0.95) * np.pi) * 1.0)
+    return Look(float(az), float(el), float(rng.uniform(0.85, 1.15)), float(rng.uniform(0, 100)), bool(rain),
+                bool(night), int(rng.integers(1 << 30)))
+
+
+# ------------------------------------------------------------------------------------ ray casting
+
+def ray_walls(origin, angles, walls: W.Walls, k: int = 8, max_range: float = 200.0):
+    """Nearest `k` crossings of horizontal rays with walls.
+
+    origin: (x, y); angles: [R] global headings. Returns (dist [R, k] sorted, inf where none;
+    wall index [R, k]; along [R, k] metres from the wall start).
+    """
+    o = np.asarray(origin, np.float64)
+    d = np.stack([np.cos(angles), np.sin(angles)], 1)            # [R, 2]
+    R = len(angles)
+    if len(walls) == 0:
+        return np.full((R, k), np.inf), np.zeros((R, k), int), np.zeros((R, k))
+    a = walls.seg[:, :2] - o                                      # [S, 2]
+    e = walls.seg[:, 2:] - walls.seg[:, :2]
+    den = d[:, 0:1] * e[None, :, 1] - d[:, 1:2] * e[None, :, 0]   # cross(d, e) [R, S]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / den
+        t = (a[None, :, 0] * e[None, :, 1] - a[None, :, 1] * e[None, :, 0]) * inv
+        u = (a[None, :, 0] * d[:, 1:2] - a[None, :, 1] * d[:, 0:1]) * inv
+    ok = (t > 0.05) & (u >= 0) & (u <= 1) & (np.abs(den) > 1e-12) & (t < max_range)
+    t = np.where(ok, t, np.inf)
+    seglen = np.linalg.norm(e, axis=1)
+    if k == 1:
+        i1 = np.argmin(t, axis=1)
+        t1 = t[np.arange(R), i1]
+        along = np.where(np.isfinite(t1), u[np.arange(R), i1] * seglen[i1], 0.0)
+        return t1[:, None], i1[:, None], along[:, None]
+    kk = min(k, t.shape[1])
+    if t.shape[1] > kk:
+        idx = np.argpartition(t, kk - 1, axis=1)[:, :kk]
+    else:
+        idx = np.broadcast_to(np.arange(t.shape[1]), t.shape).copy()
+    tk = np.take_along_axis(t, idx, 1)
+    order = np.argsort(tk, axis=1)
+    idx = np.take_along_axis(idx, order, 1)
+    tk = np.take_along_axis(tk, order, 1)
+    uk = np.take_along_axis(u, idx, 1)
+    along = np.where(np.isfinite(tk), uk * seglen[idx], 0.0)
+    if kk < k:
+        pad = k - kk
+        tk = np.pad(tk, ((0, 0), (0, pad)), constant_values=np.inf)
+        idx = np.pad(idx, ((0, 0), (0, pad)))
+        along = np.pad(along, ((0, 0), (0, pad)))
+    return tk, idx, along
+
+
+def scene_geometry(city: W.City, objects: W.Objects, origin, radius: float = 120.0, small_radius: float = 70.0) -> tuple[W.Walls, W.Cylinders]:
+    """Walls and cylinders near a viewpoint: static city + the given objects (parked and moving)."""
+    ow, oc = objects.geometry()
+    walls = W.Walls.concat([city.walls.near(origin, radius), ow.near(origin, small_radius)])
+    cyl = W.Cylinders.concat([city.cylinders.near(origin, small_radius), oc.near(origin, small_radius)])
+    return walls, cyl
+
+
+# ------------------------------------------------------------------------------------ textures
+
+def _frac(x):
+    return x - np.floor(x)
+
+
+def surface_color(mat_arrays: dict, mat: np.ndarray, u: np.ndarray, h: np.ndarray, zhi: np.ndarray,
+                  zlo: np.ndarray, look: Look) -> tuple[np.ndarray, np.ndarray]:
+    """(RGB [N, 3], emission [N, 3]) of wall points: material ids, wall coordinate u, height h."""
+    kind = mat_arrays["kind"][mat]
+    base = mat_arrays["color"][mat].copy()
+    c2 = mat_arrays["color2"][mat]
+    p = mat_arrays["params"][mat]
+    col = base
+    emit = np.zeros_like(base)
+    night = look.night
+
+    sel = np.flatnonzero((kind == W.FACADE) | (kind == W.BRICK))
+    if len(sel):
+        uu, hh, pp = u[sel], h[sel], p[sel]
+        sp, fl, wf, sign = pp[:, 0], pp[:, 1], pp[:, 2], pp[:, 3]
+        gf = fl * 1.25
+        fu = _frac(uu / sp)
+        fh = _frac((hh - gf) / fl)
+        win = (np.abs(fu - 0.5) < wf / 2) & (fh > 0.3) & (fh < 0.82) & (hh > gf) & (hh < zhi[sel] - 0.8)
+        c = col[sel]
+        brick = kind[sel] == W.BRICK
+        if brick.any():
+            noise = hash_noise(np.floor(uu * 4 + np.floor(hh * 12) * 0.5), np.floor(hh * 12), mat[sel])
+            c = c * (1 + (0.12 * (noise - 0.5) * brick))[:, None]
+        shop = (hh > 0.3) & (hh < gf - 0.9) & (_frac(uu / (2 * sp)) > 0.12) & (_frac(uu / (2 * sp)) < 0.88)
+        band = (sign >= 0) & (hh > gf - 0.75) & (hh < gf - 0.1)
+        cornice = hh > zhi[sel] - 0.5
+        wc = c2[sel]
+        c = np.where(win[:, None] | shop[:, None], wc, c)
+        c = np.where(band[:, None], W.SIGN_COLORS[np.clip(sign, 0, 5).astype(int)], c)
+        c = np.where(cornice[:, None], c * 0.7, c)
+        col[sel] = c
+        if night:
+            wi = hash_noise(np.floor(uu / sp), np.floor((hh - gf) / fl), mat[sel], seed=look.seed)
+            lit = (win & (wi < 0.35)) | (shop & (hash_noise(np.floor(uu / (2 * sp)), mat[sel], seed=look.seed) < 0.6))
+            e = np.where(lit[:, None], np.array([1.0, 0.82, 0.5], np.float32) * (0.6 + 0.5 * wi[:, None]), 0.0)
+            e = np.where(band[:, None], W.SIGN_COLORS[np.clip(sign, 0, 5).astype(int)] * 0.8, e)
+            emit[sel] = e
+
+    sel = np.flatnonzero(kind == W.GLASS)
+    if len(sel):
+        uu, hh, pp = u[sel], h[sel], p[sel]
+        fl, ms = pp[:, 0], pp[:, 1]
+        spandrel = _frac(hh / fl) < 0.22
+        mull = _frac(uu / ms) < 0.07
+        refl = np.clip(0.85 + 0.25 * (hh / np.maximum(zhi[sel], 1)), 0, 1.3)
+        c = np.where((spandrel | mull)[:, None], col[sel] * 0.85, c2[sel] * refl[:, None])
+        col[sel] = c
+        if night:
+            wi = hash_noise(np.floor(uu / (2 * ms)), np.floor(hh / fl), mat[sel], seed=look.seed)
+            emit[sel] = np.where(((wi < 0.3) & ~spandrel)[:, None], np.array([0.9, 0.9, 0.8], np.float32) * 0.7, 0.0)
+
+    sel = np.flatnonzero(kind == W.PLAIN)
+    if len(sel):
+        col[sel] = col[sel] * (0.95 + 0.1 * hash_noise(np.floor(u[sel] * 2), np.floor(h[sel] * 2), mat[sel]))[:, None]
+
+    sel = np.flatnonzero(kind == W.CANOPY)
+    if len(sel):
+        n = hash_noise(np.floor(u[sel] * 1.5), np.floor(h[sel] * 1.5), mat[sel])
+        col[sel] = np.where((n < 0.4)[:, None], c2[sel], col[sel]) * (0.85 + 0.3 * n)[:, None]
+
+    sel = np.flatnonzero(kind == W.VEHICLE)
+    if len(sel):
+        hh, top, uu = h[sel], zhi[sel], u[sel]
+        big = p[sel, 0] > 1.2
+        wlo = np.where(big, 0.55, 0.6) * top
+        whi = np.where(big, 0.82, 0.92) * top
+        winb = (hh > wlo) & (hh < whi) & (~big | (_frac(uu / 1.6) < 0.8))
+        low = hh < 0.35
+        c = np.where(winb[:, None], c2[sel], col[sel])
+        c = np.where(low[:, None], np.float32(0.06), c)
+        col[sel] = c
+        if night:
+            lights = (hh > 0.5) & (hh < 0.8) & (_frac(uu / 2.3) < 0.12)
+            emit[sel] = np.where(lights[:, None], np.array([1.0, 0.3, 0.2], np.float32), 0.0)
+
+    sel = np.flatnonzero(kind == W.STRIPES)
+    if len(sel):
+        s = _frac(u[sel] / p[sel, 0]) < 0.5
+        band = _frac(h[sel] / (p[sel, 1] * 3)) < 0.15
+        col[sel] = np.where((s ^ band)[:, None], col[sel], c2[sel])
+    sel = np.flatnonzero(kind == W.CHECKER)
+    if len(sel):
+        s = (np.floor(u[sel] / p[sel, 0]) + np.floor(h[sel] / p[sel, 1])) % 2 == 0
+        col[sel] = np.where(s[:, None], col[sel], c2[sel])
+    sel = np.flatnonzero(kind == W.MURAL)
+    if len(sel):
+        r = np.sqrt((_frac(u[sel] / 40.0) * 40.0 - 20.0) ** 2 + (h[sel] - 18.0) ** 2)
+        s = _frac(r / p[sel, 1] + p[sel, 2]) < 0.5
+        col[sel] = np.where(s[:, None], col[sel], c2[sel])
+    if night:
+        for kk in (W.STRIPES, W.CHECKER, W.MURAL):   # landmarks are floodlit
+            sel = np.flatnonzero(kind == kk)
+            if len(sel):
+                emit[sel] = col[sel] * 0.35 * (h[sel] < 25)[:, None]
+
+    sel = np.flatnonzero(kind == W.LAMP)
+    if len(sel) and night:
+        emit[sel] = c2[sel] * 2.0
+
+    sel = np.flatnonzero(kind == W.PEDESTRIAN)
+    if len(sel):
+        hh = h[sel]
+        c = np.where((hh < 0.85)[:, None], c2[sel], col[sel])
+        c = np.where((hh > 1.5)[:, None], np.array([0.8, 0.62, 0.5], np.float32), c)
+        col[sel] = c
+    return col, emit
+
+
+def hash_noise(*ints, seed: int = 0) -> np.ndarray:
+    return W.hash01(*ints, seed=seed)
+
+
+GROUND_COLORS = np.array([
+    [0.30, 0.30, 0.31],   # road
+    [0.85, 0.85, 0.82],   # white mark
+    [0.85, 0.68, 0.15],   # yellow mark
+    [0.62, 0.60, 0.57],   # sidewalk
+    [0.44, 0.43, 0.41],   # lot
+    [0.30, 0.45, 0.20],   # grass
+    [0.12, 0.26, 0.36],   # water
+    [0.88, 0.88, 0.86],   # crosswalk
+], np.float32)
+GROUND_INTENSITY = np.array([8, 60, 50, 18, 12, 6, 1, 65], np.float32)
+
+
+def ground_color(city: W.City, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(RGB [N, 3], ground kind [N]) at global points."""
+    kind = city.ground_kind(x, y)
+    col = GROUND_COLORS[kind]
+    n = hash_noise(np.floor(x * 0.7), np.floor(y * 0.7), seed=3)
+    col = col * (0.9 + 0.2 * n)[:, None]
+    side = kind == W.G_SIDEWALK
+    if side.any():
+        joint = (_frac(x[side] / 1.5) < 0.06) | (_frac(y[side] / 1.5) < 0.06)
+        col[side] = col[side] * np.where(joint, 0.8, 1.0)[:, None]
+    return col, kind
+
+
+def sky_color(look: Look, elev: np.ndarray, azim: np.ndarray) -> np.ndarray:
+    """Sky colour by elevation (rad above the horizon) and global azimuth."""
+    e = np.clip(elev, 0, np.pi / 2)[..., None]
+    if look.night:
+        hor, zen = np.array([0.06, 0.07, 0.1]), np.array([0.01, 0.015, 0.04])
+    elif look.rain:
+        hor, zen = np.array([0.62, 0.63, 0.65]), np.array([0.45, 0.46, 0.5])
+    else:
+        hor, zen = np.array([0.78, 0.85, 0.93]), np.array([0.35, 0.55, 0.85])
+    t = np.sqrt(e / (np.pi / 2))
+    c = hor * (1 - t) + zen * t
+    if not look.night:
+        cl = np.sin(azim * 3 + look.cloud_phase) * np.sin(elev * 9 + look.cloud_phase * 0.7) + np.sin(azim * 7 - look.cloud_phase * 1.3) * 0.5
+        cloud = np.clip(cl - 0.3, 0, 1)[..., None] * (0.6 if not look.rain else 0.3)
+        c = c * (1 - cloud) + (np.array([0.95, 0.95, 0.96]) if not look.rain else np.array([0.4, 0.41, 0.43])) * cloud
+    return c.astype(np.float32)
+
+
+# ------------------------------------------------------------------------------------ the camera
+
+ATLAS_U, ATLAS_H, ATLAS_DH = 48, 96, 0.5       # texels per period along u; texels up to 48 m in height
+
+
+def material_periods(mat_arrays: dict) -> np.ndarray:
+    """Period (m) along u after which each material's texture repeats."""
+    k, p = mat_arrays["kind"], mat_arrays["params"]
+    per = np.full(len(k), 8.0, np.float32)
+    fac = (k == W.FACADE) | (k == W.BRICK)
+    per[fac] = 4 * p[fac, 0]
+    per[k == W.GLASS] = 4 * p[k == W.GLASS, 1]
+    per[k == W.STRIPES] = 2 * p[k == W.STRIPES, 0]
+    per[k == W.CHECKER] = 2 * p[k == W.CHECKER, 0]
+    per[k == W.MURAL] = 40.0
+    per[k == W.VEHICLE] = 4.6
+    return per
+
+
+def texture_atlas(city: W.City, look_seed: int = 0) -> dict:
+    """Albedo and night emission of every material on a (u mod period, height) grid, uint8.
+
+    Built once per city (cached on it); `render_camera` then looks textures up instead of
+    evaluating the patterns per pixel."""
+    key = ("atlas", look_seed)
+    cache = city.__dict__.setdefault("_cache", {})
+    if key in cache:
+        return cache[key]
+    mats = city.materials.arrays()
+    M = len(mats["kind"])
+    per = material_periods(mats)
+    mi, ui, hi = np.meshgrid(np.arange(M), np.arange(ATLAS_U), np.arange(ATLAS_H), indexing="ij")
+    mi, ui, hi = mi.ravel(), ui.ravel(), hi.ravel()
+    u = (ui + 0.5) / ATLAS_U * per[mi]
+    h = (hi + 0.5) * ATLAS_DH
+    nominal = np.full(M, 1000.0, np.float32)
+    veh = mats["kind"] == W.VEHICLE
+    nominal[veh] = np.where(mats["params"][veh, 0] > 1.2, np.where(mats["params"][veh, 1] > 1.2, W.BUS_SIZE[2], W.TRUCK_SIZE[2] * 0.85), W.CAR_SIZE[2])
+    zhi = nominal[mi]
+    col, _ = surface_color(mats, mi, u, h, zhi, np.zeros_like(h), Look(night=False))
+    _, emit = surface_color(mats, mi, u, h, zhi, np.zeros_like(h), Look(night=True, seed=look_seed))
+    to8 = lambda a: (np.clip(a, 0, 1) * 255).astype(np.uint8).reshape(M, ATLAS_U, ATLAS_H, 3)
+    atlas = {"albedo": to8(col), "emit": to8(emit / 2.0), "period": per}
+    atlas["albedo_flat"] = atlas["albedo"].reshape(-1, 3)
+    atlas["emit_flat"] = atlas["emit"].reshape(-1, 3)
+    cache[key] = atlas
+    return atlas
+
+
+def light_map(city: W.City, cell: float = 1.0) -> tuple[np.ndarray, float, float, float]:
+    """Street-lamp illumination on a 2-D grid (for night): (grid, x0, y0, cell)."""
+    cache = city.__dict__.setdefault("_cache", {})
+    if "light" in cache:
+        return cache["light"]
+    x0, y0 = city.xs[0] - 60, city.ys[0] - 60
+    nx = int((city.xs[-1] - city.xs[0] + 120) / cell) + 1
+    ny = int((city.ys[-1] - city.ys[0] + 120) / cell) + 1
+    grid = np.zeros((nx, ny), np.float32)
+    r = int(16 / cell)
+    off = np.arange(-r, r + 1) * cell
+    for lx, ly, _ in city.lamps:
+        ix, iy = int((lx - x0) / cell), int((ly - y0) / cell)
+        dx = (x0 + (ix + np.arange(-r, r + 1) + 0.5) * cell) - lx
+        dy = (y0 + (iy + np.arange(-r, r + 1) + 0.5) * cell) - ly
+        k = np.exp(-(dx[:, None] ** 2 + dy[None, :] ** 2 + 30.0) / 60.0)
+        a0, a1 = max(ix - r, 0), min(ix + r + 1, nx)
+        b0, b1 = max(iy - r, 0), min(iy + r + 1, ny)
+        grid[a0:a1, b0:b1] += k[a0 - (ix - r):a1 - (ix - r), b0 - (iy - r):b1 - (iy - r)]
+    del off
+    out = (np.clip(grid, 0, 1.3), x0, y0, cell)
+    cache["light"] = out
+    return out
+
+
+def _lamp_light(city: W.City, xy: np.ndarray) -> np.ndarray:
+    grid, x0, y0, cell = light_map(city)
+    ix = np.clip(((xy[:, 0] - x0) / cell).astype(int), 0, grid.shape[0] - 1)
+    iy = np.clip(((xy[:, 1] - y0) / cell).astype(int), 0, grid.shape[1] - 1)
+    return grid[ix, iy]
+
+
+LAMP_TINT = np.array([1.0, 0.85, 0.6], np.float32)
+
+
+def render_camera(city: W.City, walls: W.Walls, cyl: W.Cylinders, cam_xy, cam_h: float, cam_yaw: float,
+                  K: np.ndarray, width: int, height: int, look: Look, frame_seed: int = 0, layers: int = 6) -> np.ndarray:
+    """One camera image (uint8 [H, W, 3]) of a level pinhole camera at global (x, y, h) facing `cam_yaw`."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    cam_xy = np.asarray(cam_xy, np.float64)
+    cols = np.arange(width) + 0.5
+    xc = (cols - cx) / fx                                      # tan of the angle to the right
+    ang = cam_yaw - np.arctan(xc)
+    cosf = 1.0 / np.sqrt(1 + xc * xc)                          # forward depth per unit ray length
+    atlas = texture_atlas(city)
+
+    # walls in front of the camera (half-plane cull) plus cylinders as billboards
+    ww = W.Walls.concat([walls, cyl.billboards(cam_xy)])
+    fwd = np.array([np.cos(cam_yaw), np.sin(cam_yaw)])
+    rel0 = (ww.seg[:, :2] - cam_xy) @ fwd
+    rel1 = (ww.seg[:, 2:] - cam_xy) @ fwd
+    ww = ww.take(np.flatnonzero((rel0 > 0.05) | (rel1 > 0.05)))
+    dist, widx, along = ray_walls(cam_xy, ang, ww, k=layers)
+    s = (dist * cosf[:, None]).astype(np.float32)               # forward depth [W, k]
+    finite = np.isfinite(s)
+    zlo = ww.zlo[widx] if len(ww) else np.zeros_like(s)
+    zhi = ww.zhi[widx] if len(ww) else np.zeros_like(s)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        top = np.where(finite, cy + fy * (cam_h - zhi) / s, np.inf).astype(np.float32)
+        bot = np.where(finite, cy + fy * (cam_h - zlo) / s, -np.inf).astype(np.float32)
+    rows = (np.arange(height, dtype=np.float32) + 0.5)[:, None]
+    layer = np.full((height, width), -1, np.int8)
+    for k in range(dist.shape[1] - 1, -1, -1):
+        if not finite[:, k].any():
+            continue
+        m = (rows >= top[None, :, k]) & (rows < bot[None, :, k])
+        layer[m] = k
+    flat = layer.ravel()
+    out = np.empty((height * width, 3), np.float32)
+    fog_d = 45.0 if look.rain else (160.0 if not look.night else 90.0)
+    fogc = sky_color(look, np.zeros(1), np.zeros(1))[0]
+    horizon_row = int(np.floor(cy))
+
+    # walls
+    p = np.flatnonzero(flat >= 0)
+    if len(p):
+        vi, ui = p // width, p % width
+        kk = flat[p].astype(np.intp)
+        wi = widx[ui, kk]
+        sw = s[ui, kk]
+        h = np.float32(cam_h) - (vi.astype(np.float32) + np.float32(0.5 - cy)) * sw * np.float32(1 / fy)
+        mat = ww.mat[wi]
+        per = atlas["period"][mat]
+        u = along[ui, kk].astype(np.float32)
+        iu = ((u / per) % 1.0 * ATLAS_U).astype(np.intp) % ATLAS_U
+        ih = np.clip((h * (1 / ATLAS_DH)).astype(np.intp), 0, ATLAS_H - 1)
+        lin = (mat.astype(np.intp) * ATLAS_U + iu) * ATLAS_H + ih
+        col = atlas["albedo_flat"].take(lin, axis=0).astype(np.float32) * np.float32(1 / 255)
+        col *= np.where(h > ww.zhi[wi] - 0.5, 0.7, 1.0).astype(np.float32)[:, None]
+        e = ww.seg[wi, 2:] - ww.seg[wi, :2]
+        nrm = np.stack([e[:, 1], -e[:, 0]], 1) / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-9)
+        d = dist[ui, kk].astype(np.float32)
+        if look.night:
+            hitxy = cam_xy + d[:, None] * np.stack([np.cos(ang[ui]), np.sin(ang[ui])], 1)
+            col = col * (0.10 + 0.9 * _lamp_light(city, hitxy) * np.exp(-np.maximum(h - 6, 0) / 6))[:, None] * LAMP_TINT
+            col += atlas["emit_flat"].take(lin, axis=0).astype(np.float32) * np.float32(2 / 255)
+        else:
+            col = col * _sun(look, nrm)[:, None]
+        f = np.exp(d * np.float32(-1 / fog_d))[:, None]
+        out[p] = col * f + fogc * (1 - f)
+
+    # ground (below the horizon, not covered by a wall)
+    p = np.flatnonzero(flat < 0)
+    below = p >= (horizon_row + 1) * width
+    pg = p[below]
+    if len(pg):
+        gv, gu = pg // width, pg % width
+        sg = fy * cam_h / (gv + 0.5 - cy)
+        dg = sg / cosf[gu]
+        gx = cam_xy[0] + dg * np.cos(ang[gu])
+        gy = cam_xy[1] + dg * np.sin(ang[gu])
+        col, kind = ground_color(city, gx, gy)
+        if look.rain:       # wet: darker, with a sheen of the sky
+            col = col * 0.7 + 0.12
+        if look.night:
+            col = col * (0.08 + 0.9 * _lamp_light(city, np.stack([gx, gy], 1)))[:, None] * LAMP_TINT
+        else:
+            col = col * np.float32(_sun(look, None))
+        f = np.exp(-dg / fog_d).astype(np.float32)[:, None]
+        out[pg] = col * f + fogc * (1 - f)
+    ps = p[~below]
+    if len(ps):
+        sv, su = ps // width, ps % width
+        elev = np.arctan((cy - (sv + 0.5)) / fy * cosf[su])
+        out[ps] = sky_color(look, elev, ang[su])
+
+    img = out.reshape(height, width, 3) * look.exposure
+    if look.rain:
+        img = img * 0.8 + 0.08
+    img8 = (np.clip(img, 0, 1) * 255).astype(np.uint8)
+    if look.rain:
+        img8 = rain_effects(img8, look, frame_seed)
+    rng = np.random.default_rng(frame_seed)
+    amp = 4 if not look.night else 7
+    noise = rng.integers(-amp, amp + 1, size=(height, width, 1), dtype=np.int16)
+    return np.clip(img8.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+
+
+def _sun(look: Look, nrm):
+    """Daylight factor: ambient plus diffuse sun on walls with normal `nrm` (None: the ground)."""
+    amb = 0.55 if not look.rain else 0.7
+    if nrm is None:
+        return amb + (1 - amb) * np.sin(look.sun_elevation) * (0.3 if look.rain else 1.0)
+    sun = np.array([np.cos(look.sun_azimuth), np.sin(look.sun_azimuth)]) * np.cos(look.sun_elevation)
+    lam = np.clip(nrm @ sun, 0, 1) * (0.25 if look.rain else 1.0)
+    return (amb + (1 - amb) * 1.2 * lam).astype(np.float32)
+
+
+def rain_effects(img: np.ndarray, look: Look, frame_seed: int) -> np.ndarray:
+    """Streaks, lens droplets and blur on a rendered image (uint8 [H, W, 3])."""
+    H, Wd = img.shape[:2]
+    sc = Wd / 800.0
+    rng = np.random.default_rng([look.seed, frame_seed, 5])
+    im = Image.fromarray(img)
+    blurred = im.filter(ImageFilter.GaussianBlur(radius=4.0 * sc))
+    # droplets: refracting blobs showing a blurred, shifted view
+    mask = Image.new("L", (Wd, H), 0)
+    dm = ImageDraw.Draw(mask)
+    for _ in range(int(rng.integers(12, 30))):
+        x, y = rng.uniform(0, Wd), rng.uniform(0, H)
+        r = rng.uniform(6, 28) * sc
+        dm.ellipse([x - r, y - r * 1.15, x + r, y + r * 1.15], fill=int(rng.integers(150, 255)))
+    mask = mask.filter(ImageFilter.GaussianBlur(radius=2.0 * sc))
+    shifted = blurred.transform(blurred.size, Image.AFFINE, (1, 0, float(rng.uniform(-8, 8) * sc), 0, 1, float(rng.uniform(-12, -4) * sc)))
+    im = Image.composite(shifted, im.filter(ImageFilter.GaussianBlur(radius=1.1 * sc)), mask)
+    # streaks
+    over = Image.new("L", (Wd, H), 0)
+    do = ImageDraw.Draw(over)
+    slant = rng.uniform(-0.25, 0.25)
+    for _ in range(int(180 * sc * sc) + 40):
+        x, y = rng.uniform(-20, Wd), rng.uniform(-20, H)
+        L = rng.uniform(10, 35) * sc
+        do.line([x, y, x + slant * L, y + L], fill=int(rng.integers(40, 110)), width=max(1, int(round(sc))))
+    over = over.filter(ImageFilter.GaussianBlur(radius=0.6 * sc))
+    arr = np.asarray(im).astype(np.float32)
+    a = np.asarray(over).astype(np.float32)[..., None] / 255.0
+    arr = arr * (1 - a) + 215.0 * a
+    return np.clip(arr, 0, 255).astype(np.uint8)
+
+
+def encode_jpeg(img: np.ndarray, quality: int = 88) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
