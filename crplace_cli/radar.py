@@ -21,7 +21,6 @@ import os
 
 import numpy as np
 
-from crplace_cli.errors import CRPlaceError
 from crplace_cli.nuscenes.pcd import (COL, DEFAULT_AMBIG_STATES, DEFAULT_DYNPROP_STATES, DEFAULT_INVALID_STATES,
                                       read_radar_pcd)
 from crplace_cli.nuscenes.tables import Dataset

@@ -2,7 +2,7 @@
 
 Two scenes (Boston, description 'Night, RAIN after dusk'; Singapore, 'Parked cars'), 3 samples
 each 0.5 s apart. Every sample has LIDAR_TOP (yaw -90 deg, like nuScenes), 6 cameras (90x160
-JPEGs) and 5 radars. Radars sweep every 100 ms from 200 ms before the first sample, so the first
+JPEGs), 5 radars and one annotated car (one instance per scene). Radars sweep every 100 ms from 200 ms before the first sample, so the first
 sample has only 3 sweeps per radar and later ones more than 6. The ego drives a curve with
 changing yaw and pitch; every sample_data has its own ego pose at its timestamp (`ego_at`).
 Radar values are float32-exact, so `radar_points[sd_token]` equals what a reader must return
@@ -107,11 +107,18 @@ def make_tiny_dataset(root, version: str = "v1.0-mini", scenes=SCENES, seed: int
         w.add_calibrated_sensor(ch, t, rot_z(yaw))
     for ch in CAMERAS:
         w.add_calibrated_sensor(ch, (1.0, 0.0, 1.5), cam_rotation(CAM_YAW[ch]), camera_intrinsic=K)
+    car = w.add_category("vehicle.car", "Vehicle designed primarily for personal use.")
+    moving = w.add_attribute("vehicle.moving")
+    visible = w.add_visibility("4", "visibility of whole object is between 80 and 100%")
     for si, spec in enumerate(scenes):
         log = w.add_log(spec.location, date_captured="2018-08-0%d" % (si + 1))
         scene = w.add_scene(log, spec.name, spec.description)
         tokens = [w.add_sample(scene, spec.t0 + k * SAMPLE_DT) for k in range(spec.n_samples)]
         out.sample_tokens[spec.name] = tokens
+        inst = w.add_instance(car)
+        for k, tok in enumerate(tokens):
+            w.add_sample_annotation(tok, inst, (110.0 + 4 * k, -45.0, 1.0), (1.9, 4.5, 1.6), rot_z(0.3),
+                                    visibility_token=visible, attribute_tokens=[moving], num_radar_pts=2)
 
         def pose(t):
             tr, R = ego_at(spec, t)

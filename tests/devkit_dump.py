@@ -32,6 +32,9 @@ for scene in nusc.scene:
     meta["scenes"].append({"name": scene["name"], "location": log["location"], "samples": tokens})
 for sample in nusc.sample:
     meta["sample_data_index"][sample["token"]] = sample["data"]
+    meta.setdefault("anns", {})[sample["token"]] = [
+        (nusc.get("sample_annotation", a)["category_name"], nusc.get("sample_annotation", a)["instance_token"])
+        for a in sample["anns"]]
     for ch in RADARS:
         pc, times = RadarPointCloud.from_file_multisweep(nusc, sample, ch, "LIDAR_TOP", nsweeps=6, min_distance=0)
         res[f"multi/{sample['token']}/{ch}"] = pc.points

@@ -53,6 +53,9 @@ def test_devkit_loads_the_same_structure(nusc_tiny, devkit_dump):
             for s in ds.scenes()]
     assert meta["scenes"] == ours
     assert meta["sample_data_index"] == {s["token"]: s["data"] for s in ds.table("sample")}
+    anns = {s["token"]: [["vehicle.car", ds.get("sample_annotation", a)["instance_token"]] for a in s["anns"]]
+            for s in ds.table("sample")}
+    assert meta["anns"] == anns and all(len(v) == 1 for v in anns.values())
 
 
 def test_radar_files_parse_equal_to_devkit(nusc_tiny, devkit_dump):

@@ -21,6 +21,7 @@ name, then renamed); the table folder appears only when `close()` has written al
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import shutil
@@ -161,7 +162,6 @@ class NuScenesWriter:
         tok = self.new_token("map")
         filename = f"maps/{tok}.png"
         img = Image.fromarray(np.asarray(mask if mask is not None else np.full((8, 8), 255), dtype=np.uint8))
-        import io
         buf = io.BytesIO()
         img.save(buf, format="PNG")
         atomic_write_bytes(self.dataroot / filename, buf.getvalue())
@@ -246,7 +246,6 @@ class NuScenesWriter:
             path = self.dataroot / filename
             if modality == "camera":
                 if isinstance(data, (bytes, bytearray, memoryview)):
-                    import io
                     with Image.open(io.BytesIO(bytes(data))) as im:
                         width, height = im.size
                     atomic_write_bytes(path, bytes(data))
