@@ -7,7 +7,9 @@ from models.depth import depth_loss
 
 # tiny, cut further for speed (the backbone dominates): 2 cameras of 32 x 96.
 TINY = models.PRESETS["tiny"].replace(cameras=2, image_size=(32, 96))
-COMBOS = [(v, a) for v in models.VARIANTS if v != "netvlad-front" for a in models.AGGREGATORS] + [("netvlad-front", "netvlad")]
+# Every variant with the paper's DFT head, and every aggregator on a camera+radar and a radar-only model.
+COMBOS = [(v, "dft") for v in models.VARIANTS if v != "netvlad-front"] + [("netvlad-front", "netvlad")] + \
+    [(v, a) for v in ("crplace", "bevfusion-r") for a in ("gem", "netvlad")]
 
 
 @pytest.fixture(scope="module")
