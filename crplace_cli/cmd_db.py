@@ -114,7 +114,7 @@ def _row_reader(zf, name, offset, shape, dtype):
 
 
 def build_from_npz(npz: str, out: str, index: str = "flat", shard=None, model: str | None = None,
-                   threads: int | None = None, batch: int = 16384, force: bool = True) -> str:
+                   threads: int | None = None, batch: int = 4096, force: bool = True) -> str:
     """Write a descriptor file from FILE.npz (descriptors, poses, sample_tokens, ...)."""
     from db.index import index_for_build
     from db.store import DescriptorWriter

@@ -19,7 +19,7 @@ import h5py
 import numpy as np
 
 from . import DBError
-from .store import READ_CHUNK, _attr_value, open_descriptors, read_attrs, scan_descriptors
+from .store import _attr_value, open_descriptors, read_attrs, scan_descriptors
 
 KINDS = ("flat", "hnsw", "ivfpq")
 
@@ -45,10 +45,13 @@ def resolve_factory(kind: str, n: int, dim: int) -> tuple[str, dict]:
     if low == "hnsw":
         return "HNSW32", {"efSearch": 128}
     if low in ("ivfpq", "ivf-pq"):
+        if n < 64:  # too few vectors to train quantisers: exact search is as good and as small
+            return "Flat", {}
         nlist = _nlist(n)
         m = _pq_m(dim)
-        nbits = 8 if n >= 256 * 4 else max(1, min(8, int(math.log2(max(2, n // 4)))))
-        return f"IVF{nlist},PQ{m}" + ("" if nbits == 8 else f"x{nbits}"), {"nprobe": _nprobe(nlist)}
+        # 4-bit fast-scan codes (m/2 bytes a vector): seconds to train where 8-bit PQ takes
+        # minutes on 2 cores, and about as accurate at the same code size.
+        return f"IVF{nlist},PQ{m}x4fs", {"nprobe": _nprobe(nlist)}
     # any factory string: default search parameters by structure
     params = {}
     if "IVF" in k.upper():
@@ -63,21 +66,21 @@ def resolve_factory(kind: str, n: int, dim: int) -> tuple[str, dict]:
 
 
 def _nlist(n: int) -> int:
-    """Inverted lists: ~4 sqrt(N), at least 39 training points each, a power of two."""
-    target = max(1, min(4 * math.sqrt(max(n, 1)), n / 39))
+    """Inverted lists: ~sqrt(N) (1024 at 1e6), at least 39 training points each, a power of two."""
+    target = max(1, min(math.sqrt(max(n, 1)), n / 39))
     return max(1, 1 << int(round(math.log2(target))) if target >= 1 else 1)
 
 
 def _nprobe(nlist: int) -> int:
-    return int(min(nlist, max(8, nlist // 16)))
+    return int(min(nlist, max(8, nlist // 32)))
 
 
 def _pq_m(dim: int) -> int:
-    """Sub-quantisers: the largest divisor of dim that is <= dim/4 (1 byte each)."""
-    for m in range(max(1, dim // 4), 0, -1):
-        if dim % m == 0:
+    """Sub-quantisers: the largest even divisor of dim that is <= dim/4 (4 bits each)."""
+    for m in range(max(2, dim // 4), 1, -1):
+        if dim % m == 0 and m % 2 == 0:
             return m
-    return 1
+    return 2 if dim % 2 == 0 else 1
 
 
 def new_index(factory: str, dim: int):
@@ -135,8 +138,9 @@ def build_index(descriptors: np.ndarray, factory: str = "Flat", threads: int | N
         rng = np.random.default_rng(seed)
         sample = x if len(x) <= train_size else x[np.sort(rng.choice(len(x), train_size, replace=False))]
         _train(index, sample, factory)
-    for i in range(0, len(x), READ_CHUNK):
-        index.add(x[i:i + READ_CHUNK])
+    step = 65536
+    for i in range(0, len(x), step):
+        index.add(x[i:i + step])
     return index
 
 
@@ -169,14 +173,14 @@ def build_from_file(f: h5py.File, path: str, factory: str, threads: int | None =
         take[rng.choice(n, min(n, train_size), replace=False)] = True
         parts = []
         for i, block in scan_descriptors(f, path):
-            h.update(np.ascontiguousarray(block, dtype="<f4").tobytes())
+            h.update(np.ascontiguousarray(block, dtype="<f4"))
             parts.append(block[take[i:i + len(block)]])
         hashed = True
         _train(index, np.concatenate(parts), factory)
         del parts
     for i, block in scan_descriptors(f, path):
         if not hashed:
-            h.update(np.ascontiguousarray(block, dtype="<f4").tobytes())
+            h.update(np.ascontiguousarray(block, dtype="<f4"))
         index.add(np.ascontiguousarray(block, dtype=np.float32))
     return index, h.hexdigest()
 

@@ -37,7 +37,7 @@ KIND = "descriptors"
 FORMAT_VERSION = 1
 PARTIAL_SUFFIX = ".partial"
 CONDITION_BITS = {"rain": 1, "night": 2}
-READ_CHUNK = 65536  # rows per read when scanning descriptors (64k x 256 x 4 B = 64 MB)
+READ_BYTES = 8 << 20  # bytes per read when scanning descriptors (8192 rows at 256-d)
 STR = h5py.string_dtype("utf-8")
 # Attributes two files must share to be merged or compared (model identity).
 IDENTITY_ATTRS = ("dim", "metric", "model", "config", "checkpoint_sha256")
@@ -115,11 +115,64 @@ def read_attrs(f: h5py.File) -> dict:
     return {k: _attr_value(v) for k, v in f.attrs.items()}
 
 
+def _token_hashes(tokens) -> np.ndarray:
+    return np.array([int.from_bytes(hashlib.blake2b(t.encode(), digest_size=8).digest(), "little") for t in tokens],
+                    dtype=np.uint64)
+
+
+class TokenSet:
+    """The tokens already in a file, in ~16 bytes each (a Python set would take ~110).
+
+    Sorted 64-bit hashes with their rows; a hash hit is confirmed against the token stored in the
+    file, so membership is exact. Keeps the writer's memory nearly flat in N.
+    """
+
+    def __init__(self, ds=None, n: int = 0):
+        self._ds = ds
+        self._h = np.zeros(0, np.uint64)
+        self._rows = np.zeros(0, np.int64)
+        self._recent: dict[str, int] = {}
+        if n:
+            toks = ds.asstr()[:n]
+            self._add_sorted(_token_hashes(toks), np.arange(n, dtype=np.int64))
+
+    def _add_sorted(self, h, rows):
+        h = np.concatenate([self._h, h])
+        rows = np.concatenate([self._rows, rows])
+        order = np.argsort(h, kind="stable")
+        self._h, self._rows = h[order], rows[order]
+
+    def add(self, tokens, rows) -> None:
+        for t, r in zip(tokens, rows):
+            self._recent[t] = int(r)
+        if len(self._recent) >= 8192:
+            toks = list(self._recent)
+            self._add_sorted(_token_hashes(toks), np.fromiter(self._recent.values(), np.int64, len(toks)))
+            self._recent = {}
+
+    def __contains__(self, t: str) -> bool:
+        if t in self._recent:
+            return True
+        if not len(self._h):
+            return False
+        h = _token_hashes([t])[0]
+        i = int(np.searchsorted(self._h, h))
+        while i < len(self._h) and self._h[i] == h:
+            stored = self._ds[int(self._rows[i])]
+            if (stored.decode() if isinstance(stored, bytes) else str(stored)) == t:
+                return True
+            i += 1
+        return False
+
+    def __len__(self) -> int:
+        return len(self._h) + len(self._recent)
+
+
 class DescriptorWriter:
     """Append batches to `<path>.partial`; `finish()` renames it to `path`.
 
     `attrs` should hold model, config, checkpoint_sha256, checkpoint, dataset (strings or dicts).
-    If a partial file of the same model and dim exists, it is resumed: `written` holds its tokens
+    If a partial file of the same model and dim exists, it is resumed: `written` (a TokenSet) has its tokens
     and `append` silently drops rows whose token is already there.
     Use as a context manager: an exception leaves the partial file for a later resume.
     """
@@ -137,7 +190,7 @@ class DescriptorWriter:
         attrs = _norm_attrs(dict(attrs or {}))
         attrs.setdefault("metric", "l2")
         self.chunk_rows = chunk_rows or max(64, min(4096, (1 << 20) // (4 * self.dim)))
-        self.written: set[str] = set()
+        self.written = TokenSet()
         self.resumed = 0
         self._f = None
         if resume and os.path.exists(self.partial):
@@ -145,6 +198,7 @@ class DescriptorWriter:
         if self._f is None:
             self._f = self._create(attrs, yaw_shape, yaw_dtype)
         self.count = int(self._f.attrs["count"])
+        self.written._ds = self._f["sample_tokens"]
 
     # -- setup
     def _create(self, attrs, yaw_shape, yaw_dtype) -> h5py.File:
@@ -195,7 +249,7 @@ class DescriptorWriter:
         for name in f:
             if isinstance(f[name], h5py.Dataset) and f[name].shape[0] != n:
                 f[name].resize(n, axis=0)
-        self.written = set(f["sample_tokens"].asstr()[:n].tolist())
+        self.written = TokenSet(f["sample_tokens"], n)
         self.resumed = n
         return f
 
@@ -244,7 +298,7 @@ class DescriptorWriter:
         f.attrs["count"] = m + k  # commit point: rows below count are complete
         f.flush()
         self.count = m + k
-        self.written.update(tokens[sel].tolist())
+        self.written.add(tokens[sel].tolist(), range(m, m + k))
         return k
 
     def finish(self, extra_attrs: dict | None = None, before_rename=None) -> str:
@@ -303,11 +357,16 @@ def _poses7(poses, n: int, path: str) -> np.ndarray:
     return out
 
 
-def descriptors_sha256(ds, chunk: int = READ_CHUNK) -> str:
+def rows_per_read(dim: int) -> int:
+    return max(256, READ_BYTES // (4 * max(1, int(dim))))
+
+
+def descriptors_sha256(ds, chunk: int | None = None) -> str:
     """sha256 of the float32 rows (row order), read chunk by chunk."""
     h = hashlib.sha256()
+    chunk = chunk or rows_per_read(ds.shape[1])
     for i in range(0, ds.shape[0], chunk):
-        h.update(np.ascontiguousarray(ds[i:i + chunk], dtype="<f4").tobytes())
+        h.update(np.ascontiguousarray(ds[i:i + chunk], dtype="<f4"))
     return h.hexdigest()
 
 
@@ -376,9 +435,10 @@ def _read(f, name, path, sl=slice(None)):
         raise DBError(f"{path}: cannot read dataset {name} (file truncated or corrupted: {str(e).splitlines()[0]})") from None
 
 
-def scan_descriptors(f: h5py.File, path: str, chunk: int = READ_CHUNK):
-    """Yield (start, float32 block) over the descriptors, checking NaN; returns nothing."""
+def scan_descriptors(f: h5py.File, path: str, chunk: int | None = None):
+    """Yield (start, float32 block) over the descriptors, checking NaN."""
     ds = f["descriptors"]
+    chunk = chunk or rows_per_read(ds.shape[1])
     for i in range(0, ds.shape[0], chunk):
         block = _read(f, "descriptors", path, slice(i, i + chunk))
         if not np.isfinite(block).all():
@@ -391,7 +451,7 @@ def verify_descriptors(f: h5py.File, path: str) -> str:
     """Scan the descriptors (NaN check) and check them against the stored hash; returns the hash."""
     h = hashlib.sha256()
     for _, block in scan_descriptors(f, path):
-        h.update(np.ascontiguousarray(block, dtype="<f4").tobytes())
+        h.update(np.ascontiguousarray(block, dtype="<f4"))
     digest = h.hexdigest()
     stored = _attr_value(f.attrs.get("descriptors_sha256", ""))
     if stored and stored != digest and bool(f.attrs.get("complete", False)):
@@ -411,7 +471,7 @@ def load(path, descriptors: bool = True, yaw: bool = True) -> DescriptorSet:
             h = hashlib.sha256()
             for i, block in scan_descriptors(f, path):
                 d[i:i + len(block)] = block
-                h.update(np.ascontiguousarray(block, dtype="<f4").tobytes())
+                h.update(np.ascontiguousarray(block, dtype="<f4"))
             if attrs.get("descriptors_sha256") and attrs["descriptors_sha256"] != h.hexdigest():
                 raise DBError(f"{path}: descriptors do not match their stored sha256 (file corrupted or edited)")
         tokens = _read(f, "sample_tokens", path)
@@ -448,11 +508,22 @@ def describe(path, verify: bool = True) -> dict:
         complete = bool(a.get("complete", False)) and not path.endswith(PARTIAL_SUFFIX)
         if verify and complete:
             verify_descriptors(f, path)
-        cond = _read(f, "conditions", path, slice(0, n))
-        poses = _read(f, "poses", path, slice(0, n))
-        scenes = _read(f, "scene_names", path, slice(0, n))
-        ts = _read(f, "timestamps", path, slice(0, n))
-        known = ts[ts >= 0]
+        # aggregated block by block so that describing a large map takes little memory
+        counts = {"rain": 0, "night": 0, "clear_day": 0}
+        poses_known, scene_set, t_lo, t_hi = 0, set(), None, None
+        for i in range(0, n, 65536):
+            sl = slice(i, min(n, i + 65536))
+            cond = _read(f, "conditions", path, sl)
+            counts["rain"] += int(((cond & 1) > 0).sum())
+            counts["night"] += int(((cond & 2) > 0).sum())
+            counts["clear_day"] += int((cond == 0).sum())
+            poses_known += int(np.isfinite(_read(f, "poses", path, sl)[:, :2]).all(axis=1).sum())
+            scene_set.update(_read(f, "scene_names", path, sl).tolist())
+            ts = _read(f, "timestamps", path, sl)
+            ts = ts[ts >= 0]
+            if len(ts):
+                t_lo = int(ts.min()) if t_lo is None else min(t_lo, int(ts.min()))
+                t_hi = int(ts.max()) if t_hi is None else max(t_hi, int(ts.max()))
         try:
             config = json.loads(a.get("config") or "{}")
         except ValueError:
@@ -470,11 +541,10 @@ def describe(path, verify: bool = True) -> dict:
             "config": config, "checkpoint": a.get("checkpoint"), "checkpoint_sha256": a.get("checkpoint_sha256"),
             "dataset": a.get("dataset"), "created": a.get("created"), "crplace_version": a.get("crplace_version"),
             "file_bytes": os.path.getsize(path),
-            "scenes": int(len(set(scenes.tolist()) - {""})),
-            "conditions": {"rain": int(((cond & 1) > 0).sum()), "night": int(((cond & 2) > 0).sum()),
-                           "clear_day": int((cond == 0).sum())},
-            "poses_known": int(np.isfinite(poses[:, :2]).all(axis=1).sum()),
-            "time_range_us": [int(known.min()), int(known.max())] if len(known) else None,
+            "scenes": len(scene_set - {""}),
+            "conditions": counts,
+            "poses_known": poses_known,
+            "time_range_us": [t_lo, t_hi] if t_lo is not None else None,
             "yaw_signatures": list(f["yaw_signatures"].shape[1:]) if "yaw_signatures" in f else None,
             "index": index,
         }
@@ -504,7 +574,7 @@ def identity_mismatch(a: dict, b: dict) -> list[str]:
     return out
 
 
-def iter_rows(path, chunk: int = READ_CHUNK):
+def iter_rows(path, chunk: int | None = None):
     """Yield dicts of row blocks of a complete file (flat memory: used by merge-db)."""
     path = os.fspath(path)
     with open_descriptors(path) as f:
