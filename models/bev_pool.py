@@ -1,25 +1,29 @@
 """BEV pooling ("splat" of Lift-Splat-Shoot) in plain PyTorch.
 
-Points are summed into BEV cells with `index_add_` on one flattened (b, ix, iy) index
-(DESIGN §6: about 12x faster on CPU than LSS's cumsum trick). Points outside the grid go to one
-extra "dump" row that is cut off at the end, so no boolean compaction (and no host sync on CUDA)
-is needed.
+Points outside the grid go to one extra "dump" row that is cut off at the end, so no boolean
+compaction (and no host sync on CUDA) is needed.
 
-- `flat_cell_index`: metres -> flattened cell index (dump row for points outside).
-- `bev_pool`: generic sum pooling of [M, C] features (radar pillars, tests, ...).
-- `lss_pool`: the camera case, fusing the LSS outer product (depth x context) with the pooling
-  in chunks of depth bins, so the 6 x 118 x 32 x 88 x 80 frustum tensor never exists whole.
+- `flat_cell_index`: metres -> flattened (b, ix, iy) cell index (-1 for dropped points).
+- `bev_pool`: generic sum pooling of [M, C] point features with `index_add_` (DESIGN §6).
+- `lss_pool`: the camera case, lift (depth x context outer product) and splat fused into one
+  sparse matrix product: pooled = S @ context, where S[cell, pixel] holds the depth
+  probabilities of that pixel's frustum points in that cell. The 6 x 118 x 32 x 88 x 80 frustum
+  tensor (640 MB) is never built, and the work is one sort + one sparse matmul.
+- `lss_pool_index_add`: the same result by chunked outer products + `index_add_` (reference).
+
+Measured at `paper` size (2 M frustum points x 80 channels, 2 threads, batch 1): CSR 0.085 s,
+chunked index_add 0.09 s on an idle machine; with the 2 cores oversubscribed by other jobs the
+CSR path stayed at 0.3-0.6 s while index_add_ (a parallel radix sort per chunk) took 2.6-9 s.
 """
 from __future__ import annotations
+
+import warnings
 
 import torch
 
 from .grid import BEVGrid
 
-# Elements of one outer-product chunk in `lss_pool` (2 M floats = 8 MB): small chunks stay in
-# cache between the product and the `index_add_`. Measured at `paper` size (2 M frustum points
-# x 80 channels, 2 threads): one depth bin per chunk 0.09 s, 64 MB chunks 0.4 s; a CSR sparse
-# matmul (sort by cell + `S @ context`) was no faster (0.085 s) and needs a custom backward.
+# Elements of one outer-product / gather chunk (2 M floats = 8 MB; small chunks stay in cache).
 CHUNK_ELEMENTS = 1 << 21
 
 
@@ -73,32 +77,96 @@ def bev_pool(feats: torch.Tensor, coords: torch.Tensor, batch_idx: torch.Tensor,
     return _unflatten(acc, batch_size, n).contiguous()
 
 
+def _csr(crow, col, values, shape):
+    with warnings.catch_warnings():       # "sparse CSR support is in beta"
+        warnings.simplefilter("ignore")
+        return torch.sparse_csr_tensor(crow, col, values, shape, check_invariants=False)
+
+
+class _SplatCSR(torch.autograd.Function):
+    """out[r] = sum_e val[e] * ctx[e // D] over frustum points e with cell[e] = r.
+
+    Entries are pixel-major (e = pixel * D + d). Forward: sort by cell -> CSR S [R, P], S @ ctx.
+    Backward: grad ctx = S^T @ grad (S^T is CSR as is: each pixel has D consecutive entries),
+    grad val[e] = <grad[cell[e]], ctx[e // D]> by chunked gathers.
+    """
+
+    @staticmethod
+    def forward(fctx, val, ctx, cell, rows: int, depth_bins: int):
+        P, C = ctx.shape
+        with torch.autocast(device_type=val.device.type, enabled=False):
+            srt, perm = torch.sort(cell)
+            crow = torch.zeros(rows + 1, dtype=torch.long, device=val.device)
+            crow[1:] = torch.cumsum(torch.bincount(srt, minlength=rows), 0)
+            S = _csr(crow, perm // depth_bins, val[perm], (rows, P))
+            out = S @ ctx
+        fctx.save_for_backward(val, ctx, cell)
+        fctx.rows, fctx.depth_bins = rows, depth_bins
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(fctx, grad):
+        val, ctx, cell = fctx.saved_tensors
+        D, (P, C) = fctx.depth_bins, ctx.shape
+        grad = grad.to(val.dtype).contiguous()
+        g_val = g_ctx = None
+        with torch.autocast(device_type=val.device.type, enabled=False):
+            if fctx.needs_input_grad[1]:
+                crow = torch.arange(0, P * D + 1, D, device=val.device)
+                g_ctx = _csr(crow, cell, val, (P, fctx.rows)) @ grad
+            if fctx.needs_input_grad[0]:
+                g_val = torch.empty_like(val)
+                step = max(1, CHUNK_ELEMENTS // (D * C))
+                for p0 in range(0, P, step):
+                    p1 = min(P, p0 + step)
+                    g = grad.index_select(0, cell[p0 * D: p1 * D]).view(p1 - p0, D, C)
+                    g_val[p0 * D: p1 * D] = torch.bmm(g, ctx[p0:p1].unsqueeze(-1)).view(-1)
+        return g_val, g_ctx, None, None, None
+
+
 def lss_pool(depth_prob: torch.Tensor, context: torch.Tensor, flat_index: torch.Tensor, grid: BEVGrid,
-             batch_size: int, chunk_elements: int = CHUNK_ELEMENTS) -> torch.Tensor:
+             batch_size: int) -> torch.Tensor:
     """Lift (outer product of depth distribution and context) and splat (sum pooling), fused.
 
     depth_prob: [L, D, h, w] depth distribution of each of the L = B * N images.
     context:    [L, h, w, C] context features (channels last).
     flat_index: [L, D, h, w] long, output of `flat_cell_index` (-1 = dropped).
-    Returns [B, C, NX, NY] = sum over frustum points of depth_prob * context in each cell, as a
-    channels-last view (convs take it as is; `.contiguous()` if a plain layout is needed).
-
-    The outer product is built `chunk_elements` at a time over the depth axis, and each chunk is
-    freed after its `index_add_`; autograd keeps only depth_prob and context, so the peak memory
-    is one chunk also in training.
+    Returns [B, C, NX, NY] (float32, or float64 for float64 inputs) = sum over frustum points of
+    depth_prob * context in each cell, as a channels-last view (convs take it as is;
+    `.contiguous()` where a plain layout is needed). Differentiable in depth_prob and context.
     """
     L, D, h, w = depth_prob.shape
     C = context.shape[-1]
     n = grid.size
     dump = batch_size * n * n
-    # depth axis first, so each chunk's index is a contiguous slice (one 2 M-element copy here
-    # instead of one per chunk)
+    dtype = torch.promote_types(depth_prob.dtype, torch.float32)
+    # pixel-major entries: e = ((l * h + i) * w + j) * D + d (free when the index was built in
+    # that memory order, as CameraStream.frustum_cells does)
+    cell = _to_dump(flat_index.permute(0, 2, 3, 1).reshape(-1), dump)
+    val = depth_prob.permute(0, 2, 3, 1).reshape(-1).to(dtype)
+    ctx = context.reshape(L * h * w, C).to(dtype)
+    out = _SplatCSR.apply(val, ctx, cell, dump + 1, D)
+    return _unflatten(out, batch_size, n)
+
+
+def lss_pool_index_add(depth_prob: torch.Tensor, context: torch.Tensor, flat_index: torch.Tensor,
+                       grid: BEVGrid, batch_size: int, chunk_elements: int = CHUNK_ELEMENTS) -> torch.Tensor:
+    """`lss_pool` by outer products of a few depth bins at a time + `index_add_` (reference).
+
+    Each chunk is freed after its `index_add_`; autograd keeps only depth_prob and context.
+    """
+    L, D, h, w = depth_prob.shape
+    C = context.shape[-1]
+    n = grid.size
+    dump = batch_size * n * n
     index = _to_dump(flat_index, dump).transpose(0, 1).contiguous()   # [D, L, h, w]
-    prob = depth_prob.transpose(0, 1)                                  # [D, L, h, w] view
-    acc = context.new_zeros(dump + 1, C, dtype=torch.float32)
+    prob = depth_prob.transpose(0, 1).contiguous()                     # [D, L, h, w]
+    context = context.contiguous()
+    acc = context.new_zeros(dump + 1, C, dtype=torch.promote_types(context.dtype, torch.float32))
     step = max(1, chunk_elements // max(1, L * h * w * C))
     for d0 in range(0, D, step):
         d1 = min(D, d0 + step)
         src = prob[d0:d1].unsqueeze(-1) * context                     # [d, L, h, w, C]
-        acc.index_add_(0, index[d0:d1].reshape(-1), src.reshape(-1, C).float())
+        acc.index_add_(0, index[d0:d1].reshape(-1), src.reshape(-1, C).to(acc.dtype))
     return _unflatten(acc, batch_size, n)

@@ -162,7 +162,8 @@ class CameraStream(nn.Module):
         (-1 = outside the grid or the height band).
         """
         out = self.depth_net(x)
-        depth, context = out[:, : self.D], out[:, self.D:].permute(0, 2, 3, 1).contiguous()
+        depth = out[:, : self.D].contiguous()                           # plain NCHW
+        context = out[:, self.D:].permute(0, 2, 3, 1).contiguous()
         index = self.frustum_cells(batch, x.shape[-2:])
         return depth, context, index
 
@@ -199,10 +200,11 @@ class CameraStream(nn.Module):
                                   batch.img_aug.flatten(0, 1))
             uv1 = torch.cat([uv, torch.ones_like(uv[..., :1])], -1)                     # [h, w, 3]
             rays = torch.einsum("lij,hwj->lhwi", M, uv1)                                # [L, h, w, 3]
-            d = self.depths.float().view(-1, 1, 1, 1, 1)
-            # built depth-first in memory ([D, L, h, w, 3]) and returned as a [L, D, ...] view:
-            # the cell index inherits that layout, which is the order `lss_pool` walks
-            return (rays * d + t.view(-1, 1, 1, 3)).transpose(0, 1)
+            d = self.depths.float().view(1, 1, 1, -1, 1)
+            # built pixel-major in memory ([L, h, w, D, 3]) and returned as a [L, D, h, w] view:
+            # the cell index inherits that layout, which is the order `lss_pool` wants
+            xyz = rays.unsqueeze(3) * d + t.view(-1, 1, 1, 1, 3)
+            return xyz.permute(0, 3, 1, 2, 4)
 
     def frustum_cells(self, batch: Batch, hw) -> torch.Tensor:
         """[L, D, h, w] flattened (b, ix, iy) camera-grid cell of each frustum point, -1 = dropped."""

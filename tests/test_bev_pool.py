@@ -1,9 +1,10 @@
 """BEV pooling equals a naive Python scatter (generic pooling and the fused LSS lift + splat)."""
 import math
 
+import pytest
 import torch
 
-from models.bev_pool import bev_pool, flat_cell_index, lss_pool
+from models.bev_pool import bev_pool, flat_cell_index, lss_pool, lss_pool_index_add
 from models.grid import BEVGrid
 
 GRID = BEVGrid(half_range=4.0, cell=1.0)   # 8 x 8
@@ -56,17 +57,23 @@ def test_bev_pool_layout_is_b_c_ix_iy():
     assert out.sum().item() == 3.0
 
 
-def test_lss_pool_equals_naive_outer_product_scatter():
-    torch.manual_seed(0)
-    L, D, h, w, C, B = 4, 5, 3, 4, 6, 2            # 2 samples x 2 cameras
-    prob = torch.rand(L, D, h, w).softmax(1).requires_grad_()
-    ctx = torch.randn(L, h, w, C, requires_grad=True)
-    xyz = (torch.rand(L, D, h, w, 2) - 0.5) * 10.0
+def lss_inputs(seed=0, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    L, D, h, w, C = 4, 5, 3, 4, 6                 # 2 samples x 2 cameras
+    prob = torch.rand(L, D, h, w, generator=g, dtype=dtype).softmax(1).requires_grad_()
+    ctx = torch.randn(L, h, w, C, generator=g, dtype=dtype).requires_grad_()
+    xyz = (torch.rand(L, D, h, w, 2, generator=g) - 0.5) * 10.0
     cam_b = torch.tensor([0, 0, 1, 1]).view(L, 1, 1, 1)
-    valid = torch.rand(L, D, h, w) > 0.2            # e.g. the height band
-    index = flat_cell_index(xyz, cam_b, GRID, valid)
-    # chunk of 2 depth bins (uneven last chunk) against the naive loop
-    out = lss_pool(prob, ctx, index, GRID, B, chunk_elements=2 * L * h * w * C)
+    valid = torch.rand(L, D, h, w, generator=g) > 0.2        # e.g. the height band
+    return prob, ctx, xyz, cam_b, valid, flat_cell_index(xyz, cam_b, GRID, valid)
+
+
+@pytest.mark.parametrize("pool", [lss_pool, lss_pool_index_add])
+def test_lss_pool_equals_naive_outer_product_scatter(pool):
+    prob, ctx, xyz, cam_b, valid, index = lss_inputs()
+    L, D, h, w = prob.shape
+    kw = {"chunk_elements": 2 * L * h * w * ctx.shape[-1]} if pool is lss_pool_index_add else {}
+    out = pool(prob, ctx, index, GRID, 2, **kw)   # index_add: 2 depth bins a chunk, uneven last
     feats, pts, bs = [], [], []
     for l in range(L):
         for d in range(D):
@@ -76,15 +83,23 @@ def test_lss_pool_equals_naive_outer_product_scatter():
                         feats.append((prob[l, d, i, j] * ctx[l, i, j]).detach())
                         pts.append(xyz[l, d, i, j])
                         bs.append(int(cam_b[l, 0, 0, 0]))
-    ref = naive_scatter(torch.stack(feats), torch.stack(pts), torch.tensor(bs), GRID, B)
+    ref = naive_scatter(torch.stack(feats), torch.stack(pts), torch.tensor(bs), GRID, 2)
+    assert out.shape == (2, 6, 8, 8)
     torch.testing.assert_close(out.double().detach(), ref, atol=1e-5, rtol=1e-5)
-    # the gradient equals that of the unchunked dense version
-    weight = torch.randn_like(out)
-    (out * weight).sum().backward()
+
+
+def test_lss_pool_gradient():
+    prob, ctx, xyz, cam_b, valid, index = lss_inputs(seed=1)
+    weight = torch.randn(2, 6, 8, 8)
+    (lss_pool(prob, ctx, index, GRID, 2) * weight).sum().backward()
     g_prob, g_ctx = prob.grad.clone(), ctx.grad.clone()
     prob.grad = ctx.grad = None
-    dense = lss_pool(prob, ctx, index, GRID, B, chunk_elements=10**9)
-    (dense * weight).sum().backward()
+    (lss_pool_index_add(prob, ctx, index, GRID, 2) * weight).sum().backward()
     torch.testing.assert_close(g_prob, prob.grad)
     torch.testing.assert_close(g_ctx, ctx.grad)
-    assert g_prob[~valid].abs().max() == 0            # dropped points get no gradient
+    kept = index >= 0                            # valid and inside the grid
+    assert not kept[~valid].any() and (~kept[valid]).any()
+    assert g_prob[~kept].abs().max() == 0 and g_prob[kept].abs().min() > 0
+    # and against finite differences, in float64
+    prob, ctx, *_, index = lss_inputs(seed=2, dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda p, c: lss_pool(p, c, index, GRID, 2), (prob, ctx), fast_mode=True)
