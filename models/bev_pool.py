@@ -94,11 +94,12 @@ class _SplatCSR(torch.autograd.Function):
     @staticmethod
     def forward(fctx, val, ctx, cell, rows: int, depth_bins: int):
         P, C = ctx.shape
+        itype = cell.dtype
         with torch.autocast(device_type=val.device.type, enabled=False):
             srt, perm = torch.sort(cell)
-            crow = torch.zeros(rows + 1, dtype=torch.long, device=val.device)
-            crow[1:] = torch.cumsum(torch.bincount(srt, minlength=rows), 0)
-            S = _csr(crow, perm // depth_bins, val[perm], (rows, P))
+            crow = torch.searchsorted(srt, torch.arange(rows + 1, device=val.device, dtype=itype),
+                                      out_int32=itype == torch.int32)
+            S = _csr(crow, (perm // depth_bins).to(itype), val[perm], (rows, P))
             out = S @ ctx
         fctx.save_for_backward(val, ctx, cell)
         fctx.rows, fctx.depth_bins = rows, depth_bins
@@ -113,7 +114,7 @@ class _SplatCSR(torch.autograd.Function):
         g_val = g_ctx = None
         with torch.autocast(device_type=val.device.type, enabled=False):
             if fctx.needs_input_grad[1]:
-                crow = torch.arange(0, P * D + 1, D, device=val.device)
+                crow = torch.arange(0, P * D + 1, D, device=val.device, dtype=cell.dtype)
                 g_ctx = _csr(crow, cell, val, (P, fctx.rows)) @ grad
             if fctx.needs_input_grad[0]:
                 g_val = torch.empty_like(val)
@@ -143,7 +144,10 @@ def lss_pool(depth_prob: torch.Tensor, context: torch.Tensor, flat_index: torch.
     dtype = torch.promote_types(depth_prob.dtype, torch.float32)
     # pixel-major entries: e = ((l * h + i) * w + j) * D + d (free when the index was built in
     # that memory order, as CameraStream.frustum_cells does)
-    cell = _to_dump(flat_index.permute(0, 2, 3, 1).reshape(-1), dump)
+    cell = flat_index.permute(0, 2, 3, 1).reshape(-1)
+    # int32 keys sort about 2x faster, and CSR takes int32 indices
+    cell = cell.to(torch.int32 if L * D * h * w < 2**31 and dump < 2**31 else torch.long, copy=True)
+    cell.masked_fill_(cell < 0, dump)
     val = depth_prob.permute(0, 2, 3, 1).reshape(-1).to(dtype)
     ctx = context.reshape(L * h * w, C).to(dtype)
     out = _SplatCSR.apply(val, ctx, cell, dump + 1, D)
