@@ -159,7 +159,7 @@ class CameraStream(nn.Module):
 
         Returns depth logits [L, D, h, w], context [L, h, w, C] (channels last, as the pooling
         wants it) and the flattened camera-grid cell of every frustum point [L, D, h, w]
-        (-1 = outside the grid or the height band).
+        (-1 = outside the grid or the height band; a view that is pixel-major in memory).
         """
         out = self.depth_net(x)
         depth = out[:, : self.D].contiguous()                           # plain NCHW
