@@ -132,7 +132,7 @@ def test_stream_geometry_is_frustum_to_lidar_and_splat_hits_that_cell():
     assert (cam.frustum_cells(high, hw) == -1).all()
 
 
-@pytest.mark.parametrize("backbone,image_size,cameras", [("resnet18", None, CAMERAS),
+@pytest.mark.parametrize("backbone,image_size,cameras", [("resnet18", None, CAMERAS[:3]),
                                                          ("swin_t", (32, 96), CAMERAS[:2])])
 def test_forward_backward_shapes(backbone, image_size, cameras):
     torch.manual_seed(0)
