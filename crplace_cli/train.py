@@ -156,16 +156,6 @@ def inbatch_triplet_loss(q, p, q_xy, p_xy, k: int, margin: float, neg_radius: fl
 # --------------------------------------------------------------------------- encoding and validation
 
 
-def resolve_device(name: str):
-    import torch
-
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise CRPlaceError("--device cuda: no CUDA device is available")
-    return torch.device(name)
-
-
 def encode_tokens(model, cache, tokens, device, batch_size: int = 16, amp: bool = False) -> np.ndarray:
     """Descriptors [N, D] float32 of `tokens`, model in eval mode, no gradients."""
     import torch
@@ -219,6 +209,8 @@ def _init_distributed(device_name: str):
 
     ws, rank, local = _dist_info()
     if ws == 1:
+        from .encode import resolve_device
+
         return 1, 0, resolve_device(device_name)
     use_cuda = device_name in ("auto", "cuda") and torch.cuda.is_available()
     if not dist.is_initialized():
