@@ -7,14 +7,14 @@ from .common import command, emit_json, info, progress
 
 SYNTH_EPILOG = """\b
 Examples:
-  crplace synth city --preset demo                 # ~27 scenes, Boston split of a few hundred
+  crplace synth city --preset demo                 # 23 scenes, Boston split of a few hundred
   crplace synth /tmp/t --preset tiny --json        # a few seconds; counts on stdout
   crplace synth big --preset large --image-size 800x450 --workers 2 --overwrite
 
 \b
 Presets (default image size):
   tiny   5 scenes x 10 samples, 2x2 blocks (320x180)   for unit tests
-  demo   27 scenes x 40 samples, 4x3 blocks (480x270)  database/test of a few hundred
+  demo   23 scenes x 40 samples, 4x3 blocks (400x225)  database/test of a few hundred
   large  340 scenes x 40 samples, 8x6 blocks (800x450)  of the order of the real split
 """
 

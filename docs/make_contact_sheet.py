@@ -27,9 +27,11 @@ RADARS = ("RADAR_FRONT", "RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT", "RADAR_BACK_LE
 
 
 def pick_sample(ds, want: str):
-    """A mid-scene sample of the first scene whose description matches `want` ('' = any)."""
+    """A mid-scene sample of the first scene whose description contains `want` ('' = the first
+    scene in clear weather by day)."""
     for scene in ds.scenes():
-        if want.lower() in scene["description"].lower():
+        c = ds.conditions(scene)
+        if (want.lower() in scene["description"].lower()) if want else not (c["rain"] or c["night"]):
             samples = ds.scene_samples(scene)
             return scene, samples[len(samples) // 2]
     scene = ds.scenes()[0]

@@ -277,6 +277,7 @@ class RunSpec:
     span_days: float = 180.0
     p_reverse: float = 0.5             # share of template drives in the opposite direction
     start_jitter: float = 40.0         # m; how far along its route a scene may start
+    pair_late_rain: bool = True        # late rain scenes re-drive late clear scenes' routes
     p_wait: float = 0.15               # share of scenes that start waiting at a red light
     first_wait: float = 0.0            # the first scene waits this long (tiny: so the split has training queries)
 
@@ -330,6 +331,17 @@ def plan_runs(city: W.City, spec: RunSpec, seed: int) -> list[LogPlan]:
             log.scenes[-1].wait = spec.first_wait if scene_no == 1 and spec.first_wait else wait
             scene_no += 1
         logs.append(log)
+    if spec.pair_late_rain:
+        # each late rain scene drives the route of a late clear scene (same stretch, direction and
+        # lane; its own traffic, parked cars and stops), so rain and clear queries see the same places
+        late = [sp for lp in logs[spec.early_logs:] for sp in lp.scenes]
+        clear = [sp for sp in late if not sp.rain and not sp.night]
+        for k, sp in enumerate(sp for sp in late if sp.rain):
+            if clear:
+                ref = clear[k % len(clear)]
+                sp.nodes, sp.lane = list(ref.nodes), ref.lane
+                sp.start_s = float(max(ref.start_s + rng.uniform(-3, 3), 2.0))
+                sp.cruise = float(ref.cruise + rng.uniform(-0.3, 0.3))
     return logs
 
 
