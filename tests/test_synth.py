@@ -322,3 +322,14 @@ def test_interrupted_run_leaves_nothing_that_looks_complete(tmp_path, monkeypatc
     with pytest.raises(KeyboardInterrupt):
         G.generate(tmp_path / "city", G.SynthOptions(preset="tiny", image_size=(48, 27), workers=1))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_preprocess_gives_all_four_sets(tiny, tmp_path):
+    from crplace_cli.cli import cli
+
+    root, _ = tiny
+    r = CliRunner().invoke(cli, ["preprocess", str(root), "--version", "v1.0-mini", "-o", str(tmp_path / "cache"),
+                                 "--image-size", "64x192", "--json", "-q"])
+    assert r.exit_code == 0, r.output
+    counts = json.loads(r.stdout.strip().splitlines()[-1])["counts"]
+    assert all(counts[k] > 0 for k in ("database", "train", "val", "test")), counts
