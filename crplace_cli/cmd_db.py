@@ -223,6 +223,26 @@ def _open_map(map_path: str, threads):
     return m, index, iinfo
 
 
+class _exact_rows:
+    """Context: the map's descriptor dataset when the index gives approximate distances, else None."""
+
+    def __init__(self, map_path: str, iinfo: dict):
+        self.path, self.iinfo, self.f = map_path, iinfo, None
+
+    def __enter__(self):
+        from db.retrieval import is_approximate
+        from db.store import open_descriptors
+
+        if not is_approximate(self.iinfo.get("factory", "")):
+            return None
+        self.f = open_descriptors(self.path)
+        return self.f["descriptors"]
+
+    def __exit__(self, *exc):
+        if self.f is not None:
+            self.f.close()
+
+
 def _clamp_k(k: int, n: int, map_path: str) -> int:
     if k < 1:
         raise CRPlaceError(f"--top-k must be >= 1, got {k}")
@@ -334,8 +354,9 @@ Examples:
         if myaw is not None and qyaw is not None and myaw.shape[1:] != qyaw.shape[1:]:
             warn(f"yaw signatures of {input_path} and {map_path} differ in shape; no headings")
             myaw = qyaw = None
-        res = retrieve(index, m.xy, q.descriptors, k, query_xy=q.xy, map_yaw=myaw, query_yaw=qyaw,
-                       params=iinfo["search"])
+        with _exact_rows(map_path, iinfo) as rows:
+            res = retrieve(index, m.xy, q.descriptors, k, query_xy=q.xy, map_yaw=myaw, query_yaw=qyaw,
+                           params=iinfo["search"], exact_rows=rows)
         recs = matches_to_records(res, q.sample_tokens, m.sample_tokens, m.xy, q.xy)
         if out:
             _write_results(out, recs)
@@ -370,7 +391,7 @@ Examples:
         import tempfile
 
         from db.metrics import evaluate, has_positive
-        from db.retrieval import top_k
+        from db.retrieval import rerank_exact, top_k
         from db.store import load
 
         ns = parse_recall_at(recall_at)
@@ -392,6 +413,9 @@ Examples:
             warn(f"Recall@{k} asked but the map {map_path} has {len(m)} entries; using top-{len(m)}")
             k = len(m)
         dist, idx = top_k(index, q.descriptors, k, iinfo["search"])
+        with _exact_rows(map_path, iinfo) as rows:
+            if rows is not None:
+                dist, idx = rerank_exact(rows, q.descriptors, dist, idx)
         pos = has_positive(q.xy, m.xy, radius)
         res = evaluate(q.xy, m.xy, idx, dist, radius, ns, q.conditions, by_condition, positives=pos)
         curve = res.pop("curve")

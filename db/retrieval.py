@@ -30,6 +30,32 @@ def top_k(index, query_descriptors: np.ndarray, k: int, params: dict | None = No
     return search(index, query_descriptors, k, params)
 
 
+def is_approximate(factory: str) -> bool:
+    """True when the index reports compressed-code distances (PQ, SQ, LSH, ...), not exact L2."""
+    f = (factory or "").upper()
+    return any(tag in f for tag in ("PQ", "SQ", "LSH", "RQ", "LSQ"))
+
+
+def rerank_exact(map_descriptors, query_descriptors: np.ndarray, dist: np.ndarray, idx: np.ndarray):
+    """Exact L2 for the retrieved rows, re-sorted within each query's top-k.
+
+    `map_descriptors`: an array or an h5py dataset (only the retrieved rows are read).
+    """
+    q = np.asarray(query_descriptors, np.float32)
+    valid = idx >= 0
+    rows = np.unique(idx[valid])
+    if len(rows) == 0:
+        return dist, idx
+    block = np.asarray(map_descriptors[rows.tolist()] if not isinstance(map_descriptors, np.ndarray)
+                       else map_descriptors[rows], np.float32)
+    pos = np.searchsorted(rows, np.where(valid, idx, rows[0]))
+    diff = block[pos] - q[:, None, :]
+    exact = np.sqrt((diff.astype(np.float64) ** 2).sum(-1)).astype(np.float32)
+    exact[~valid] = np.inf
+    order = np.argsort(exact, axis=1, kind="stable")
+    return np.take_along_axis(exact, order, 1), np.take_along_axis(idx, order, 1)
+
+
 def relative_heading(sig_q: np.ndarray, sig_m: np.ndarray) -> np.ndarray:
     """Heading of the query relative to the matched sample (degrees, in [-180, 180)).
 
@@ -65,9 +91,15 @@ def relative_heading(sig_q: np.ndarray, sig_m: np.ndarray) -> np.ndarray:
 
 def retrieve(index, map_xy: np.ndarray, query_descriptors: np.ndarray, k: int, query_xy: np.ndarray | None = None,
              map_yaw: np.ndarray | None = None, query_yaw: np.ndarray | None = None, yaw_fn=None,
-             params: dict | None = None) -> Matches:
-    """Search `index` and attach metric distances (query poses known) and headings (signatures)."""
+             params: dict | None = None, exact_rows=None) -> Matches:
+    """Search `index` and attach metric distances (query poses known) and headings (signatures).
+
+    `exact_rows`: the map's descriptors (array or h5py dataset) to replace approximate index
+    distances with exact L2 (see `rerank_exact`).
+    """
     dist, idx = top_k(index, query_descriptors, k, params)
+    if exact_rows is not None:
+        dist, idx = rerank_exact(exact_rows, query_descriptors, dist, idx)
     q = len(idx)
     metric = np.full(idx.shape, np.nan)
     if query_xy is not None:

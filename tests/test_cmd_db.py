@@ -174,3 +174,120 @@ def test_index_kinds_from_the_cli(tmp_path):
         assert np.mean([t == f"m{i:04d}" for i, t in enumerate(top)]) > 0.9  # each finds itself
     r = run("build-db", "--from-npz", tmp_path / "a.npz", "-o", tmp_path / "bad.h5", "--index", "Bogus12")
     assert r.exit_code == 1 and "factory" in r.stderr and not (tmp_path / "bad.h5").exists()
+
+
+# --- the encoding path: a real (tiny) model over a real (tiny) cache and dataroot ---------------
+
+HW = (64, 160)
+
+
+@pytest.fixture(scope="module")
+def encoded(tmp_path_factory):
+    import models
+    from conftest_split import SceneSpec, make_dataset
+    from crplace_cli.preprocess import PreprocessConfig, preprocess
+
+    scenes = (SceneSpec("scene-0201", "boston-seaport", 0.0, speed=6.0, n_samples=9),
+              SceneSpec("scene-0202", "boston-seaport", 120.0, y=1.0, speed=6.0, n_samples=9, description="Rain"))
+    root = tmp_path_factory.mktemp("nus")
+    make_dataset(root, scenes=scenes, lidar_points=100)
+    cache = tmp_path_factory.mktemp("cache") / "c"
+    preprocess(root, ["v1.0-mini"], cache, PreprocessConfig(image_size=HW))  # default sweeps, as on the fly
+    net = models.build_model("crplace", preset="tiny", image_size=HW)
+    ckpt = tmp_path_factory.mktemp("run") / "best.pt"
+    models.save_checkpoint(ckpt, net)
+    return root, cache, ckpt
+
+
+def _direct(cache_path, ckpt, tokens):
+    import torch
+
+    import models
+    from crplace_cli.cache import SampleCache
+
+    net = models.load_checkpoint(ckpt).eval()
+    with SampleCache(cache_path) as c, torch.inference_mode():
+        out = net(c.batch(tokens))
+    return out["descriptor"].numpy(), out["yaw_signature"].numpy()
+
+
+def test_build_db_from_cache_equals_direct_forward_and_queries(encoded, tmp_path):
+    from crplace_cli.cache import SampleCache
+
+    root, cache, ckpt = encoded
+    r = run("build-db", cache, "--set", "database", "--checkpoint", ckpt, "-o", tmp_path / "map.h5", "--batch-size", 3)
+    assert r.exit_code == 0, r.output
+    m = load(tmp_path / "map.h5")
+    with SampleCache(cache) as c:
+        tokens = c.tokens("database")
+        meta = c.meta(tokens)
+    assert m.sample_tokens.tolist() == tokens
+    d, y = _direct(cache, ckpt, tokens)
+    np.testing.assert_allclose(m.descriptors, d, atol=1e-5)
+    np.testing.assert_allclose(m.yaw_signatures, y, atol=1e-5)
+    np.testing.assert_array_equal(m.poses, meta["poses"])
+    np.testing.assert_array_equal(m.conditions, meta["conditions"])
+    assert m.attrs["model"] == "crplace" and m.attrs["checkpoint_sha256"] and json.loads(m.attrs["config"])["image_size"] == list(HW)
+    # query straight from the cache (encoded with the map's checkpoint); self-heading is 0
+    r = run("query", tmp_path / "map.h5", cache, "--set", "database", "--top-k", 2, "--json")
+    assert r.exit_code == 0, r.output
+    recs = [json.loads(x) for x in r.stdout.splitlines()]
+    assert [x["matches"][0]["token"] for x in recs] == tokens
+    assert all(abs(x["matches"][0]["heading_deg"]) < 1e-6 and x["matches"][0]["metric_distance"] == 0 for x in recs)
+    # shards: 2 parts merged equal the whole
+    for k in (1, 2):
+        r = run("build-db", cache, "--set", "database", "--checkpoint", ckpt, "-o", tmp_path / f"s{k}.h5", "--shard", f"{k}/2")
+        assert r.exit_code == 0, r.output
+    assert run("merge-db", tmp_path / "s1.h5", tmp_path / "s2.h5", "-o", tmp_path / "merged.h5").exit_code == 0
+    np.testing.assert_allclose(load(tmp_path / "merged.h5").descriptors, m.descriptors, atol=1e-6)
+    # eval of the test set against the map; mismatched checkpoint refused
+    assert run("build-db", cache, "--set", "test", "--checkpoint", ckpt, "-o", tmp_path / "q.h5").exit_code == 0
+    r = run("eval", tmp_path / "map.h5", tmp_path / "q.h5", "--json")
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["queries"] == len(load(tmp_path / "q.h5"))
+    # queries encoded with another checkpoint are refused
+    with h5py.File(tmp_path / "q.h5", "r+") as f:
+        f.attrs["checkpoint_sha256"] = "0" * 64
+    r = run("eval", tmp_path / "map.h5", tmp_path / "q.h5")
+    assert r.exit_code == 1 and "checkpoint_sha256" in r.stderr
+
+
+def test_build_db_resumes_and_reads_a_dataroot(encoded, tmp_path, monkeypatch):
+    from crplace_cli import encode
+
+    root, cache, ckpt = encoded
+    calls = {"n": 0}
+    real = encode.encode_batch
+
+    def crashing(model, batch, device):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(model, batch, device)
+
+    monkeypatch.setattr(encode, "encode_batch", crashing)
+    r = run("build-db", cache, "--checkpoint", ckpt, "-o", tmp_path / "map.h5", "--batch-size", 2)
+    assert r.exit_code == 130 and not (tmp_path / "map.h5").exists()
+    monkeypatch.setattr(encode, "encode_batch", real)
+    counted = {"n": 0}
+
+    def counting(model, batch, device):
+        counted["n"] += batch.batch_size
+        return real(model, batch, device)
+
+    monkeypatch.setattr(encode, "encode_batch", counting)
+    r = run("build-db", cache, "--checkpoint", ckpt, "-o", tmp_path / "map.h5", "--batch-size", 2)
+    assert r.exit_code == 0, r.output
+    whole = load(tmp_path / "map.h5")
+    assert counted["n"] == len(whole) - 4  # the 2 batches written before the crash are not encoded again
+    d, _ = _direct(cache, ckpt, whole.sample_tokens.tolist())
+    np.testing.assert_allclose(whole.descriptors, d, atol=1e-5)
+    # a dataroot is preprocessed on the fly and gives the same map
+    r = run("build-db", root, "--version", "v1.0-mini", "--set", "database", "--checkpoint", ckpt, "-o", tmp_path / "dr.h5")
+    assert r.exit_code == 0, r.output
+    dr = load(tmp_path / "dr.h5")
+    assert dr.sample_tokens.tolist() == whole.sample_tokens.tolist()
+    np.testing.assert_allclose(dr.descriptors, whole.descriptors, atol=1e-5)
+    r = run("build-db", root, "--version", "v1.0-mini", "--scene", "scene-0202", "--checkpoint", ckpt, "-o", tmp_path / "sc.h5")
+    assert r.exit_code == 0, r.output
+    assert set(load(tmp_path / "sc.h5").scene_names.tolist()) == {"scene-0202"}

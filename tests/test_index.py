@@ -140,3 +140,18 @@ def test_relative_heading_agrees_with_the_model_estimator():
     theirs = models.estimate_yaw(q, m).numpy()
     np.testing.assert_allclose(ours, theirs, atol=1e-6)
     assert (_angdiff(ours, -shifts * 12.0) < 3.0).all()
+
+
+def test_rerank_gives_exact_distances_for_pq(tmp_path):
+    from db.retrieval import is_approximate, rerank_exact
+
+    x, q = _data(n=400)
+    fac, params = resolve_factory("ivfpq", len(x), x.shape[1])
+    assert is_approximate(fac) and not is_approximate("HNSW32") and not is_approximate("IVF64,Flat")
+    d, i = search(build_index(x, fac), q, 5, params)
+    path = _file(tmp_path / "m.h5", x)
+    with h5py.File(path, "r") as f:
+        d2, i2 = rerank_exact(f["descriptors"], q, d, i)
+    want = np.linalg.norm(x[i2] - q[:, None, :], axis=-1)
+    np.testing.assert_allclose(d2, want, atol=1e-5)
+    assert (np.diff(d2, axis=1) >= 0).all() and (np.sort(i, axis=1) == np.sort(i2, axis=1)).all()
