@@ -213,7 +213,7 @@ def _open_map(map_path: str, threads):
     from db.index import load_index
     from db.store import load
 
-    m = load(map_path, descriptors=False)
+    m = load(map_path, descriptors=False, yaw=False)
     if len(m) == 0:
         raise CRPlaceError(f"{map_path}: the map is empty")
     index, iinfo = load_index(map_path, threads=threads)
@@ -223,20 +223,34 @@ def _open_map(map_path: str, threads):
     return m, index, iinfo
 
 
-class _exact_rows:
-    """Context: the map's descriptor dataset when the index gives approximate distances, else None."""
+class _MapFile:
+    """The open map file (h5py) with `.approximate` set when its index gives approximate distances."""
 
-    def __init__(self, map_path: str, iinfo: dict):
-        self.path, self.iinfo, self.f = map_path, iinfo, None
+    def __init__(self, f, approximate: bool):
+        self._f, self.approximate = f, approximate
+
+    def __getitem__(self, k):
+        return self._f[k]
+
+    def __contains__(self, k):
+        return k in self._f
+
+
+class _open_map_rows:
+    """Context: the open map when needed (approximate index, or `always`), else None."""
+
+    def __init__(self, map_path: str, iinfo: dict, always: bool = False):
+        self.path, self.iinfo, self.always, self.f = map_path, iinfo, always, None
 
     def __enter__(self):
         from db.retrieval import is_approximate
         from db.store import open_descriptors
 
-        if not is_approximate(self.iinfo.get("factory", "")):
+        approx = is_approximate(self.iinfo.get("factory", ""))
+        if not approx and not self.always:
             return None
         self.f = open_descriptors(self.path)
-        return self.f["descriptors"]
+        return _MapFile(self.f, approx)
 
     def __exit__(self, *exc):
         if self.f is not None:
@@ -349,14 +363,14 @@ Examples:
             raise CRPlaceError(f"{input_path}: no queries")
         check_compatible(m.attrs, q.attrs, map_path, input_path, allow_mismatch)
         k = _clamp_k(top_k, len(m), map_path)
-        myaw = m.yaw_signatures
         qyaw = q.yaw_signatures
-        if myaw is not None and qyaw is not None and myaw.shape[1:] != qyaw.shape[1:]:
-            warn(f"yaw signatures of {input_path} and {map_path} differ in shape; no headings")
-            myaw = qyaw = None
-        with _exact_rows(map_path, iinfo) as rows:
+        with _open_map_rows(map_path, iinfo, always=qyaw is not None) as f:
+            myaw = f["yaw_signatures"] if f is not None and "yaw_signatures" in f else None
+            if myaw is not None and qyaw is not None and myaw.shape[1:] != qyaw.shape[1:]:
+                warn(f"yaw signatures of {input_path} and {map_path} differ in shape; no headings")
+                myaw = None
             res = retrieve(index, m.xy, q.descriptors, k, query_xy=q.xy, map_yaw=myaw, query_yaw=qyaw,
-                           params=iinfo["search"], exact_rows=rows)
+                           params=iinfo["search"], exact_rows=f["descriptors"] if f is not None and f.approximate else None)
         recs = matches_to_records(res, q.sample_tokens, m.sample_tokens, m.xy, q.xy)
         if out:
             _write_results(out, recs)
@@ -413,9 +427,9 @@ Examples:
             warn(f"Recall@{k} asked but the map {map_path} has {len(m)} entries; using top-{len(m)}")
             k = len(m)
         dist, idx = top_k(index, q.descriptors, k, iinfo["search"])
-        with _exact_rows(map_path, iinfo) as rows:
-            if rows is not None:
-                dist, idx = rerank_exact(rows, q.descriptors, dist, idx)
+        with _open_map_rows(map_path, iinfo) as f:
+            if f is not None:
+                dist, idx = rerank_exact(f["descriptors"], q.descriptors, dist, idx)
         pos = has_positive(q.xy, m.xy, radius)
         res = evaluate(q.xy, m.xy, idx, dist, radius, ns, q.conditions, by_condition, positives=pos)
         curve = res.pop("curve")

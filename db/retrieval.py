@@ -110,13 +110,19 @@ def retrieve(index, map_xy: np.ndarray, query_descriptors: np.ndarray, k: int, q
             metric = np.where(known[:, None] & (idx >= 0), d, np.nan)
     heading = None
     if map_yaw is not None and query_yaw is not None and q:
-        fn = yaw_fn or relative_heading
-        heading = np.full(idx.shape, np.nan)
-        for j in range(idx.shape[1]):
-            ok = idx[:, j] >= 0
-            if ok.any():
-                rows = idx[ok, j]
-                heading[ok, j] = np.asarray(fn(np.asarray(query_yaw)[ok], np.asarray(map_yaw)[rows]), np.float64)
+        # only the matched rows are read (map_yaw may be an h5py dataset of a large map)
+        valid = idx >= 0
+        rows = np.unique(idx[valid])
+        if len(rows):
+            block = np.asarray(map_yaw[rows] if isinstance(map_yaw, np.ndarray) else map_yaw[rows.tolist()])
+            pos = np.searchsorted(rows, np.where(valid, idx, rows[0]))
+            fn = yaw_fn or relative_heading
+            qy = np.asarray(query_yaw)
+            heading = np.full(idx.shape, np.nan)
+            for j in range(idx.shape[1]):
+                ok = valid[:, j]
+                if ok.any():
+                    heading[ok, j] = np.asarray(fn(qy[ok], block[pos[ok, j]]), np.float64)
     return Matches(indices=idx, distances=dist, metric=metric, heading=heading)
 
 

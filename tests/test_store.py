@@ -174,3 +174,12 @@ def test_truncated_corrupted_nan_and_foreign_files_are_rejected_with_their_name(
     with pytest.raises(FileNotFoundError):
         load(tmp_path / "missing.h5")
     load(good)  # the original is still fine
+
+
+def test_db_does_not_import_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys, db.store, db.index, db.metrics, db.retrieval, db.plots; "
+            "sys.exit(1 if 'torch' in sys.modules else 0)")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
