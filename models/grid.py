@@ -1,7 +1,9 @@
 """The BEV grid shared by every stream, BAMG and the descriptor head.
 
 Convention (used everywhere in the project):
-- points are in the LIDAR_TOP frame of the sample's key frame: x forward, y left, z up;
+- points are in the LIDAR_TOP frame of the sample's key frame (z up; on the nuScenes car the
+  LiDAR's x axis points to the right and y forward, as its calibration says — nothing here assumes
+  which way the car faces);
 - a BEV tensor is `[B, C, NX, NY]`, element `[b, c, ix, iy]` covers
   x in [-R + ix * cell, -R + (ix + 1) * cell) and y in [-R + iy * cell, -R + (iy + 1) * cell),
   with R = `half_range` (51.2 m in the paper). The ego (LiDAR origin) sits at the grid centre.

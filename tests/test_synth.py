@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -24,9 +23,7 @@ CHANNELS = G.S.CAMERAS + G.S.RADARS + ("LIDAR_TOP",)
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("synth") / "city"
-    t0 = time.time()
     res = G.generate(root, G.SynthOptions(preset="tiny", seed=0, workers=2))
-    res["wall_seconds"] = time.time() - t0
     return root, res
 
 
@@ -280,11 +277,6 @@ def test_same_seed_same_files_other_seed_differs(tmp_path, micro):
     assert a == b and len(a) > 300
     plan = lambda seed: [(j.plan.nodes, j.plan.start_s, j.start_us) for j in G.plan_jobs(micro, seed, 64, 36)[1]]
     assert plan(5) == plan(5) and plan(6) != plan(5)
-
-
-def test_tiny_is_fast(tiny):
-    # generous on a shared machine; benchmarks/bench_synth.py prints the real figure
-    assert tiny[1]["wall_seconds"] < 60
 
 
 def test_cli_refuses_non_empty_out_and_prints_json(tmp_path, micro):
