@@ -137,6 +137,9 @@ def build_from_npz(npz: str, out: str, index: str = "flat", shard=None, model: s
         raise CRPlaceError(f"{npz}: poses must be N x 7, N x 3 or N x 2, got shape {tuple(pshape)}")
     yaw = arrs.get("yaw_signatures")
     rows = shard_rows(n, shard)
+    from db.index import check_factory
+
+    check_factory(index, rows.stop - rows.start, dim)
     attrs = {"model": model or "external", "dataset": os.path.abspath(npz), "source": "npz"}
     if shard:
         attrs["shard"] = f"{shard[0]}/{shard[1]}"

@@ -106,6 +106,9 @@ def encode_tokens_to_file(model, sha: str, checkpoint: str, cache, tokens: list,
         first = tokens[:batch_size]
         pending = (first, *encode_batch(model, cache.batch(first), device))
         layout = (pending[1].shape[1], None if pending[2] is None else tuple(pending[2].shape[1:]))
+    from db.index import check_factory
+
+    check_factory(index, len(tokens), layout[0])
     with DescriptorWriter(out, layout[0], attrs, yaw_shape=layout[1]) as w:
         if w.resumed:
             info(f"resuming {w.partial}: {w.resumed} of {len(tokens)} samples already encoded")

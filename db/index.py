@@ -11,9 +11,11 @@ factory does not match is stale and is rebuilt (and stored again when the file i
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import sys
 
 import h5py
 import numpy as np
@@ -83,22 +85,43 @@ def _pq_m(dim: int) -> int:
     return 2 if dim % 2 == 0 else 1
 
 
+def _faiss_msg(e: Exception) -> str:
+    """The useful part of a FAISS exception, on one line."""
+    msg = " ".join(str(e).split())
+    if "Error: " in msg:
+        msg = msg.split("Error: ", 2)[-1]
+    elif msg.startswith("Error in ") and ": " in msg:
+        msg = msg.rsplit(": ", 1)[-1]
+    return msg[:160]
+
+
 def new_index(factory: str, dim: int):
     faiss = _faiss()
     try:
         index = faiss.index_factory(int(dim), factory, faiss.METRIC_L2)
     except (RuntimeError, ValueError) as e:
-        first = str(e).strip().splitlines()[-1] if str(e).strip() else ""
-        raise DBError(f"invalid FAISS index factory string {factory!r} for dim {dim} ({first[:120]})") from None
+        raise DBError(f"invalid FAISS index factory string {factory!r} for dim {dim} ({_faiss_msg(e)})") from None
     # Polysemous training (on by default for IVFPQ) only serves Hamming-filtered search, which
     # we do not use, and costs seconds even on tiny sets.
     try:
         ivf = faiss.downcast_index(faiss.extract_index_ivf(index))
         if hasattr(ivf, "do_polysemous_training"):
             ivf.do_polysemous_training = False
+        # small maps train on fewer points than FAISS likes; that is fine, but its warnings
+        # (printed straight to stderr) are not: quiet them.
+        ivf.cp.min_points_per_centroid = 1
+        if hasattr(ivf, "pq"):
+            ivf.pq.cp.min_points_per_centroid = 1
     except RuntimeError:
         pass
     return index
+
+
+def check_factory(kind: str, n: int, dim: int) -> str:
+    """Resolve `kind` and make sure FAISS accepts it for this dim (before any work is done)."""
+    fac, _ = resolve_factory(kind, n, dim)
+    new_index(fac, dim)
+    return fac
 
 
 def apply_search_params(index, params: dict, k: int = 1) -> None:
@@ -144,12 +167,38 @@ def build_index(descriptors: np.ndarray, factory: str = "Flat", threads: int | N
     return index
 
 
+@contextlib.contextmanager
+def _quiet_native_stderr():
+    """Silence FAISS's C++ training warnings (written straight to fd 2); errors still raise.
+
+    Set CRPLACE_FAISS_VERBOSE=1 to see them.
+    """
+    if os.environ.get("CRPLACE_FAISS_VERBOSE"):
+        yield
+        return
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError, AttributeError):
+        yield
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
 def _train(index, sample: np.ndarray, factory: str) -> None:
     try:
-        index.train(np.ascontiguousarray(sample, dtype=np.float32))
+        with _quiet_native_stderr():
+            index.train(np.ascontiguousarray(sample, dtype=np.float32))
     except RuntimeError as e:
         raise DBError(f"cannot train index {factory!r} on {len(sample)} descriptors "
-                      f"({str(e).strip().splitlines()[-1][:120]}); use --index flat or a smaller factory") from None
+                      f"({_faiss_msg(e)}); use --index flat or a smaller factory") from None
 
 
 def build_from_file(f: h5py.File, path: str, factory: str, threads: int | None = None,

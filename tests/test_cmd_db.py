@@ -173,7 +173,8 @@ def test_index_kinds_from_the_cli(tmp_path):
         top = [json.loads(x)["matches"][0]["token"] for x in r.stdout.splitlines()]
         assert np.mean([t == f"m{i:04d}" for i, t in enumerate(top)]) > 0.9  # each finds itself
     r = run("build-db", "--from-npz", tmp_path / "a.npz", "-o", tmp_path / "bad.h5", "--index", "Bogus12")
-    assert r.exit_code == 1 and "factory" in r.stderr and not (tmp_path / "bad.h5").exists()
+    assert r.exit_code == 1 and "factory" in r.stderr and "Bogus12" in r.stderr
+    assert not (tmp_path / "bad.h5").exists() and not (tmp_path / "bad.h5.partial").exists()  # checked before any work
 
 
 # --- the encoding path: a real (tiny) model over a real (tiny) cache and dataroot ---------------
