@@ -37,6 +37,11 @@ def parse_set_options(items) -> dict:
 
 
 def register(group) -> None:
+    register_train(group)
+    register_demo(group)
+
+
+def register_train(group) -> None:
     @command(group, "train", help="Train a CRPlace model (or a baseline) on a preprocess cache.\n\n"
              "Default is the paper's recipe (DESIGN §7): triplet loss m=0.1, best positive within 9 m, "
              "k=10 hard negatives beyond 18 m mined from descriptors cached each epoch (--mining cached), "
@@ -82,3 +87,46 @@ def register(group) -> None:
         else:
             b = summary["best"]
             click.echo(f"best epoch {b['epoch']}: val R@1 {b['val_r1']:.3f}  R@5 {b['val_r5']:.3f}  R@10 {b['val_r10']:.3f}  -> {summary['best_checkpoint']}")
+
+
+DEMO_EPILOG = """\b
+Examples:
+  crplace demo                          # everything under ./demo-work
+  crplace demo --workdir /tmp/crp --epochs 8
+  crplace demo --json | jq .eval.recall
+Then go on with the files it leaves:
+  crplace query demo-work/map.h5 demo-work/queries.h5 --top-k 3
+  crplace eval demo-work/map.h5 demo-work/queries.h5 --by-condition
+"""
+
+
+def register_demo(group) -> None:
+    @command(group, "demo", help="Run the whole pipeline on the synthetic demo city, in about 10 minutes on 2 CPU cores.\n\n"
+             "Generates the `demo` city (crplace synth), preprocesses it, trains the small CRPlace model "
+             "(in-batch mining, the CPU budget), builds the map database from the database set, encodes the "
+             "test queries, prints a few query results and the evaluation table with rain and night rows. "
+             "Leaves DIR/map.h5, DIR/queries.h5, DIR/run/best.pt, DIR/eval.json (the `crplace eval --json` "
+             "output) and DIR/pr.png. A rerun reuses every finished step.", epilog=DEMO_EPILOG)
+    @click.option("--workdir", default="demo-work", show_default=True, type=click.Path(file_okay=False), help="Where everything goes.")
+    @click.option("--epochs", default=None, type=click.IntRange(1), help="Training epochs (default: the demo's budget).")
+    @click.option("--model", default="crplace", show_default=True, help="Variant to train.")
+    @click.option("--seed", default=0, show_default=True, type=int)
+    @click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda"]))
+    @click.option("--json", "as_json", is_flag=True, help="Print the summary (paths, metrics, timings) as JSON.")
+    def demo_cmd(workdir, epochs, model, seed, device, as_json):
+        from .cmd_db import print_eval_table, print_query_table
+        from .demo import DemoConfig, run_demo
+
+        cfg = DemoConfig(workdir=workdir, model=model, seed=seed, device=device)
+        if epochs:
+            cfg.epochs = epochs
+        res = run_demo(cfg, progress=progress, log=info)
+        if as_json:
+            emit_json(res)
+            return
+        print_query_table(res["queries"])
+        print_eval_table(res["eval"], [1, 5, 10], res["model"], 9.0)
+        p = res["paths"]
+        click.echo(f"PR curve: {p['pr_png']}")
+        click.echo("files: " + ", ".join(p[k] for k in ("map", "queries", "checkpoint", "eval", "pr_csv", "query_results")))
+        click.echo("timings [s]: " + ", ".join(f"{k} {v}" for k, v in res["seconds"].items()))

@@ -148,7 +148,7 @@ def encode_cache(cache_path: str, out: str, checkpoint: str, set_name: str = "da
                  dataset: str | None = None) -> str:
     """Encode one split set (or, with `scenes`, those scenes' samples of every set) of a cache."""
     from .cache import SampleCache
-    from .cmd_db import shard_rows
+    from .dbfiles import shard_rows
 
     _set_threads(threads)
     dev = resolve_device(device)

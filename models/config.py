@@ -111,7 +111,7 @@ PRESETS: dict[str, ModelConfig] = {
     "paper": ModelConfig(),
     # CPU-sized: 1.6 m cells over +-51.2 m (64x64), ResNet-18, 2-m depth bins, 2 BSF blocks.
     "small": ModelConfig(
-        image_size=(96, 256), backbone="resnet18", fpn_channels=64, dbound=(1.0, 61.0, 2.0),
+        image_size=(64, 192), backbone="resnet18", fpn_channels=64, dbound=(1.0, 61.0, 2.0),
         context_channels=32, camera_bev_cell=0.8, bev_downsample=2, bev_channels=32,
         pillar_channels=32, bsf_blocks=2, attn_heads=4, attn_points=4, polar_rings=24, polar_sectors=60,
         dft_crop=16, netvlad_clusters=16,

@@ -1,0 +1,102 @@
+"""`crplace demo`: the whole pipeline on the synthetic `demo` city, one step after another.
+
+synth -> preprocess -> train (small CRPlace) -> build-db (database set) -> encode the test queries
+-> a few queries -> eval with rain/night rows and the PR curve. Each step is skipped when its
+output is already complete, so a rerun (or a run after an interruption) reuses finished work.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass
+class DemoConfig:
+    workdir: str = "demo-work"
+    seed: int = 0
+    synth_preset: str = "demo"
+    model: str = "crplace"
+    preset: str = "small"
+    epochs: int = 4
+    batch_size: int = 8
+    mining: str = "inbatch"      # the CPU budget; `crplace train --mining cached` is the paper's
+    max_queries: int | None = None
+    workers: int = 2
+    device: str = "auto"
+    show_queries: int = 5
+    overrides: dict = field(default_factory=dict)
+
+
+def paths(workdir) -> dict:
+    w = Path(workdir)
+    return {"city": w / "city", "cache": w / "cache", "run": w / "run", "checkpoint": w / "run" / "best.pt",
+            "map": w / "map.h5", "queries": w / "queries.h5", "eval": w / "eval.json", "pr_png": w / "pr.png",
+            "pr_csv": w / "pr.csv", "query_results": w / "query_results.jsonl"}
+
+
+def _train_finished(run: Path, epochs: int) -> bool:
+    import csv
+
+    metrics = run / "metrics.csv"
+    if not (metrics.exists() and (run / "best.pt").exists()):
+        return False
+    rows = list(csv.DictReader(open(metrics)))
+    return bool(rows) and int(rows[-1]["epoch"]) >= epochs
+
+
+def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
+    """Run (or resume) every step; returns {"paths", "eval", "queries", "seconds"}."""
+    import models
+
+    from .encode import encode_cache
+    from .evaluate import evaluate_files, query_files
+    from .preprocess import PreprocessConfig, preprocess
+    from .synth.generate import SynthOptions, generate
+    from .train import TrainConfig, train
+
+    p = paths(cfg.workdir)
+    Path(cfg.workdir).mkdir(parents=True, exist_ok=True)
+    version = "v1.0-mini"
+    times = {}
+    image_size = tuple(models.config_for(cfg.model, cfg.preset, **cfg.overrides).image_size)
+
+    def step(name, done, fn):
+        t0 = time.time()
+        if done():
+            log(f"[{name}] up to date, reusing")
+        else:
+            log(f"[{name}] ...")
+            fn()
+        times[name] = round(time.time() - t0, 1)
+
+    step("synth", lambda: (p["city"] / version / "scene.json").exists(),
+         lambda: generate(p["city"], SynthOptions(preset=cfg.synth_preset, seed=cfg.seed, version=version,
+                                                  workers=cfg.workers, overwrite=True), progress=progress))
+    step("preprocess", lambda: (p["cache"] / "split.json").exists(),
+         lambda: preprocess(p["city"], [version], p["cache"], PreprocessConfig(image_size=image_size),
+                            workers=cfg.workers, progress=progress))
+    tcfg = TrainConfig(model=cfg.model, preset=cfg.preset, overrides=dict(cfg.overrides), epochs=cfg.epochs,
+                       batch_size=cfg.batch_size, mining=cfg.mining, max_queries=cfg.max_queries, seed=cfg.seed,
+                       device=cfg.device)
+    step("train", lambda: _train_finished(p["run"], cfg.epochs),
+         lambda: train(p["cache"], p["run"], tcfg, resume=(p["run"] / "last.pt").exists(), progress=progress, log=log))
+    step("build-db", lambda: p["map"].exists(),
+         lambda: encode_cache(str(p["cache"]), str(p["map"]), str(p["checkpoint"]), "database", device=cfg.device))
+    step("encode queries", lambda: p["queries"].exists(),
+         lambda: encode_cache(str(p["cache"]), str(p["queries"]), str(p["checkpoint"]), "test", device=cfg.device))
+    t0 = time.time()
+    recs = query_files(str(p["map"]), str(p["queries"]), top_k=5)
+    with open(p["query_results"], "w") as f:
+        for r in recs:
+            f.write(json.dumps(r) + "\n")
+    res = evaluate_files(str(p["map"]), str(p["queries"]), by_condition=True, pr_png=str(p["pr_png"]), pr_csv=str(p["pr_csv"]))
+    model_name = res.pop("model")  # eval.json is exactly `crplace eval --json`
+    tmp = str(p["eval"]) + ".partial"
+    with open(tmp, "w") as f:
+        json.dump(res, f, indent=2)
+    os.replace(tmp, p["eval"])
+    times["query+eval"] = round(time.time() - t0, 1)
+    return {"paths": {k: str(v) for k, v in p.items()}, "model": model_name, "eval": res, "queries": recs[: cfg.show_queries], "seconds": times}

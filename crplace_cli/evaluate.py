@@ -1,0 +1,201 @@
+"""Query and evaluation steps: a map file + queries (descriptor file, cache or dataroot) -> results.
+
+`query_files` gives the top-k matches per query (token, descriptor distance, position, metric
+distance, relative heading); `evaluate_files` gives the DESIGN §8 metrics (Recall@N, PR curve,
+max F1, AP) and writes the PR plot/CSV. Both encode a cache or dataroot on the fly with the
+checkpoint recorded in the map.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+
+from .common import info, warn
+from .errors import CRPlaceError
+
+
+def resolve_descriptors(input_path: str, set_name: str | None, checkpoint: str | None, map_attrs: dict | None,
+                        tmpdir: str, *, version: str | None = None, scenes=(), device: str = "auto",
+                        batch_size: int = 8, threads: int | None = None) -> str:
+    """Path of a descriptor file for INPUT, encoding a cache or dataroot when needed."""
+    from db.store import is_descriptor_file
+
+    if is_descriptor_file(input_path):
+        return input_path
+    if not os.path.exists(input_path):
+        if os.path.exists(input_path + ".partial"):
+            from db.store import open_descriptors
+
+            open_descriptors(input_path)  # raises the one-line "incomplete" error
+        raise FileNotFoundError(2, "no such file or directory", input_path)
+    if os.path.isfile(input_path):
+        from db.store import open_descriptors
+
+        open_descriptors(input_path)  # raises "not a readable/descriptor file"
+    ckpt = checkpoint or (map_attrs or {}).get("checkpoint")
+    if not ckpt:
+        raise CRPlaceError(f"{input_path}: is not a descriptor file; encoding it needs --checkpoint "
+                           "(the map records none)")
+    if not os.path.exists(ckpt):
+        raise CRPlaceError(f"{ckpt}: checkpoint not found (the one recorded in the map; pass --checkpoint)")
+    from . import encode
+
+    out = os.path.join(tmpdir, "queries.h5")
+    encode.encode_input(input_path, out, ckpt, set_name=set_name, version=version, scenes=scenes,
+                        device=device, batch_size=batch_size, threads=threads)
+    return out
+
+
+def check_compatible(map_attrs: dict, q_attrs: dict, map_path: str, q_path: str, allow_mismatch: bool) -> None:
+    from db.store import identity_mismatch
+
+    if int(map_attrs.get("dim", -1)) != int(q_attrs.get("dim", -2)):
+        raise CRPlaceError(f"{q_path}: descriptor dimension {q_attrs.get('dim')} does not match the map "
+                           f"{map_path} ({map_attrs.get('dim')})")
+    diff = [k for k in identity_mismatch(map_attrs, q_attrs) if k != "dim"]
+    if diff:
+        what = ", ".join(f"{k} {str(q_attrs.get(k, ''))[:16] or '-'} vs {str(map_attrs.get(k, ''))[:16] or '-'}"
+                         for k in diff if k != "config") or "config"
+        if "config" in diff and "config" not in what:
+            what += ", config"
+        msg = f"{q_path}: encoded with a different model than {map_path} ({what})"
+        if not allow_mismatch:
+            raise CRPlaceError(msg + "; pass --allow-mismatch to compare anyway")
+        warn(msg)
+
+
+def _open_map(map_path: str, threads):
+    from db.index import load_index
+    from db.store import load
+
+    m = load(map_path, descriptors=False, yaw=False)
+    if len(m) == 0:
+        raise CRPlaceError(f"{map_path}: the map is empty")
+    index, iinfo = load_index(map_path, threads=threads)
+    if iinfo["rebuilt"]:
+        warn(f"{map_path}: index {iinfo['factory']} was {iinfo['reason']}; rebuilt"
+             + (" and stored" if iinfo["saved"] else " (file not writable; not stored)"))
+    return m, index, iinfo
+
+
+class _MapFile:
+    """The open map file (h5py) with `.approximate` set when its index gives approximate distances."""
+
+    def __init__(self, f, approximate: bool):
+        self._f, self.approximate = f, approximate
+
+    def __getitem__(self, k):
+        return self._f[k]
+
+    def __contains__(self, k):
+        return k in self._f
+
+
+class _open_map_rows:
+    """Context: the open map when needed (approximate index, or `always`), else None."""
+
+    def __init__(self, map_path: str, iinfo: dict, always: bool = False):
+        self.path, self.iinfo, self.always, self.f = map_path, iinfo, always, None
+
+    def __enter__(self):
+        from db.retrieval import is_approximate
+        from db.store import open_descriptors
+
+        approx = is_approximate(self.iinfo.get("factory", ""))
+        if not approx and not self.always:
+            return None
+        self.f = open_descriptors(self.path)
+        return _MapFile(self.f, approx)
+
+    def __exit__(self, *exc):
+        if self.f is not None:
+            self.f.close()
+
+
+def _clamp_k(k: int, n: int, map_path: str) -> int:
+    if k < 1:
+        raise CRPlaceError(f"--top-k must be >= 1, got {k}")
+    if k > n:
+        warn(f"top-k {k} is larger than the map {map_path} ({n} entries); using {n}")
+        return n
+    return k
+
+
+def _load_queries(input_path, set_name, checkpoint, map_attrs, *, yaw: bool, **encode_kw):
+    from db.store import load
+
+    with tempfile.TemporaryDirectory(prefix="crplace-q-") as tmp:
+        qpath = resolve_descriptors(input_path, set_name, checkpoint, map_attrs, tmp, **encode_kw)
+        q = load(qpath, yaw=yaw)
+    if len(q) == 0:
+        raise CRPlaceError(f"{input_path}: no queries")
+    return q
+
+
+def query_files(map_path: str, input_path: str, top_k: int = 10, *, set_name: str = "test", checkpoint=None,
+                version=None, scenes=(), device: str = "auto", batch_size: int = 8, threads=None,
+                allow_mismatch: bool = False) -> list[dict]:
+    """Top-k matches of every query as records (see `db.retrieval.matches_to_records`)."""
+    from db.retrieval import matches_to_records, retrieve
+
+    m, index, iinfo = _open_map(map_path, threads)
+    q = _load_queries(input_path, set_name, checkpoint, m.attrs, yaw=True, version=version, scenes=scenes,
+                      device=device, batch_size=batch_size, threads=threads)
+    check_compatible(m.attrs, q.attrs, map_path, input_path, allow_mismatch)
+    k = _clamp_k(top_k, len(m), map_path)
+    qyaw = q.yaw_signatures
+    with _open_map_rows(map_path, iinfo, always=qyaw is not None) as f:
+        myaw = f["yaw_signatures"] if f is not None and "yaw_signatures" in f else None
+        if myaw is not None and qyaw is not None and myaw.shape[1:] != qyaw.shape[1:]:
+            warn(f"yaw signatures of {input_path} and {map_path} differ in shape; no headings")
+            myaw = None
+        res = retrieve(index, m.xy, q.descriptors, k, query_xy=q.xy, map_yaw=myaw, query_yaw=qyaw,
+                       params=iinfo["search"], exact_rows=f["descriptors"] if f is not None and f.approximate else None)
+    return matches_to_records(res, q.sample_tokens, m.sample_tokens, m.xy, q.xy)
+
+
+def evaluate_files(map_path: str, queries_path: str, radius: float = 9.0, recall_ns=(1, 5, 10), *,
+                   by_condition: bool = False, pr_png=None, pr_csv=None, set_name: str = "test", checkpoint=None,
+                   device: str = "auto", threads=None, allow_mismatch: bool = False) -> dict:
+    """The `crplace eval --json` dict: queries, no_positive, recall {N: fraction}, max_f1, ap, conditions
+    (plus `model`); writes the PR curve to `pr_png` / `pr_csv` when given."""
+    from db.metrics import evaluate, has_positive
+    from db.retrieval import rerank_exact, top_k
+
+    ns = [int(n) for n in recall_ns]
+    if radius <= 0:
+        raise CRPlaceError(f"--radius must be positive, got {radius}")
+    m, index, iinfo = _open_map(map_path, threads)
+    q = _load_queries(queries_path, set_name, checkpoint, m.attrs, yaw=False, device=device, threads=threads)
+    check_compatible(m.attrs, q.attrs, map_path, queries_path, allow_mismatch)
+    if not m.has_poses().all():
+        raise CRPlaceError(f"{map_path}: {int((~m.has_poses()).sum())} map entries have no pose; cannot evaluate")
+    if not q.has_poses().all():
+        raise CRPlaceError(f"{queries_path}: {int((~q.has_poses()).sum())} queries have no pose; cannot evaluate")
+    k = max(ns)
+    if k > len(m):
+        warn(f"Recall@{k} asked but the map {map_path} has {len(m)} entries; using top-{len(m)}")
+        k = len(m)
+    dist, idx = top_k(index, q.descriptors, k, iinfo["search"])
+    with _open_map_rows(map_path, iinfo) as f:
+        if f is not None:
+            dist, idx = rerank_exact(f["descriptors"], q.descriptors, dist, idx)
+    pos = has_positive(q.xy, m.xy, radius)
+    res = evaluate(q.xy, m.xy, idx, dist, radius, ns, q.conditions, by_condition, positives=pos)
+    curve = res.pop("curve")
+    model = m.attrs.get("model") or "model"
+    if pr_csv:
+        from db.plots import write_pr_csv
+
+        write_pr_csv(pr_csv, curve)
+        info(f"wrote {pr_csv}: {len(curve['threshold'])} points")
+    if pr_png:
+        from db.plots import plot_pr
+
+        plot_pr(pr_png, {os.path.basename(queries_path): curve}, title=f"PR (top-1, d <= {radius:g} m): {model}")
+        info(f"wrote {pr_png}")
+    if res["no_positive"]:
+        warn(f"{res['no_positive']} of {res['queries']} queries have no map entry within {radius:g} m "
+             "(they count as misses)")
+    return {"queries": res["queries"], "no_positive": res["no_positive"], "recall": res["recall"],
+            "max_f1": res["max_f1"], "ap": res["ap"], "conditions": res["conditions"], "model": model}
