@@ -181,3 +181,17 @@ def test_missing_data_file_and_unknown_token(copy_root, ds):
     one_line_error(lambda: read_radar_pcd(ds2.path(sd)), r"RADAR_FRONT__\d+\.pcd: file not found")
     one_line_error(lambda: ds.get("sample", "0" * 32), "sample.json: no record with token")
     one_line_error(lambda: ds.get("nosuchtable", "x"), "no table named 'nosuchtable'")
+
+
+def test_full_size_jpeg_decoded_in_draft_mode_keeps_geometry(tmp_path):
+    """1600x900 -> 256x704 decodes at half size (JPEG draft); a block still lands where img_aug says."""
+    src = np.zeros((900, 1600, 3), np.uint8)
+    src[600:700, 500:900] = 255
+    Image.fromarray(src).save(tmp_path / "big.jpg", quality=95)
+    img, aug = load_camera_image(tmp_path / "big.jpg", out_hw=(256, 704))
+    np.testing.assert_allclose(aug, img_aug_matrix((900, 1600), (256, 704)))
+    u0, v0, _ = aug @ [500, 600, 1]
+    u1, v1, _ = aug @ [900, 700, 1]
+    rows, cols = np.nonzero(img[..., 0] > 128)
+    assert abs(rows.min() - v0) <= 1 and abs(rows.max() + 1 - v1) <= 1
+    assert abs(cols.min() - u0) <= 1 and abs(cols.max() + 1 - u1) <= 1

@@ -35,9 +35,11 @@ def img_aug_matrix(src_hw, out_hw=(256, 704)) -> np.ndarray:
     return np.array([[scale, 0.0, -left], [0.0, scale, -top], [0.0, 0.0, 1.0]])
 
 
-def resize_crop(img: Image.Image, out_hw=(256, 704)) -> tuple[np.ndarray, np.ndarray]:
-    """(uint8 HxWx3 array at out_hw, img_aug 3x3) of a PIL image."""
-    src_hw = (img.height, img.width)
+def resize_crop(img: Image.Image, out_hw=(256, 704), src_hw=None) -> tuple[np.ndarray, np.ndarray]:
+    """(uint8 HxWx3 array at out_hw, img_aug 3x3) of a PIL image.
+
+    `src_hw`: the size of the original image when `img` was decoded smaller (JPEG draft mode)."""
+    src_hw = src_hw or (img.height, img.width)
     _, (new_h, new_w), (top, left) = resize_crop_params(src_hw, out_hw)
     out_h, out_w = out_hw
     img = img.convert("RGB").resize((new_w, new_h), Image.BICUBIC)
@@ -50,10 +52,15 @@ def load_camera_image(path, out_hw=(256, 704)) -> tuple[np.ndarray, np.ndarray]:
     buf = read_bytes(path)
     try:
         img = Image.open(io.BytesIO(buf))
+        src_hw = (img.height, img.width)
+        _, (new_h, new_w), _ = resize_crop_params(src_hw, out_hw)
+        # JPEG draft mode: the decoder scales by 1/2, 1/4 or 1/8 in the DCT while staying at least
+        # as large as the resize target; 1600x900 -> 768x432 decodes at 800x450, ~3x faster.
+        img.draft("RGB", (new_w, new_h))
         img.load()
     except Exception as e:  # PIL raises several types for broken files
         raise CRPlaceError(f"{path}: not a readable image ({type(e).__name__}: {e})") from None
-    return resize_crop(img, out_hw)
+    return resize_crop(img, out_hw, src_hw)
 
 
 def image_size(path) -> tuple[int, int]:
