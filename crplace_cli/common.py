@@ -12,6 +12,7 @@ import contextlib
 import functools
 import json
 import os
+import re
 import sys
 import traceback
 
@@ -39,7 +40,9 @@ def stderr_console() -> Console:
 
 def user_error_types() -> tuple:
     """Exception types that are the user's to fix (one line, exit 1)."""
-    types = [CRPlaceError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError]
+    # Any OSError (missing file, permissions, full disk, a file where a folder is expected, an
+    # unreadable HDF5) is about the user's files or machine, not a bug in crplace.
+    types = [CRPlaceError, OSError]
     try:
         from db import DBError
 
@@ -53,6 +56,20 @@ def user_error_types() -> tuple:
     except ImportError:  # pragma: no cover
         pass
     return tuple(types)
+
+
+def user_error_message(e: BaseException) -> str:
+    """One line for a user error: `FILE: problem` for OSErrors (no `[Errno N]`, no repr quotes)."""
+    if isinstance(e, OSError) and e.filename is not None:
+        name = os.fspath(e.filename)
+        why = e.strerror or str(e)
+        if isinstance(e, FileExistsError) and os.path.exists(name) and not os.path.isdir(name):
+            why = "exists and is not a directory"
+        return f"{name}: {why}" + (f" -> {os.fspath(e.filename2)}" if e.filename2 is not None else "")
+    msg = str(e)
+    if isinstance(e, OSError):
+        msg = re.sub(r"^\[Errno -?\d+\]\s*", "", msg)
+    return " ".join(msg.split()) or type(e).__name__
 
 
 def info(msg: str) -> None:
@@ -167,16 +184,14 @@ def handle_errors(f):
         except user_error_types() as e:
             if _state()["debug"]:
                 traceback.print_exc()
-            msg = str(e)
-            if isinstance(e, OSError) and e.filename and e.filename not in msg:
-                msg = f"{e.filename}: {e.strerror or msg}"
+            msg = user_error_message(e)
             _stderr.print(f"crplace: error: {msg}", markup=False, style="red")
             sys.exit(1)
         except Exception as e:  # a bug: still one line unless --debug
             if _state()["debug"]:
                 traceback.print_exc()
             else:
-                _stderr.print(f"crplace: internal error: {type(e).__name__}: {e} (rerun with --debug for the traceback)", markup=False, style="red")
+                _stderr.print(f"crplace: internal error: {type(e).__name__}: {' '.join(str(e).split())} (rerun with --debug for the traceback)", markup=False, style="red")
             sys.exit(1)
 
     return wrapper

@@ -71,6 +71,46 @@ def test_unexpected_error_is_one_line_without_debug():
     assert "RuntimeError: boom" in r.output and "--debug" in r.output
 
 
+def _oserror_group(exc_factory):
+    @click.group()
+    def g():
+        pass
+
+    @command(g, "io")
+    def io():
+        raise exc_factory()
+
+    return g
+
+
+def test_os_errors_are_one_line_user_errors_naming_the_file(tmp_path):
+    import errno
+    import os
+
+    afile = tmp_path / "afile"
+    afile.write_text("")
+
+    def makedirs_under_a_file():
+        os.makedirs(afile, exist_ok=True)
+
+    cases = [
+        (lambda: FileNotFoundError(errno.ENOENT, "no such checkpoint", "run/x.pt"), "crplace: error: run/x.pt: no such checkpoint"),
+        (lambda: OSError("Unable to open file\n(truncated file: eof = 5)"), "crplace: error: Unable to open file (truncated file: eof = 5)"),
+        (lambda: OSError(errno.ENOSPC, "No space left on device", "/out/map.h5"), "crplace: error: /out/map.h5: No space left on device"),
+    ]
+    try:
+        makedirs_under_a_file()
+    except FileExistsError as e:
+        cases.append((lambda e=e: e, f"crplace: error: {afile}: exists and is not a directory"))
+    else:  # pragma: no cover
+        raise AssertionError("makedirs on a file did not fail")
+    for factory, want in cases:
+        r = CliRunner().invoke(_oserror_group(factory), ["io"])
+        assert r.exit_code == 1, r.output
+        lines = [l for l in r.output.splitlines() if l.strip()]
+        assert lines == [want]
+
+
 def test_ci_runs_the_readme_test_command():
     readme = (ROOT / "README.md").read_text()
     block = re.search(r"## Quick start.*?```bash\n(.*?)```", readme, re.S).group(1).strip().splitlines()
