@@ -6,7 +6,7 @@ import os
 
 import click
 
-from .common import command, emit_json, info, progress, warn
+from .common import check_writable, command, emit_json, info, progress, warn
 from .errors import CRPlaceError
 
 PREPROCESS_EPILOG = """\b
@@ -57,6 +57,7 @@ def register(group) -> None:
         from .preprocess import PreprocessConfig, preprocess
         from .split import SplitParams
 
+        check_writable(os.path.join(out_dir, "samples.h5"), "cache")
         cfg = PreprocessConfig(sweeps=sweeps, image_size=image_size, split=SplitParams(location=location))
         res = preprocess(dataroot, list(versions), out_dir, cfg, workers=workers, skip_bad=skip_bad, progress=progress)
         for token, err in res["skipped"]:

@@ -10,7 +10,7 @@ import os
 
 import click
 
-from .common import command, emit_json, info
+from .common import check_writable, command, emit_json, info
 from .dbfiles import build_from_npz, merge_files, parse_shard
 from .errors import CRPlaceError
 from .evaluate import evaluate_files, query_files
@@ -97,6 +97,7 @@ A rerun of an interrupted build resumes it (OUT.partial).""")
         from db.store import describe
 
         sh = parse_shard(shard)
+        check_writable(out, "descriptor file")
         if npz:
             if input_path:
                 raise CRPlaceError("give either INPUT or --from-npz, not both")
@@ -141,6 +142,8 @@ Examples:
     @click.option("--allow-mismatch", is_flag=True, help="Query even if map and queries come from different models.")
     def query(map_path, input_path, set_name, top_k, as_json, out, checkpoint, version, scenes, device, batch_size,
               threads, allow_mismatch):
+        if out:
+            check_writable(out, "results")
         recs = query_files(map_path, input_path, top_k, set_name=set_name, checkpoint=checkpoint, version=version,
                            scenes=scenes, device=device, batch_size=batch_size, threads=threads,
                            allow_mismatch=allow_mismatch)
@@ -175,6 +178,9 @@ Examples:
     def eval_cmd(map_path, queries_path, radius, recall_at, by_condition, pr_png, pr_csv, as_json, set_name,
                  checkpoint, device, threads, allow_mismatch):
         ns = parse_recall_at(recall_at)
+        for p, what in ((pr_png, "PR plot"), (pr_csv, "PR points")):
+            if p:
+                check_writable(p, what)
         out = evaluate_files(map_path, queries_path, radius, ns, by_condition=by_condition, pr_png=pr_png, pr_csv=pr_csv,
                              set_name=set_name, checkpoint=checkpoint, device=device, threads=threads,
                              allow_mismatch=allow_mismatch)
@@ -197,6 +203,7 @@ Examples:
     def merge_db(inputs, out, index_kind, threads, as_json):
         from db.store import describe
 
+        check_writable(out, "merged file")
         path = merge_files(list(inputs), out, index_kind, threads)
         d = describe(path, verify=False)
         if as_json:

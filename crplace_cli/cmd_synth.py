@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import click
 
-from .common import command, emit_json, info, progress
+from .common import check_writable, command, emit_json, info, progress
 
 SYNTH_EPILOG = """\b
 Examples:
@@ -50,6 +50,7 @@ def register(group) -> None:
     def synth(out, preset, seed, version, image_size, workers, overwrite, as_json):
         from .synth.generate import PRESETS, SynthOptions, generate, plan_jobs
 
+        check_writable(out, "dataset")
         opts = SynthOptions(preset=preset, seed=seed, version=version, image_size=image_size, workers=workers,
                             overwrite=overwrite)
         w, h = image_size or PRESETS[preset].image_size

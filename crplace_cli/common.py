@@ -72,6 +72,24 @@ def user_error_message(e: BaseException) -> str:
     return " ".join(msg.split()) or type(e).__name__
 
 
+def check_writable(path, what: str = "output") -> None:
+    """Fail before any work when `path` cannot be written: make its folder if missing and try a
+    file there, so that a typo or a read-only disk is not found only after hours of encoding."""
+    import tempfile
+
+    parent = os.path.dirname(os.path.abspath(os.fspath(path)))
+    try:
+        os.makedirs(parent, exist_ok=True)
+    except OSError as e:
+        raise CRPlaceError(f"{os.fspath(path)}: cannot write the {what} there ({user_error_message(e)})") from None
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".crplace-probe-", dir=parent)
+        os.close(fd)
+        os.remove(probe)
+    except OSError as e:
+        raise CRPlaceError(f"{os.fspath(path)}: cannot write the {what} in {parent} ({e.strerror or e})") from None
+
+
 def info(msg: str) -> None:
     if _state()["verbosity"] >= 0:
         _stderr.print(msg, markup=False)

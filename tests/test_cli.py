@@ -111,6 +111,19 @@ def test_os_errors_are_one_line_user_errors_naming_the_file(tmp_path):
         assert lines == [want]
 
 
+def test_check_writable_makes_the_folder_and_refuses_a_file_in_the_way(tmp_path):
+    import pytest
+
+    from crplace_cli.common import check_writable
+
+    check_writable(tmp_path / "new" / "deeper" / "out.h5")
+    assert (tmp_path / "new" / "deeper").is_dir()
+    assert list((tmp_path / "new" / "deeper").iterdir()) == []  # the probe is gone
+    (tmp_path / "afile").write_text("")
+    with pytest.raises(CRPlaceError, match=r"afile/x/out.h5: cannot write the cache there"):
+        check_writable(tmp_path / "afile" / "x" / "out.h5", "cache")
+
+
 def test_ci_runs_the_readme_test_command():
     readme = (ROOT / "README.md").read_text()
     block = re.search(r"## Quick start.*?```bash\n(.*?)```", readme, re.S).group(1).strip().splitlines()

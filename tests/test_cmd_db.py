@@ -131,6 +131,25 @@ def test_mismatch_and_bad_inputs_exit_1_with_one_line(mapq, tmp_path):
     assert r.exit_code == 1
 
 
+def test_unwritable_outputs_fail_before_any_work_with_one_line(mapq):
+    tmp, *_ = mapq
+    (tmp / "afile").write_text("")
+    cases = [
+        ("query", tmp / "map.h5", tmp / "q.h5", "-o", tmp / "afile" / "r.jsonl"),
+        ("eval", tmp / "map.h5", tmp / "q.h5", "--pr-csv", tmp / "pr.csv", "--pr-curve", tmp / "afile" / "pr.png"),
+        ("build-db", "--from-npz", tmp / "map.npz", "-o", tmp / "afile" / "x.h5"),
+        ("merge-db", tmp / "map.h5", "-o", tmp / "afile" / "m.h5"),
+    ]
+    for args in cases:
+        r = run(*args)
+        out = str(args[args.index("--pr-curve") + 1] if "--pr-curve" in args else args[args.index("-o") + 1])
+        assert r.exit_code == 1, (args, r.output)
+        assert r.stderr.strip().splitlines() == [r.stderr.strip()], r.stderr
+        assert out in r.stderr and "not a directory" in r.stderr, r.stderr
+        assert r.stdout == ""
+    assert not (tmp / "pr.csv").exists()  # nothing half-written before the failing output
+
+
 def test_shards_merge_to_the_unsharded_file(tmp_path):
     _npz(tmp_path / "a.npz", n=101)
     assert run("build-db", "--from-npz", tmp_path / "a.npz", "-o", tmp_path / "full.h5").exit_code == 0
