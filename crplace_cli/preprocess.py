@@ -258,6 +258,20 @@ def _check_compatible(h5, path: str, cfg: PreprocessConfig, dataroot: str) -> No
             raise CRPlaceError(f"{path}: made with {k}={a.get(k)} but this run asks for {v}; use another -o or delete it")
 
 
+def _open_h5(path: str, mode: str, **kw):
+    """h5py.File, with a one-line CRPlaceError naming the file when it is locked or unreadable
+    (the file is left alone: it may hold hours of finished samples or another run's work)."""
+    import h5py
+
+    try:
+        return h5py.File(path, mode, **kw)
+    except BlockingIOError:
+        raise CRPlaceError(f"{path}: in use by another process (is another crplace preprocess writing this cache?)") from None
+    except OSError as e:
+        why = " ".join(str(e).split())
+        raise CRPlaceError(f"{path}: cannot open the cache file ({why}); delete it to start over") from None
+
+
 def _atomic_json(path: str, obj) -> None:
     tmp = path + ".partial"
     with open(tmp, "w") as f:
@@ -300,7 +314,7 @@ def preprocess(dataroot: str, versions: list, out_dir: str, cfg: PreprocessConfi
 
     # Nothing may look complete while we work: split.json goes first, a complete file becomes partial.
     if os.path.exists(final):
-        with h5py.File(final, "r") as h5:
+        with _open_h5(final, "r") as h5:
             _check_compatible(h5, final, cfg, dataroot)
             indexed = set(_index_tokens(h5))
         if all(t in indexed for t in needed):  # complete already: nothing to read, only the split to (re)write
@@ -314,7 +328,7 @@ def preprocess(dataroot: str, versions: list, out_dir: str, cfg: PreprocessConfi
     t0 = time.perf_counter()
     skipped: list = []
     done_now = 0
-    h5 = h5py.File(partial, "a", libver="latest")
+    h5 = _open_h5(partial, "a", libver="latest")
     pool = None
     try:
         if "kind" in h5.attrs:

@@ -162,6 +162,38 @@ def test_bad_file_stops_then_resume(dataset, tmp_path):
         preprocess(root, ["v1.0-mini"], out, PreprocessConfig(sweeps=SWEEPS, image_size=(32, 96)))
 
 
+def test_unreadable_or_locked_cache_file_is_a_one_line_error_and_kept(dataset, cache, tmp_path):
+    src, _ = cache
+    raw = (src / "samples.h5").read_bytes()
+    for name in ("samples.h5.partial", "samples.h5"):  # cut by a crash / a full disk
+        out = tmp_path / name.replace(".", "_")
+        out.mkdir()
+        (out / name).write_bytes(raw[:5000])
+        r = CliRunner().invoke(cli, ["preprocess", str(dataset.root), "--version", "v1.0-mini", "-o", str(out),
+                                     "--image-size", "64x192", "--sweeps", str(SWEEPS)])
+        assert r.exit_code == 1, r.output
+        assert r.stderr.strip().splitlines() == [r.stderr.strip()]
+        assert f"{out / name}: cannot open the cache file" in r.stderr and "delete it" in r.stderr
+        assert (out / name).read_bytes() == raw[:5000]  # left alone
+        assert not (out / "split.json").exists()
+    # another process writing the partial (HDF5 file lock): refused, not clobbered
+    out = tmp_path / "locked"
+    out.mkdir()
+    import subprocess
+    import sys
+
+    holder = subprocess.Popen([sys.executable, "-c", "import h5py, sys; f = h5py.File(sys.argv[1], 'w'); "
+                               "print('open', flush=True); sys.stdin.read()", str(out / "samples.h5.partial")],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "open"
+        with pytest.raises(CRPlaceError, match="in use by another process"):
+            preprocess(dataset.root, ["v1.0-mini"], out, CFG)
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=30)
+
+
 def test_skip_bad_lists_and_drops_the_sample(dataset, tmp_path):
     root = tmp_path / "nus"
     shutil.copytree(dataset.root, root)
