@@ -1,0 +1,619 @@
+"""Our counterparts of the paper's Tables I-IV on the synthetic `demo` city, beside the paper's numbers.
+
+    .venv/bin/python benchmarks/reproduce_tables.py                           # all 9 variants, default budget
+    .venv/bin/python benchmarks/reproduce_tables.py --city /tmp/dm/city --cache /tmp/dm/cache \\
+        --variants crplace,bevfusion-r --epochs 1 --out /tmp/smoke.md        # a smoke run
+
+What it measures: every variant of the network (`crplace`, `crplace-no-bamg`, `bamg-convfuser`,
+`bevfusion-cr`, `bevfusion-c`, `bevfusion-r`, `netvlad-front`) and CRPlace with the GeM and NetVLAD
+heads (`crplace-gem`, `crplace-netvlad`) is trained on the `demo` world's Boston-split training
+queries with one budget and one seed (`small` preset, in-batch mining unless told otherwise), its
+best checkpoint encodes the database and the test queries, and the test queries are scored (Recall@1/5/10,
+max F1, AP; all queries and the rain / night / clear subsets). The two non-learned baselines of
+`benchmarks/synth_difficulty.py` are scored on the same split. The result is `docs/results.md`:
+Table I (comparison with SOTA), Table II (BAMG / BSF ablation), Table III (aggregators), Table IV
+(rain), each beside the paper's numbers, plus the per-condition R@1, the wall time per variant and
+in total, the budget, the exact command, and whether the goals of issue 6 were met (reported, not
+asserted): (a) crplace > bevfusion-cr > single modalities on R@1, (b) on rain camera-only falls
+and fusion holds, (c) crplace beats the best non-learned baseline by >= 10 R@1 points on clear and
+on rain queries.
+
+Steps are plain functions over paths. `--workdir` (default `demo-work`, the layout of `crplace
+demo`, so a demo's city and cache are reused) keeps `city/`, `cache/`, `baselines.json` and one
+folder per variant under `tables/`; a rerun reuses the city, the cache, every finished run (a run
+with fewer epochs than asked is resumed) and every finished evaluation.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+VERSION = "v1.0-mini"
+
+# name -> (model variant, model overrides); the names are the rows of our tables
+VARIANTS = {
+    "crplace": ("crplace", {}),
+    "crplace-no-bamg": ("crplace-no-bamg", {}),
+    "bamg-convfuser": ("bamg-convfuser", {}),
+    "bevfusion-cr": ("bevfusion-cr", {}),
+    "bevfusion-c": ("bevfusion-c", {}),
+    "bevfusion-r": ("bevfusion-r", {}),
+    "netvlad-front": ("netvlad-front", {}),
+    "crplace-gem": ("crplace", {"aggregator": "gem"}),
+    "crplace-netvlad": ("crplace", {"aggregator": "netvlad"}),
+}
+CAMERA_ONLY = ("bevfusion-c", "netvlad-front")
+RADAR_ONLY = ("bevfusion-r",)
+FUSION = ("bevfusion-cr", "crplace")
+BASELINES = {"camera": "non-learned camera (thumbnail NN)", "radar": "non-learned radar (occupancy NN)"}
+
+# The paper's numbers (crplace-paper.tex Tables I-IV): R@1, R@5, R@10 (%), max F1, AP
+PAPER_T1 = {  # nuScenes Boston test
+    "NetVLAD/C": (80.8, 86.2, 87.6, 0.91, 0.95), "vDiSCO/C": (86.0, 88.6, 89.2, 0.95, 0.96),
+    "BEVFusion/C": (85.5, 87.9, 88.7, 0.94, 0.96), "AutoPlace/R": (77.8, 82.3, 83.7, 0.94, 0.97),
+    "BEVFusion/R": (72.5, 79.0, 80.8, 0.89, 0.92), "BEVFusion/C+R": (88.0, 89.9, 90.6, 0.95, 0.96),
+    "CRPlace/C+R": (91.2, 92.6, 93.3, 0.96, 0.98),
+}
+PAPER_T4 = {  # rain subset
+    "NetVLAD/C": (65.8, 75.4, 77.1, 0.86, 0.93), "vDiSCO/C": (70.2, 76.6, 80.4, 0.89, 0.94),
+    "BEVFusion/C": (69.9, 76.4, 80.1, 0.88, 0.94), "AutoPlace/R": (75.7, 82.0, 83.5, 0.94, 0.96),
+    "BEVFusion/R": (71.6, 77.4, 79.7, 0.88, 0.93), "BEVFusion/C+R": (83.8, 87.3, 87.9, 0.93, 0.96),
+    "CRPlace/C+R": (85.6, 88.6, 89.1, 0.95, 0.96),
+}
+PAPER_T2 = {  # (method, BAMG, BSF) -> numbers
+    ("(a)", False, False): (88.0, 89.9, 90.6, 0.95, 0.96), ("(b)", True, False): (88.2, 89.9, 90.5, 0.94, 0.96),
+    ("(c)", False, True): (90.4, 91.3, 92.2, 0.96, 0.97), ("(d)", True, True): (91.2, 92.6, 93.3, 0.96, 0.98),
+}
+PAPER_T3 = {"NetVLAD": (87.4, 0.95, 0.96), "GeM": (89.7, 0.96, 0.96), "DFT": (91.2, 0.96, 0.98)}
+
+# Table I / IV rows: paper method, modality, our counterpart (None: none), note
+TABLE1_ROWS = [
+    ("NetVLAD", "C", "netvlad-front", ""),
+    ("vDiSCO", "C", None, "no own variant; bevfusion-c already uses vDiSCO's DFT head"),
+    ("BEVFusion", "C", "bevfusion-c", ""),
+    ("AutoPlace", "R", None, "not implemented"),
+    ("BEVFusion", "R", "bevfusion-r", ""),
+    ("BEVFusion", "C+R", "bevfusion-cr", ""),
+    ("CRPlace", "C+R", "crplace", ""),
+]
+TABLE2_ROWS = [("(a)", False, False, "bevfusion-cr"), ("(b)", True, False, "bamg-convfuser"),
+               ("(c)", False, True, "crplace-no-bamg"), ("(d)", True, True, "crplace")]
+TABLE3_ROWS = [("NetVLAD", "crplace-netvlad"), ("GeM", "crplace-gem"), ("DFT", "crplace")]
+
+
+@dataclass
+class Budget:
+    """What every variant gets: the same preset, epochs, batch, mining and seed."""
+
+    preset: str = "small"
+    epochs: int = 10
+    batch_size: int = 8
+    mining: str = "inbatch"        # the CPU budget; "cached" is the paper's recipe
+    max_queries: int | None = None
+    lr: float = 1e-3
+    seed: int = 0
+    device: str = "auto"
+
+
+def log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# Steps
+
+
+def prepare_data(city: Path, cache: Path, seed: int, workers: int, image_size: tuple) -> dict:
+    """Generate the `demo` city and preprocess it unless they are already complete; returns seconds per step."""
+    from crplace_cli.preprocess import PreprocessConfig, preprocess
+    from crplace_cli.synth.generate import SynthOptions, generate
+
+    times = {}
+    t0 = time.time()
+    if (city / VERSION / "scene.json").exists():
+        log(f"[synth] {city} exists, reusing")
+    else:
+        log(f"[synth] generating the demo city into {city} ...")
+        generate(city, SynthOptions(preset="demo", seed=seed, version=VERSION, workers=workers, overwrite=True))
+    times["synth"] = round(time.time() - t0, 1)
+    t0 = time.time()
+    if (cache / "split.json").exists():
+        log(f"[preprocess] {cache} exists, reusing")
+    else:
+        log(f"[preprocess] {city} -> {cache} ...")
+        preprocess(str(city), [VERSION], str(cache), PreprocessConfig(image_size=tuple(image_size)), workers=workers)
+    times["preprocess"] = round(time.time() - t0, 1)
+    return times
+
+
+def split_counts(cache: Path) -> dict:
+    """Samples per split set, with their rain / night counts (from the cache index)."""
+    from crplace_cli.cache import COND_NIGHT, COND_RAIN, SETS, SampleCache
+
+    out = {}
+    with SampleCache(cache) as c:
+        for s in SETS:
+            toks = c.tokens(s)
+            cond = np.asarray(c.meta(toks)["conditions"]).astype(np.uint8) if toks else np.zeros(0, np.uint8)
+            out[s] = {"n": len(toks), "rain": int(((cond & COND_RAIN) > 0).sum()),
+                      "night": int(((cond & COND_NIGHT) > 0).sum()), "clear": int(((cond & (COND_RAIN | COND_NIGHT)) == 0).sum())}
+        out["image_size"] = list(c.image_size)
+    return out
+
+
+def train_config(name: str, budget: Budget):
+    from crplace_cli.train import TrainConfig
+
+    model, overrides = VARIANTS[name]
+    return TrainConfig(model=model, preset=budget.preset, overrides=dict(overrides), epochs=budget.epochs,
+                       batch_size=budget.batch_size, mining=budget.mining, max_queries=budget.max_queries,
+                       lr=budget.lr, seed=budget.seed, device=budget.device)
+
+
+def epochs_done(run: Path) -> list[dict]:
+    """The rows of `run/metrics.csv` (one per finished epoch), [] without a run."""
+    path = run / "metrics.csv"
+    if not (path.exists() and (run / "last.pt").exists() and (run / "best.pt").exists()):
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def check_run_matches(run: Path, cfg) -> None:
+    """Refuse to reuse a run trained with another recipe (anything but the epoch count)."""
+    path = run / "config.json"
+    if not path.exists():
+        return
+    saved = json.loads(path.read_text())["train"]
+    want = dataclasses.asdict(cfg)
+    diff = [k for k in want if k not in ("epochs", "device") and json.dumps(saved.get(k), default=str) != json.dumps(want[k], default=str)]
+    if diff:
+        raise SystemExit(f"{path}: run was trained with other settings ({', '.join(f'{k}={saved.get(k)!r} (asked {want[k]!r})' for k in diff)}); "
+                         "use another --workdir or delete the run")
+
+
+def train_variant(name: str, cache: Path, run: Path, budget: Budget) -> dict:
+    """Train (or resume, or reuse) one variant; returns {"trained_now", "history"}."""
+    from crplace_cli.common import progress
+    from crplace_cli.train import train
+
+    cfg = train_config(name, budget)
+    check_run_matches(run, cfg)
+    rows = epochs_done(run)
+    if len(rows) > budget.epochs:
+        raise SystemExit(f"{run}: run has {len(rows)} epochs, more than --epochs {budget.epochs}; use another --workdir")
+    if len(rows) == budget.epochs:
+        log(f"[{name}] training complete ({len(rows)} epochs), reusing {run}")
+        return {"trained_now": False, "history": rows}
+    resume = bool(rows)
+    log(f"[{name}] training {cfg.model}/{cfg.preset}{' ' + json.dumps(cfg.overrides) if cfg.overrides else ''} for {budget.epochs} epoch(s)"
+        + (f" (resuming after epoch {len(rows)})" if resume else ""))
+    train(str(cache), str(run), cfg, resume=resume, progress=progress, log=lambda m: log(f"[{name}] {m}"))
+    return {"trained_now": True, "history": epochs_done(run)}
+
+
+def subset_metrics(map_h5: str, queries_h5: str, radius: float = 9.0, ns=(1, 5, 10)) -> dict:
+    """Exact (brute-force L2) metrics for all test queries and the clear ones (neither rain nor night).
+
+    `evaluate_files` scores all / rain / night; this adds the clear subset the goals need, from the
+    same descriptor files and the same `db.metrics` code, and the "all" curve for the PR plot."""
+    from db.metrics import CONDITIONS, evaluate
+    from db.store import load
+
+    m, q = load(map_h5, yaw=False), load(queries_h5, yaw=False)
+    d = (q.descriptors ** 2).sum(1)[:, None] - 2.0 * q.descriptors @ m.descriptors.T + (m.descriptors ** 2).sum(1)[None]
+    k = min(max(ns), len(m))
+    idx = np.argsort(d, axis=1, kind="stable")[:, :k]
+    dist = np.take_along_axis(d, idx, axis=1)
+    clear = (np.asarray(q.conditions).astype(np.uint8) & sum(CONDITIONS.values())) == 0
+    res_all = evaluate(q.xy, m.xy, idx, dist, radius, ns)
+    res_clear = evaluate(q.xy[clear], m.xy, idx[clear], dist[clear], radius, ns) if clear.any() else None
+    if res_clear is not None:
+        res_clear.pop("curve")
+    return {"all": res_all, "clear": res_clear, "dim": int(m.descriptors.shape[1])}
+
+
+def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, device: str) -> dict:
+    """Encode the database and test queries with `run/best.pt` and score them; cached in `run/result.json`."""
+    from crplace_cli.encode import encode_cache, file_sha256
+    from crplace_cli.evaluate import evaluate_files
+
+    ckpt = run / "best.pt"
+    sha = file_sha256(str(ckpt))
+    result_path = run / "result.json"
+    if result_path.exists():
+        res = json.loads(result_path.read_text())
+        if res.get("checkpoint_sha256") == sha:
+            log(f"[{name}] evaluation up to date, reusing {result_path}")
+            return res
+    map_h5, q_h5 = run / "map.h5", run / "queries.h5"
+    t0 = time.time()
+    for p in (map_h5, q_h5):
+        if p.exists():
+            p.unlink()  # made with an older checkpoint
+    encode_cache(str(cache), str(map_h5), str(ckpt), "database", device=device, threads=threads)
+    encode_cache(str(cache), str(q_h5), str(ckpt), "test", device=device, threads=threads)
+    t_enc = time.time() - t0
+    t0 = time.time()
+    ev = evaluate_files(str(map_h5), str(q_h5), by_condition=True, pr_csv=str(run / "pr.csv"), threads=threads)
+    sub = subset_metrics(str(map_h5), str(q_h5))
+    t_eval = time.time() - t0
+    curve = sub["all"].pop("curve")
+    if abs(sub["all"]["recall"]["1"] - ev["recall"]["1"]) > 1e-9:
+        log(f"[{name}] warning: brute-force R@1 {sub['all']['recall']['1']:.4f} != evaluate_files R@1 {ev['recall']['1']:.4f}")
+    res = {"variant": name, "model": VARIANTS[name][0], "overrides": VARIANTS[name][1], "checkpoint_sha256": sha,
+           "dim": sub["dim"], "eval": ev, "clear": sub["clear"], "all_bruteforce": sub["all"], "curve": curve,
+           "seconds": {"encode": round(t_enc, 1), "eval": round(t_eval, 1)}}
+    tmp = result_path.with_suffix(".json.partial")
+    tmp.write_text(json.dumps(res, indent=1))
+    os.replace(tmp, result_path)
+    r = ev["recall"]
+    log(f"[{name}] test R@1/5/10 {100 * r['1']:.1f}/{100 * r['5']:.1f}/{100 * r['10']:.1f}  "
+        f"rain R@1 {_pct(ev['conditions'].get('rain', {}).get('recall', {}).get('1'))}  "
+        f"clear R@1 {_pct((sub['clear'] or {}).get('recall', {}).get('1'))}")
+    return res
+
+
+def run_baselines(city: Path, workdir: Path) -> dict:
+    """The two non-learned baselines of synth_difficulty.py on the city (cached in WORKDIR/baselines.json)."""
+    import synth_difficulty
+
+    path = workdir / "baselines.json"
+    if path.exists():
+        res = json.loads(path.read_text())
+        if res.get("city") == str(city.resolve()):
+            log(f"[baselines] reusing {path}")
+            return res
+    log(f"[baselines] scoring the non-learned baselines on {city} ...")
+    res = synth_difficulty.evaluate(city, VERSION)
+    res["city"] = str(city.resolve())
+    tmp = path.with_suffix(".json.partial")
+    tmp.write_text(json.dumps(res, indent=1))
+    os.replace(tmp, path)
+    return res
+
+
+# ----------------------------------------------------------------------------------------------
+# Goals and the report
+
+
+def r1(results: dict, name: str, subset: str = "all"):
+    """R@1 of a variant on all / clear / rain / night test queries (None when not run or empty)."""
+    res = results.get(name)
+    if res is None:
+        return None
+    if subset == "all":
+        return res["eval"]["recall"]["1"]
+    if subset == "clear":
+        return (res["clear"] or {}).get("recall", {}).get("1")
+    return res["eval"]["conditions"].get(subset, {}).get("recall", {}).get("1")
+
+
+def baseline_r1(baselines: dict | None, which: str, subset: str):
+    return None if baselines is None else baselines[which].get(subset)
+
+
+def check_goals(results: dict, baselines: dict | None) -> list[dict]:
+    """The three goals of issue 6, each {"goal", "met" (True/False/None: not evaluable), "detail"}."""
+    goals = []
+
+    # (a) crplace > bevfusion-cr > every single-modality variant, R@1 on all test queries
+    singles = [n for n in CAMERA_ONLY + RADAR_ONLY if r1(results, n) is not None]
+    c, cr = r1(results, "crplace"), r1(results, "bevfusion-cr")
+    if c is None or cr is None or not singles:
+        met, detail = None, "needs crplace, bevfusion-cr and at least one single-modality variant"
+    else:
+        best_single = max(singles, key=lambda n: r1(results, n))
+        met = c > cr > r1(results, best_single)
+        detail = (f"R@1 crplace {_pct(c)}, bevfusion-cr {_pct(cr)}, best single modality {best_single} "
+                  f"{_pct(r1(results, best_single))} (singles: " + ", ".join(f"{n} {_pct(r1(results, n))}" for n in singles) + ")")
+    goals.append({"goal": "(a) R@1: crplace > bevfusion-cr > every single-modality variant", "met": met, "detail": detail})
+
+    # (b) rain: camera-only falls (clear - rain >= 10 points), fusion holds (clear - rain <= 5 points)
+    parts, oks = [], []
+    for n in CAMERA_ONLY + FUSION:
+        a, b = r1(results, n, "clear"), r1(results, n, "rain")
+        if a is None or b is None:
+            continue
+        drop = 100 * (a - b)
+        ok = drop >= 10 if n in CAMERA_ONLY else drop <= 5
+        oks.append(ok)
+        parts.append(f"{n} clear {_pct(a)} -> rain {_pct(b)} ({-drop:+.1f}; {'ok' if ok else 'no'})")
+    have_cam = any(r1(results, n, "rain") is not None for n in CAMERA_ONLY)
+    have_fus = any(r1(results, n, "rain") is not None for n in FUSION)
+    met = all(oks) if (have_cam and have_fus) else None
+    goals.append({"goal": "(b) rain: camera-only R@1 falls by >= 10 points from clear to rain, fusion (bevfusion-cr, crplace) by <= 5",
+                  "met": met, "detail": "; ".join(parts) or "needs a camera-only and a fusion variant"})
+
+    # (c) crplace beats the best non-learned baseline by >= 10 R@1 points on clear and on rain
+    parts, oks = [], []
+    for subset in ("clear", "rain"):
+        c = r1(results, "crplace", subset)
+        bl = {w: baseline_r1(baselines, w, subset) for w in BASELINES}
+        bl = {w: v for w, v in bl.items() if v is not None}
+        if c is None or not bl:
+            continue
+        w = max(bl, key=bl.get)
+        margin = 100 * (c - bl[w])
+        oks.append(margin >= 10)
+        parts.append(f"{subset}: crplace {_pct(c)} vs best baseline ({w}) {_pct(bl[w])} = {margin:+.1f} points")
+    met = all(oks) if len(oks) == 2 else None
+    goals.append({"goal": "(c) crplace R@1 >= best non-learned baseline + 10 points, on clear and on rain queries",
+                  "met": met, "detail": "; ".join(parts) or "needs crplace and the baselines"})
+    return goals
+
+
+def _pct(v) -> str:
+    return "–" if v is None else f"{100 * v:.1f}"
+
+
+def _f2(v) -> str:
+    return "–" if v is None else f"{v:.2f}"
+
+
+def _metrics(res: dict | None, subset: str = "all") -> tuple[str, str, str]:
+    """("R@1/5/10", "maxF1", "AP") of a variant's subset."""
+    if res is None:
+        return ("not run", "", "")
+    m = res["eval"] if subset == "all" else (res["clear"] if subset == "clear" else res["eval"]["conditions"].get(subset))
+    if not m or not m.get("queries"):
+        return ("–", "–", "–")
+    rec = m["recall"]
+    return ("/".join(_pct(rec.get(k)) for k in ("1", "5", "10")), _f2(m["max_f1"]), _f2(m["ap"]))
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def _sota_table(results, baselines, paper, subset) -> str:
+    rows = []
+    for method, mod, ours, note in TABLE1_ROWS:
+        p = paper[f"{method}/{mod}"]
+        m = _metrics(results.get(ours) if ours else None, subset) if ours else ("–", "–", "–")
+        rows.append([f"{method} ({mod})", f"{p[0]}/{p[1]}/{p[2]}", f"{p[3]:.2f}", f"{p[4]:.2f}",
+                     f"`{ours}`" if ours else note, *m])
+    for w, label in BASELINES.items():
+        rows.append([f"— ({'C' if w == 'camera' else 'R'})", "", "", "", label,
+                     f"{_pct(baseline_r1(baselines, w, subset))} (R@1 only)", "", ""])
+    return _table(["Paper method", "Paper R@1/5/10", "maxF1", "AP", "Ours", "R@1/5/10", "maxF1", "AP"], rows)
+
+
+def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) -> str:
+    """docs/results.md as a string."""
+    b = ctx["budget"]
+    counts = ctx["counts"]
+    L = []
+    L.append("# Synthetic counterparts of the paper's Tables I–IV\n")
+    L.append("Written by `benchmarks/reproduce_tables.py`; every number below comes from one run of it, as is.\n")
+    if ctx["smoke"]:
+        L.append(f"> **Smoke run, not the reproduction.** {ctx['smoke']} The numbers only show that the "
+                 "script works end to end; do not read them as results.\n")
+    L.append("Command:\n\n```\n" + ctx["command"] + "\n```\n")
+    L.append(f"Commit `{ctx['commit']}`, {ctx['when']}, {ctx['machine']}.\n")
+
+    L.append("## Data and budget\n")
+    L.append(f"The `demo` synthetic city (seed {b.seed}), Boston split, cache images "
+             f"{counts['image_size'][0]}×{counts['image_size'][1]}:\n")
+    L.append(_table(["set", "samples", "rain", "night", "clear"],
+                    [[s, counts[s]["n"], counts[s]["rain"], counts[s]["night"], counts[s]["clear"]]
+                     for s in ("database", "train", "val", "test")]) + "\n")
+    steps = -(-min(counts["train"]["n"], b.max_queries or counts["train"]["n"]) // b.batch_size)
+    L.append(f"Budget, the same for every variant: preset `{b.preset}`, {b.epochs} epochs × {steps} steps of "
+             f"{b.batch_size} tuples ({counts['train']['n']} training queries{'' if not b.max_queries else f', at most {b.max_queries} per epoch'}), "
+             f"`{b.mining}` mining ({'the paper' if b.mining == 'cached' else 'not the paper'}'s recipe; the paper mines "
+             f"k = 10 hard negatives from cached descriptors), SGD lr {b.lr}, seed {b.seed}, device `{ctx['device']}`, "
+             f"torch threads {ctx['threads']}. The best epoch by validation R@1 is the one evaluated.\n")
+    L.append("Metrics (DESIGN §8): a retrieval is correct when the database frame lies within 9 m; R@N in %, "
+             "max F1 and AP from the top-1 PR curve. Paper: nuScenes Boston test set (3696 queries); ours: "
+             f"{counts['test']['n']} synthetic test queries ({counts['test']['rain']} rain, {counts['test']['night']} night, "
+             f"{counts['test']['clear']} clear), so one query is {100 / max(counts['test']['n'], 1):.1f} points of R@1 "
+             f"on all queries and {100 / max(counts['test']['rain'], 1):.1f} on rain; the binomial standard error of a "
+             f"R@1 near 50 % is about {100 * (0.25 / max(counts['test']['rain'], 1)) ** 0.5:.0f} points on rain and "
+             f"{100 * (0.25 / max(counts['test']['clear'], 1)) ** 0.5:.0f} on clear.\n")
+
+    L.append("## Goals (reported, not asserted)\n")
+    for g in goals:
+        flag = {True: "**met**", False: "**not met**", None: "**not evaluated**"}[g["met"]]
+        L.append(f"- {g['goal']}: {flag}. {g['detail']}.")
+    L.append("")
+
+    L.append("## Table I — comparison with the state of the art (all test queries)\n")
+    L.append(_sota_table(results, baselines, PAPER_T1, "all") + "\n")
+
+    L.append("## Table II — ablation of BAMG and BSF (all test queries)\n")
+    rows = []
+    for meth, bamg, bsf, ours in TABLE2_ROWS:
+        p = PAPER_T2[(meth, bamg, bsf)]
+        rows.append([meth, "✓" if bamg else "", "✓" if bsf else "", f"{p[0]}/{p[1]}/{p[2]}", f"{p[3]:.2f}", f"{p[4]:.2f}",
+                     f"`{ours}`", *_metrics(results.get(ours))])
+    L.append(_table(["Method", "BAMG", "BSF", "Paper R@1/5/10", "maxF1", "AP", "Ours", "R@1/5/10", "maxF1", "AP"], rows) + "\n")
+
+    L.append("## Table III — feature aggregation on CRPlace (all test queries)\n")
+    rows = []
+    for agg, ours in TABLE3_ROWS:
+        p = PAPER_T3[agg]
+        m = _metrics(results.get(ours))
+        rows.append([agg, f"{p[0]}", f"{p[1]:.2f}", f"{p[2]:.2f}", f"`{ours}`", m[0].split("/")[0], m[1], m[2]])
+    L.append(_table(["Aggregation", "Paper R@1", "maxF1", "AP", "Ours", "R@1", "maxF1", "AP"], rows) + "\n")
+
+    L.append("## Table IV — rain queries\n")
+    L.append(_sota_table(results, baselines, PAPER_T4, "rain") + "\n")
+
+    L.append("## R@1 by condition (ours only; the paper reports all and rain)\n")
+    rows = []
+    for name in VARIANTS:
+        res = results.get(name)
+        rows.append([f"`{name}`"] + ([_pct(r1(results, name, s)) for s in ("all", "clear", "rain", "night")] if res else ["not run", "", "", ""]))
+    for w, label in BASELINES.items():
+        rows.append([label] + [_pct(baseline_r1(baselines, w, s)) for s in ("all", "clear", "rain", "night")])
+    L.append(_table(["", f"all ({counts['test']['n']})", f"clear ({counts['test']['clear']})", f"rain ({counts['test']['rain']})",
+                     f"night ({counts['test']['night']})"], rows) + "\n")
+    if baselines and (baselines.get("database"), baselines.get("test")) != (counts["database"]["n"], counts["test"]["n"]):
+        L.append(f"Note: the baselines saw {baselines.get('database')} database / {baselines.get('test')} test samples, "
+                 f"the cache {counts['database']['n']} / {counts['test']['n']}.\n")
+
+    L.append("## Wall time\n")
+    rows, total = [], 0.0
+    for name in VARIANTS:
+        res = results.get(name)
+        if res is None:
+            continue
+        hist = res["history"]
+        t_train = sum(float(h["seconds"]) for h in hist)
+        t = t_train + res["seconds"]["encode"] + res["seconds"]["eval"]
+        total += t
+        best = max(hist, key=lambda h: float(h["val_r1"]))
+        rows.append([f"`{name}`", res.get("dim", "?"), len(hist), f"{t_train:.0f}", f"{t_train / max(len(hist), 1):.1f}",
+                     f"{res['seconds']['encode'] + res['seconds']['eval']:.0f}", f"{t:.0f}",
+                     f"{best['epoch']} ({_pct(float(best['val_r1']))})", f"{float(hist[-1]['loss']):.3f}"])
+    L.append(_table(["variant", "descriptor dim", "epochs", "train s", "s / epoch", "encode + eval s", "total s", "best epoch (val R@1)",
+                     "last loss"], rows) + "\n")
+    prep = ctx["prep_seconds"]
+    L.append(f"Variants together: {total:.0f} s ({total / 60:.1f} min); data (synth {prep['synth']} s, preprocess "
+             f"{prep['preprocess']} s, 0 when reused), non-learned baselines {ctx['baseline_seconds']} s; this "
+             f"invocation ran {ctx['invocation_seconds']:.0f} s ({ctx['invocation_seconds'] / 60:.1f} min; reused steps cost "
+             f"nothing here, their time is the one recorded when they ran). Load average (1 min) at start / end: "
+             f"{ctx['load'][0]:.1f} / {ctx['load'][1]:.1f} on {os.cpu_count()} cores — times depend on what else ran.\n")
+
+    L.append("## Reading notes (facts from this run)\n")
+    trained = [n for n in VARIANTS if n in results]
+    still = [n for n in trained if int(max(results[n]["history"], key=lambda h: float(h["val_r1"]))["epoch"]) == len(results[n]["history"])]
+    L.append(f"- Training data: {counts['train']['n']} training queries against {counts['database']['n']} database "
+             f"samples, {counts['train']['rain']} of the training queries rain and {counts['train']['night']} night "
+             f"(the database has {counts['database']['rain']} rain samples); {b.epochs * steps} optimiser steps per variant.")
+    if still and b.epochs > 1:
+        L.append(f"- Best validation epoch = last epoch (still improving when the budget ran out): {', '.join(still)}.")
+    L.append(f"- Validation has {counts['val']['n']} queries, so the best-epoch choice is noisy.")
+    L.append(f"- Per-variant runs, descriptor files, `result.json` and `pr.csv` are in `{ctx['tables_dir']}`.")
+    return "\n".join(L) + "\n"
+
+
+def plot_curves(results: dict, path: Path) -> None:
+    from db.plots import plot_pr
+
+    curves = {n: r["curve"] for n, r in results.items() if r.get("curve") and r["curve"]["threshold"]}
+    if curves:
+        plot_pr(str(path), curves, title="Top-1 PR, synthetic demo test queries (d <= 9 m)")
+
+
+def _git_commit() -> str:
+    try:
+        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+        return sha + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--workdir", default="demo-work", help="city, cache, baselines and runs live here (default: demo-work)")
+    ap.add_argument("--city", help="the generated demo city (default WORKDIR/city; generated when missing)")
+    ap.add_argument("--cache", help="its preprocess cache (default WORKDIR/cache; made when missing)")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated subset of {', '.join(VARIANTS)}")
+    ap.add_argument("--epochs", type=int, default=Budget.epochs)
+    ap.add_argument("--batch-size", type=int, default=Budget.batch_size)
+    ap.add_argument("--mining", choices=("inbatch", "cached"), default=Budget.mining)
+    ap.add_argument("--max-queries", type=int, default=None, help="cap on training queries per epoch")
+    ap.add_argument("--preset", default=Budget.preset)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--threads", type=int, default=None, help="torch / FAISS threads (default: torch's)")
+    ap.add_argument("--workers", type=int, default=2, help="processes for synth / preprocess")
+    ap.add_argument("--no-baselines", action="store_true", help="skip the non-learned baselines (goal (c) not evaluated)")
+    ap.add_argument("--out", default=str(REPO / "docs" / "results.md"))
+    args = ap.parse_args(argv)
+
+    names = [n.strip() for n in args.variants.split(",") if n.strip()]
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        ap.error(f"unknown variant(s) {', '.join(unknown)}; choose from {', '.join(VARIANTS)}")
+    if args.epochs < 1:
+        ap.error("--epochs must be >= 1")
+    t_start = time.time()
+    load0 = os.getloadavg()[0]
+    import torch
+
+    import models
+    from crplace_cli.encode import resolve_device
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    budget = Budget(preset=args.preset, epochs=args.epochs, batch_size=args.batch_size, mining=args.mining,
+                    max_queries=args.max_queries, seed=args.seed, device=args.device)
+    workdir = Path(args.workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    city = Path(args.city) if args.city else workdir / "city"
+    cache = Path(args.cache) if args.cache else workdir / "cache"
+    tables = workdir / "tables"
+    image_size = tuple(models.config_for("crplace", args.preset).image_size)
+    prep = prepare_data(city, cache, args.seed, args.workers, image_size)
+    counts = split_counts(cache)
+
+    baselines, t_bl = None, 0.0
+    if not args.no_baselines:
+        t0 = time.time()
+        baselines = run_baselines(city, workdir)
+        t_bl = baselines.get("seconds", round(time.time() - t0, 1))
+
+    results = {}
+    for name in names:
+        run = tables / name
+        tr = train_variant(name, cache, run, budget)
+        res = evaluate_variant(name, cache, run, args.threads, args.device)
+        res["history"] = tr["history"]
+        results[name] = res
+
+    goals = check_goals(results, baselines)
+    smoke = []
+    if args.epochs < Budget.epochs:
+        smoke.append(f"{args.epochs} epoch(s) instead of the default {Budget.epochs}.")
+    if set(names) != set(VARIANTS):
+        smoke.append(f"Only {len(names)} of the {len(VARIANTS)} variants ({', '.join(names)}).")
+    if args.max_queries:
+        smoke.append(f"At most {args.max_queries} training queries per epoch.")
+    out = Path(args.out)
+    pr_png = workdir / "pr_curves.png"
+    plot_curves(results, pr_png)
+    ctx = {"budget": budget, "counts": counts, "smoke": " ".join(smoke),
+           "command": ".venv/bin/python benchmarks/reproduce_tables.py " + shlex.join(sys.argv[1:] if argv is None else argv),
+           "commit": _git_commit(), "when": time.strftime("%Y-%m-%d %H:%M %Z"),
+           "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}",
+           "device": str(resolve_device(args.device)), "threads": torch.get_num_threads(), "prep_seconds": prep,
+           "baseline_seconds": t_bl, "invocation_seconds": time.time() - t_start, "load": (load0, os.getloadavg()[0]),
+           "tables_dir": str(tables)}
+    text = render(results, baselines, goals, ctx)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".partial")
+    tmp.write_text(text)
+    os.replace(tmp, out)
+    log(f"wrote {out} (PR curves: {pr_png})")
+    for g in goals:
+        log(f"  {'met' if g['met'] else ('not met' if g['met'] is False else 'n/a')}: {g['goal']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
