@@ -235,6 +235,8 @@ class DescriptorWriter:
     def _try_resume(self, attrs, yaw_shape) -> h5py.File | None:
         try:
             f = h5py.File(self.partial, "r+")
+        except BlockingIOError:  # HDF5 file lock: another process is writing it; starting over would wreck its work
+            raise DBError(f"{self.partial}: in use by another process (is another build-db writing {self.path}?)") from None
         except OSError:
             return None  # unreadable partial: start over
         old = read_attrs(f)

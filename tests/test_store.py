@@ -117,6 +117,25 @@ def test_partial_of_another_model_is_not_resumed(tmp_path):
         assert w.resumed == 0
 
 
+def test_partial_locked_by_another_process_is_refused_not_clobbered(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "m.h5"
+    holder = subprocess.Popen([sys.executable, "-c", "import h5py, sys; f = h5py.File(sys.argv[1], 'w'); "
+                               "f.attrs['mine'] = 1; f.flush(); print('open', flush=True); sys.stdin.read()",
+                               partial_path(out)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "open"
+        with pytest.raises(DBError, match=r"m.h5.partial: in use by another process"):
+            DescriptorWriter(out, 16, ATTRS)
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=30)
+    with h5py.File(partial_path(out), "r") as f:  # the other process's file survived
+        assert f.attrs["mine"] == 1
+
+
 def test_bad_input_to_writer(tmp_path):
     with DescriptorWriter(tmp_path / "e.h5", 4) as w:
         with pytest.raises(DBError, match="NaN"):
