@@ -163,8 +163,8 @@ def evaluate_files(map_path: str, queries_path: str, radius: float = 9.0, recall
     from db.retrieval import rerank_exact, top_k
 
     ns = [int(n) for n in recall_ns]
-    if radius <= 0:
-        raise CRPlaceError(f"--radius must be positive, got {radius}")
+    if not (0 < radius < float("inf")):  # also refuses nan (every comparison false: all queries "no positive")
+        raise CRPlaceError(f"--radius must be a positive number of metres, got {radius}")
     m, index, iinfo = _open_map(map_path, threads)
     q = _load_queries(queries_path, set_name, checkpoint, m.attrs, yaw=False, device=device, threads=threads)
     check_compatible(m.attrs, q.attrs, map_path, queries_path, allow_mismatch)

@@ -129,6 +129,9 @@ def test_mismatch_and_bad_inputs_exit_1_with_one_line(mapq, tmp_path):
     assert r.exit_code == 1 and "nothere.h5" in r.stderr
     r = run("query", tmp / "map.h5", tmp / "q.h5", "--top-k", 0)
     assert r.exit_code == 1
+    for bad in ("-1", "0", "nan", "inf"):
+        r = run("eval", tmp / "map.h5", tmp / "q.h5", "--radius", bad, "--json")
+        assert r.exit_code == 1 and "--radius" in r.stderr and r.stdout == "", (bad, r.output)
 
 
 def test_unwritable_outputs_fail_before_any_work_with_one_line(mapq):
