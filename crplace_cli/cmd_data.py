@@ -85,6 +85,9 @@ def register(group) -> None:
 def describe_path(path) -> dict:
     """A dict summary of a cache dir (or its samples.h5 / split.json) or a descriptor file."""
     if not os.path.exists(path):
+        if os.path.exists(path + ".partial"):
+            raise CRPlaceError(f"{path}: not complete; {path}.partial holds an interrupted build (rerun the same "
+                               f"build-db command to resume it; `crplace info {path}.partial` describes it)")
         raise CRPlaceError(f"{path}: no such file or directory")
     if os.path.isdir(path) or os.path.basename(path) in ("samples.h5", "split.json", "samples.h5.partial"):
         from .cache import SampleCache
@@ -113,8 +116,10 @@ def _h5_kind(path):
     try:
         with h5py.File(path, "r") as f:
             k = f.attrs.get("kind")
-    except OSError:
-        raise CRPlaceError(f"{path}: not an HDF5 file") from None
+    except OSError as e:
+        why = " ".join(str(e).split())
+        what = "truncated or corrupted HDF5 file" if "signature" not in why else "not an HDF5 file"
+        raise CRPlaceError(f"{path}: {what} ({why})") from None
     return k.decode() if isinstance(k, bytes) else k
 
 

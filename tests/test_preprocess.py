@@ -285,3 +285,11 @@ def test_info_on_a_descriptor_file(tmp_path):
     r = CliRunner().invoke(cli, ["info", str(path), "--json"])
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout) == json.loads(json.dumps(store.describe(path), default=str))
+    raw = path.read_bytes()
+    (tmp_path / "cut.h5").write_bytes(raw[: len(raw) // 2])
+    r = CliRunner().invoke(cli, ["info", str(tmp_path / "cut.h5")])
+    assert r.exit_code == 1 and "cut.h5: truncated or corrupted HDF5 file" in r.stderr
+    os.replace(path, tmp_path / "e.h5.partial")  # an interrupted build of e.h5
+    r = CliRunner().invoke(cli, ["info", str(tmp_path / "e.h5")])
+    assert r.exit_code == 1 and "e.h5.partial holds an interrupted build" in r.stderr
+    assert r.stderr.strip().splitlines() == [r.stderr.strip()]
