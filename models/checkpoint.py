@@ -58,6 +58,20 @@ def save_checkpoint(path, model, **extra) -> pathlib.Path:
     return path
 
 
+def _unreadable_reason(path: pathlib.Path, e: Exception) -> str:
+    """Why torch.load failed, in words a user can act on (torch's own text is about its API)."""
+    import zipfile
+
+    if path.stat().st_size == 0:
+        return "empty file"
+    if not zipfile.is_zipfile(path):
+        return "not a torch file: truncated, or another format"
+    if "weights only load failed" in str(e).lower():
+        return "corrupted, or holds Python objects besides tensors (not loaded, for safety)"
+    msg = " ".join(str(e).split()) or type(e).__name__
+    return f"corrupted torch file: {msg[:160]}"
+
+
 def read_checkpoint(path, map_location="cpu") -> dict:
     """The raw checkpoint dict, validated; ModelError if unreadable or not a crplace checkpoint."""
     path = pathlib.Path(path)
@@ -66,8 +80,7 @@ def read_checkpoint(path, map_location="cpu") -> dict:
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # corrupt, truncated, not a torch file, unsafe pickle
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise ModelError(f"{path}: not a readable crplace checkpoint ({msg[:200]})") from None
+        raise ModelError(f"{path}: not a readable crplace checkpoint ({_unreadable_reason(path, e)})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT or "config" not in state or "state_dict" not in state:
         raise ModelError(f"{path}: not a crplace checkpoint (no format/config/state_dict)")
     if state.get("version", 0) > VERSION:

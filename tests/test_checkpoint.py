@@ -69,9 +69,13 @@ def test_corrupt_and_foreign_files(tmp_path):
     (tmp_path / "trunc.pt").write_bytes(data[: len(data) // 2])
     (tmp_path / "junk.pt").write_bytes(os.urandom(1000))
     torch.save({"weights": torch.zeros(2)}, tmp_path / "foreign.pt")
-    for name in ("trunc.pt", "junk.pt"):
-        with pytest.raises(ModelError, match=rf"{name}: not a readable crplace checkpoint"):
+    (tmp_path / "empty.pt").write_bytes(b"")
+    (tmp_path / "cfg.json").write_text('{"a": 1}')
+    for name, why in (("trunc.pt", "truncated"), ("junk.pt", "not a torch file"), ("empty.pt", "empty file"),
+                      ("cfg.json", "not a torch file")):
+        with pytest.raises(ModelError, match=rf"{name}: not a readable crplace checkpoint \(.*{why}") as ei:
             models.load_checkpoint(tmp_path / name)
+        assert "\n" not in str(ei.value) and "weights_only" not in str(ei.value)
     with pytest.raises(ModelError, match=r"foreign\.pt: not a crplace checkpoint"):
         models.load_checkpoint(tmp_path / "foreign.pt")
     with pytest.raises(FileNotFoundError, match="nope.pt"):
