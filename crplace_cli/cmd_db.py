@@ -214,10 +214,20 @@ Examples:
 
 
 def _write_results(out: str, recs: list[dict]) -> None:
-    import csv
-
     tmp = os.path.join(os.path.dirname(os.path.abspath(out)), f".{os.path.basename(out)}.tmp{os.getpid()}")
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    try:
+        _write_records(tmp, out, recs)
+        os.replace(tmp, out)
+    except BaseException:  # Ctrl-C, full disk: no half-written file, no litter
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def _write_records(tmp: str, out: str, recs: list[dict]) -> None:
+    import csv
+
     with open(tmp, "w", newline="") as fh:
         if out.lower().endswith(".csv"):
             w = csv.writer(fh)
@@ -229,7 +239,6 @@ def _write_results(out: str, recs: list[dict]) -> None:
         else:
             for r in recs:
                 fh.write(json.dumps(r) + "\n")
-    os.replace(tmp, out)
 
 
 def _fmt(v, spec: str = ".2f") -> str:

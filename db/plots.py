@@ -1,6 +1,7 @@
 """The PR curve as a PNG (max-F1 point marked) and as CSV; both written atomically."""
 from __future__ import annotations
 
+import contextlib
 import csv
 import os
 
@@ -12,17 +13,29 @@ def _tmp(path: str) -> str:
     return os.path.join(d, f".{b}.tmp{os.getpid()}")
 
 
+@contextlib.contextmanager
+def _atomic(path: str):
+    """Yield a temporary name beside `path`; rename it to `path` on success, remove it on any
+    failure (Ctrl-C, full disk), so neither a half-written file nor litter is left."""
+    tmp = _tmp(path)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
 def write_pr_csv(path, curve: dict) -> str:
     """Columns threshold, precision, recall, f1 (one row per curve point)."""
     path = os.fspath(path)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = _tmp(path)
-    with open(tmp, "w", newline="") as fh:
+    with _atomic(path) as tmp, open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["threshold", "precision", "recall", "f1"])
         for row in zip(curve["threshold"], curve["precision"], curve["recall"], curve["f1"]):
             w.writerow([f"{v:.9g}" for v in row])
-    os.replace(tmp, path)
     return path
 
 
@@ -52,9 +65,10 @@ def plot_pr(path, curves: dict, title: str = "Precision-recall (top-1)") -> str:
     ax.set_title(title)
     ax.legend(loc="lower left", fontsize=8)
     fig.tight_layout()
-    tmp = _tmp(path)
     ext = os.path.splitext(path)[1].lstrip(".").lower() or "png"
-    fig.savefig(tmp, format=ext if ext in ("png", "pdf", "svg") else "png")
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        with _atomic(path) as tmp:
+            fig.savefig(tmp, format=ext if ext in ("png", "pdf", "svg") else "png")
+    finally:
+        plt.close(fig)
     return path

@@ -153,6 +153,30 @@ def test_unwritable_outputs_fail_before_any_work_with_one_line(mapq):
     assert not (tmp / "pr.csv").exists()  # nothing half-written before the failing output
 
 
+def test_interrupted_result_writes_leave_nothing(tmp_path, monkeypatch):
+    import db.plots as plots
+    from crplace_cli import cmd_db
+
+    recs = [{"query": "q0", "matches": []}, {"query": "q1", "matches": [], "bad": object()}]  # 2nd row fails
+    with pytest.raises(TypeError):
+        cmd_db._write_results(str(tmp_path / "r.jsonl"), recs)
+    curve = {"threshold": [0.1, 0.2], "precision": [1.0, 0.5], "recall": [0.5, 1.0], "f1": [0.6, 0.6]}
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(plots.csv, "writer", lambda fh: type("W", (), {"writerow": lambda self, r: fh.write("x\n") and interrupted()})())
+    with pytest.raises(KeyboardInterrupt):
+        plots.write_pr_csv(tmp_path / "pr.csv", curve)
+    monkeypatch.undo()
+    import matplotlib.figure
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda self, fn, **k: (open(fn, "w").write("half"), interrupted()))
+    with pytest.raises(KeyboardInterrupt):
+        plots.plot_pr(tmp_path / "pr.png", {"q": curve})
+    assert list(tmp_path.iterdir()) == []  # neither outputs nor temporary files
+
+
 def test_shards_merge_to_the_unsharded_file(tmp_path):
     _npz(tmp_path / "a.npz", n=101)
     assert run("build-db", "--from-npz", tmp_path / "a.npz", "-o", tmp_path / "full.h5").exit_code == 0
