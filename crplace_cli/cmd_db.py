@@ -58,6 +58,13 @@ def parse_recall_at(value: str) -> list[int]:
 
 
 
+def check_counts(**opts) -> None:
+    """--batch-size / --threads must be >= 1 when given (0 or -1 used to be ignored or fail deep inside)."""
+    for name, v in opts.items():
+        if v is not None and v < 1:
+            raise CRPlaceError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+
+
 def _short(t: str, n: int = 12) -> str:
     return t if len(t) <= n else t[:n - 1] + "…"
 
@@ -97,6 +104,7 @@ A rerun of an interrupted build resumes it (OUT.partial).""")
         from db.store import describe
 
         sh = parse_shard(shard)
+        check_counts(batch_size=batch_size, threads=threads)
         check_writable(out, "descriptor file")
         if npz:
             if input_path:
@@ -107,8 +115,6 @@ A rerun of an interrupted build resumes it (OUT.partial).""")
                 raise CRPlaceError("missing INPUT (a cache directory or a nuScenes dataroot), or use --from-npz FILE")
             if not checkpoint:
                 raise CRPlaceError("--checkpoint is required to encode INPUT (or use --from-npz)")
-            if batch_size < 1:
-                raise CRPlaceError(f"--batch-size must be >= 1, got {batch_size}")
             from . import encode
 
             path = encode.encode_input(input_path, out, checkpoint, set_name=set_name or "database", version=version,
@@ -142,6 +148,7 @@ Examples:
     @click.option("--allow-mismatch", is_flag=True, help="Query even if map and queries come from different models.")
     def query(map_path, input_path, set_name, top_k, as_json, out, checkpoint, version, scenes, device, batch_size,
               threads, allow_mismatch):
+        check_counts(batch_size=batch_size, threads=threads)
         if out:
             check_writable(out, "results")
         recs = query_files(map_path, input_path, top_k, set_name=set_name, checkpoint=checkpoint, version=version,
@@ -178,6 +185,7 @@ Examples:
     def eval_cmd(map_path, queries_path, radius, recall_at, by_condition, pr_png, pr_csv, as_json, set_name,
                  checkpoint, device, threads, allow_mismatch):
         ns = parse_recall_at(recall_at)
+        check_counts(threads=threads)
         for p, what in ((pr_png, "PR plot"), (pr_csv, "PR points")):
             if p:
                 check_writable(p, what)
@@ -203,6 +211,7 @@ Examples:
     def merge_db(inputs, out, index_kind, threads, as_json):
         from db.store import describe
 
+        check_counts(threads=threads)
         check_writable(out, "merged file")
         path = merge_files(list(inputs), out, index_kind, threads)
         d = describe(path, verify=False)

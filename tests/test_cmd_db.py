@@ -129,6 +129,12 @@ def test_mismatch_and_bad_inputs_exit_1_with_one_line(mapq, tmp_path):
     assert r.exit_code == 1 and "nothere.h5" in r.stderr
     r = run("query", tmp / "map.h5", tmp / "q.h5", "--top-k", 0)
     assert r.exit_code == 1
+    for args in (("query", tmp / "map.h5", tmp / "q.h5", "--batch-size", 0), ("query", tmp / "map.h5", tmp / "q.h5", "--threads", -1),
+                 ("eval", tmp / "map.h5", tmp / "q.h5", "--threads", 0), ("merge-db", tmp / "map.h5", "-o", tmp / "t.h5", "--threads", 0),
+                 ("build-db", "--from-npz", tmp / "map.npz", "-o", tmp / "t.h5", "--threads", 0)):
+        r = run(*args)
+        assert r.exit_code == 1 and f"--{args[-2].lstrip('-')} must be >= 1" in r.stderr, (args, r.output)
+        assert not (tmp / "t.h5").exists()
     for bad in ("-1", "0", "nan", "inf"):
         r = run("eval", tmp / "map.h5", tmp / "q.h5", "--radius", bad, "--json")
         assert r.exit_code == 1 and "--radius" in r.stderr and r.stdout == "", (bad, r.output)
