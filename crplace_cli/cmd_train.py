@@ -60,6 +60,8 @@ def register_train(group) -> None:
     @click.option("--lr", default=1e-3, show_default=True, type=float)
     @click.option("--mining", default="cached", show_default=True, type=click.Choice(["cached", "inbatch"]), help="cached = the paper's; inbatch = cheap.")
     @click.option("--negatives", default=10, show_default=True, type=click.IntRange(1), help="k negatives per query.")
+    @click.option("--anchors", default="train", show_default=True, type=click.Choice(["train", "train+database"]), help="Anchor samples: the training queries (paper), or also the database frames.")
+    @click.option("--cross-scene-positives", is_flag=True, help="Positives only from other scenes than the anchor (not in the paper; helps small datasets).")
     @click.option("--max-queries", default=None, type=click.IntRange(1), help="Use at most this many training queries per epoch.")
     @click.option("--no-depth-loss", is_flag=True, help="Ignore LiDAR depth supervision.")
     @click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda"]))
@@ -68,7 +70,7 @@ def register_train(group) -> None:
     @click.option("--seed", default=0, show_default=True, type=int)
     @click.option("--resume", is_flag=True, help="Continue from RUN/last.pt.")
     @click.option("--json", "as_json", is_flag=True, help="Print the training summary as JSON.")
-    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, mining, negatives, max_queries, no_depth_loss, device, no_amp, workers, seed, resume, as_json):
+    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, mining, negatives, anchors, cross_scene_positives, max_queries, no_depth_loss, device, no_amp, workers, seed, resume, as_json):
         from . import train as T
 
         if workers:
@@ -79,7 +81,7 @@ def register_train(group) -> None:
         if aggregator:
             overrides["aggregator"] = aggregator
         cfg = T.TrainConfig(model=model, preset=preset, overrides=overrides, epochs=epochs, batch_size=batch_size, lr=lr,
-                            mining=mining, negatives=negatives, max_queries=max_queries, depth_loss=not no_depth_loss,
+                            mining=mining, negatives=negatives, anchors=anchors, cross_scene_positives=cross_scene_positives, max_queries=max_queries, depth_loss=not no_depth_loss,
                             seed=seed, device=device, amp=not no_amp)
         summary = T.train(cache, run_dir, cfg, resume=resume, progress=progress, log=info)
         if as_json:

@@ -12,6 +12,12 @@ In-batch mode (`mining="inbatch"`): each step takes B queries and one random pos
 query's negatives are the other tuples' samples beyond 18 m, the k hardest of them in the batch.
 No per-epoch database encoding, so it is much cheaper; the paper did not use it.
 
+Small datasets (the synthetic demo): the AutoPlace split's training queries lie within 1 m of a
+database frame, often of the same drive, so their positives are near-duplicates and a model
+memorises them without learning to match across runs. `anchors="train+database"` also uses the
+database frames as anchors and `cross_scene_positives` keeps only positives from other scenes;
+both are off in the paper recipe.
+
 Determinism: every epoch draws its own RNG from (seed, epoch), so `--resume` from the last
 finished epoch gives the same weights as an uninterrupted run.
 Distributed: under `torchrun` (WORLD_SIZE > 1) it trains with DistributedDataParallel; each rank
@@ -52,6 +58,8 @@ class TrainConfig:
     mining: str = "cached"         # "cached" (paper) | "inbatch"
     negative_pool: int = 1000      # random negatives scored per query in cached mining
     max_queries: int | None = None  # cap on training queries per epoch (None: all)
+    anchors: str = "train"         # "train" (paper) | "train+database": database frames as extra anchors
+    cross_scene_positives: bool = False  # positives only from other scenes (runs) than the anchor
     depth_loss: bool = True        # use LiDAR depth supervision when the cache has it
     seed: int = 0
     device: str = "auto"
@@ -84,10 +92,29 @@ class TupleIndex:
 
     @classmethod
     def build(cls, cache, cfg: TrainConfig) -> "TupleIndex":
-        q_tok, db_tok = cache.tokens("train"), cache.tokens("database")
-        q_xy, db_xy = cache.meta(q_tok)["xy"], cache.meta(db_tok)["xy"]
+        """Anchors are the training queries (paper) or, with `anchors="train+database"`, the
+        database frames too (a database anchor is never its own positive). With
+        `cross_scene_positives`, positives from the anchor's own scene are dropped (anchors left
+        without positives are dropped): the model must then match across runs."""
+        db_tok = cache.tokens("database")
+        q_tok = list(cache.tokens("train"))
+        if cfg.anchors == "train+database":
+            q_tok += db_tok
+        elif cfg.anchors != "train":
+            raise CRPlaceError(f"unknown anchors {cfg.anchors!r}; choose train or train+database")
+        q_meta, db_meta = cache.meta(q_tok), cache.meta(db_tok)
+        q_xy, db_xy = q_meta["xy"], db_meta["xy"]
         pos = pairwise_within(q_xy, db_xy, cfg.pos_radius)
         near = pairwise_within(q_xy, db_xy, cfg.neg_radius)
+        db_index = {t: i for i, t in enumerate(db_tok)}
+        db_scene = np.asarray(db_meta["scene_names"])
+        for i, t in enumerate(q_tok):
+            p = pos[i]
+            if t in db_index:
+                p = p[p != db_index[t]]
+            if cfg.cross_scene_positives:
+                p = p[db_scene[p] != q_meta["scene_names"][i]]
+            pos[i] = p
         keep = [i for i, p in enumerate(pos) if len(p) and len(near[i]) < len(db_tok)]
         if not keep:
             raise CRPlaceError(f"{cache.path}: no training query has a database positive within {cfg.pos_radius} m and a negative beyond {cfg.neg_radius} m")
@@ -272,6 +299,8 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         start_epoch, best, history = extra["epoch"] + 1, extra["best"], extra["history"]
     elif resume:
         raise CRPlaceError(f"{last}: nothing to resume (no last.pt in {run})")
+    elif last.exists():
+        raise CRPlaceError(f"{run}: already holds a run (last.pt); pass --resume to continue it, or choose another -o")
     else:
         torch.manual_seed(cfg.seed)
         model = models.build_model(cfg.model, preset=cfg.preset, **overrides)

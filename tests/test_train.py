@@ -155,3 +155,31 @@ def test_distributed_training_two_cpu_processes(cache, tmp_path):
     assert all(p.returncode == 0 for p in procs), outs
     rows = list(csv.DictReader(open(tmp_path / "ddp" / "metrics.csv")))
     assert len(rows) == 1 and np.isfinite(float(rows[0]["loss"]))
+
+
+def test_existing_run_is_not_overwritten_without_resume(cache, tmp_path):
+    run = tmp_path / "r"
+    run.mkdir()
+    (run / "last.pt").write_bytes(b"x")
+    with pytest.raises(CRPlaceError, match="already holds a run"):
+        train(cache, run, _cfg(epochs=1))
+    assert (run / "last.pt").read_bytes() == b"x"
+
+
+def test_database_anchors_and_cross_scene_positives(cache):
+    from crplace_cli.cache import SampleCache
+    from crplace_cli.train import TupleIndex
+
+    c = SampleCache(cache)
+    base = TupleIndex.build(c, _cfg())
+    both = TupleIndex.build(c, _cfg(anchors="train+database"))
+    assert set(base.queries) <= set(both.queries) and len(both.queries) > len(base.queries)
+    db_pos = {t: i for i, t in enumerate(both.database)}
+    for q, p in zip(both.queries, both.positives):
+        if q in db_pos:
+            assert db_pos[q] not in p          # a database anchor is never its own positive
+    cross = TupleIndex.build(c, _cfg(anchors="train+database", cross_scene_positives=True))
+    scene_of = dict(zip(c.tokens("database"), c.meta(c.tokens("database"))["scene_names"]))
+    q_scene = dict(zip(cross.queries, c.meta(cross.queries)["scene_names"]))
+    for q, p in zip(cross.queries, cross.positives):
+        assert len(p) and all(scene_of[cross.database[i]] != q_scene[q] for i in p)
