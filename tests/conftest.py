@@ -152,3 +152,23 @@ def make_tiny_dataset(root, version: str = "v1.0-mini", scenes=SCENES, seed: int
 def nusc_tiny(tmp_path_factory) -> TinyNusc:
     """The tiny dataset above (session-wide: do not modify it; copy it first)."""
     return make_tiny_dataset(tmp_path_factory.mktemp("nusc_tiny") / "nuscenes")
+
+
+def assert_multisweep_matches_devkit(ds, samples, dump, atol: float) -> int:
+    """Our accumulate_radar positions and time lags equal the devkit's from_file_multisweep dump
+    (tests/devkit_dump.py) for every radar of `samples`; returns the number of points compared."""
+    from crplace_cli.radar import RADARS, accumulate_radar
+
+    total = 0
+    for sample in samples:
+        out = accumulate_radar(ds, sample["token"], nsweeps=6)
+        for ci, ch in enumerate(RADARS):
+            ref = dump[f"multi/{sample['token']}/{ch}"]
+            sel = out["channel"] == ci
+            ours = np.stack([out["x"][sel], out["y"][sel], out["z"][sel]])
+            assert ours.shape == ref[:3].shape
+            np.testing.assert_allclose(ours, ref[:3], rtol=0, atol=atol)
+            np.testing.assert_allclose(out["time_lag"][sel], dump[f"times/{sample['token']}/{ch}"], rtol=0, atol=1e-6)
+            np.testing.assert_array_equal(out["rcs"][sel], ref[5])
+            total += int(sel.sum())
+    return total

@@ -1,7 +1,6 @@
 """Descriptor heads: DFT head rotation invariance + yaw by phase correlation; GeM/NetVLAD are not invariant."""
 import math
 
-import numpy as np
 import pytest
 import torch
 

@@ -14,7 +14,7 @@ import pytest
 
 from crplace_cli.nuscenes import open_dataset, read_radar_pcd, write_radar_pcd
 from crplace_cli.nuscenes.devkit import devkit_python
-from crplace_cli.radar import RADARS, accumulate_radar
+from conftest import assert_multisweep_matches_devkit
 from conftest import radar_sweep_points
 
 pytestmark = pytest.mark.devkit
@@ -82,16 +82,5 @@ def test_radar_files_parse_equal_to_devkit(nusc_tiny, devkit_dump):
 def test_accumulation_positions_equal_devkit_multisweep(nusc_tiny, devkit_dump):
     dump, _, _ = devkit_dump
     ds = open_dataset(nusc_tiny.root, nusc_tiny.version)
-    total = 0
-    for sample in ds.table("sample"):
-        out = accumulate_radar(ds, sample["token"], nsweeps=6)
-        for ci, ch in enumerate(RADARS):
-            ref = dump[f"multi/{sample['token']}/{ch}"]
-            sel = out["channel"] == ci
-            ours = np.stack([out["x"][sel], out["y"][sel], out["z"][sel]])
-            assert ours.shape == ref[:3].shape
-            np.testing.assert_allclose(ours, ref[:3], rtol=0, atol=1e-9)
-            np.testing.assert_allclose(out["time_lag"][sel], dump[f"times/{sample['token']}/{ch}"], rtol=0, atol=1e-6)
-            np.testing.assert_array_equal(out["rcs"][sel], ref[5])
-            total += sel.sum()
+    total = assert_multisweep_matches_devkit(ds, ds.table("sample"), dump, atol=1e-9)
     assert total > 100

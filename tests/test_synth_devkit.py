@@ -11,7 +11,7 @@ import pytest
 
 from crplace_cli.nuscenes import open_dataset, read_radar_pcd
 from crplace_cli.nuscenes.devkit import devkit_python
-from crplace_cli.radar import RADARS, accumulate_radar
+from conftest import assert_multisweep_matches_devkit
 from crplace_cli.synth.generate import SynthOptions, generate
 
 pytestmark = pytest.mark.devkit
@@ -63,15 +63,5 @@ def test_devkit_reads_every_radar_file_like_us(synth_dump):
 def test_multisweep_equals_our_accumulation(synth_dump):
     root, dump, _ = synth_dump
     ds = open_dataset(root, "v1.0-mini")
-    total = 0
-    for sample in ds.table("sample")[::3]:
-        out = accumulate_radar(ds, sample["token"], nsweeps=6)
-        for ci, ch in enumerate(RADARS):
-            ref = dump[f"multi/{sample['token']}/{ch}"]
-            sel = out["channel"] == ci
-            ours = np.stack([out["x"][sel], out["y"][sel], out["z"][sel]])
-            assert ours.shape == ref[:3].shape
-            np.testing.assert_allclose(ours, ref[:3], rtol=0, atol=1e-6)
-            np.testing.assert_allclose(out["time_lag"][sel], dump[f"times/{sample['token']}/{ch}"], rtol=0, atol=1e-6)
-            total += sel.sum()
+    total = assert_multisweep_matches_devkit(ds, ds.table("sample")[::3], dump, atol=1e-6)
     assert total > 500

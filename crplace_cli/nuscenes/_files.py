@@ -29,3 +29,21 @@ def atomic_write_bytes(path, data: bytes) -> Path:
         f.write(data)
     os.replace(tmp, path)
     return path
+
+
+def replace_dir(tmp, final) -> Path:
+    """Move the finished folder `tmp` to `final`, replacing an existing `final`.
+
+    The old folder is renamed aside first and deleted only after the new one is in place, so at
+    every moment `final` is either the old complete folder or the new complete one."""
+    import shutil
+
+    tmp, final = Path(tmp), Path(final)
+    if final.exists():
+        old = final.parent / f".{final.name}.old-{os.getpid()}"
+        os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old)
+    else:
+        os.replace(tmp, final)
+    return final

@@ -37,7 +37,7 @@ from crplace_cli.nuscenes.images import encode_jpeg
 from crplace_cli.nuscenes.lidar import write_lidar_bin
 from crplace_cli.nuscenes.pcd import write_radar_pcd
 from crplace_cli.nuscenes.tables import TABLES
-from crplace_cli.nuscenes._files import atomic_write_bytes
+from crplace_cli.nuscenes._files import atomic_write_bytes, replace_dir
 
 FILE_EXT = {"camera": "jpg", "radar": "pcd", "lidar": "pcd.bin"}
 FILE_FORMAT = {"camera": "jpg", "radar": "pcd", "lidar": "pcd"}
@@ -335,12 +335,7 @@ class NuScenesWriter:
             if not self.overwrite:
                 shutil.rmtree(tmp)
                 raise CRPlaceError(f"{final}: already exists (pass overwrite=True to replace it)")
-            old = self.dataroot / f".{self.version}.old-{os.getpid()}"
-            os.replace(final, old)
-            os.replace(tmp, final)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, final)
+        replace_dir(tmp, final)
         self._closed = True
         return final
 

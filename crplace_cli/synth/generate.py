@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from crplace_cli.errors import CRPlaceError
+from crplace_cli.nuscenes._files import replace_dir
 
 from . import render as R
 from . import routes as RT
@@ -57,8 +58,8 @@ PRESETS = {
                                       night_logs=(2,), templates=1, p_template=1.0, singapore_scenes=1, first_wait=3.0,
                                       p_reverse=0.0, start_jitter=8.0),
                    W.CityConfig(nx=2, ny=2, landmarks=2), (320, 180), 360),
-    "demo": Preset("demo", RT.RunSpec(early_logs=5, late_logs=6, scenes_per_log=2, n_samples=40, rain_logs=(1, 7, 9),
-                                      night_logs=(3, 10), templates=8, p_template=0.85, singapore_scenes=1),
+    "demo": Preset("demo", RT.RunSpec(early_logs=9, late_logs=6, scenes_per_log=2, n_samples=40, rain_logs=(1, 10, 12),
+                                      night_logs=(3, 13), templates=8, p_template=0.85, singapore_scenes=1),
                    W.CityConfig(nx=4, ny=3), (400, 225), 360),
     "large": Preset("large", RT.RunSpec(early_logs=30, late_logs=12, scenes_per_log=8, n_samples=40,
                                         rain_logs=(2, 7, 13, 21, 33, 38), night_logs=(4, 11, 18, 26, 35, 40),
@@ -335,13 +336,7 @@ def generate(out, options: SynthOptions, progress=None) -> dict:
         w.close()
         counts["map"] = len(w.records("map"))
         split = split_summary(frames)
-        if out.exists():
-            old = out.parent / f".{out.name}.synth-old-{os.getpid()}"
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, out)
+        replace_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
