@@ -290,8 +290,6 @@ def preprocess(dataroot: str, versions: list, out_dir: str, cfg: PreprocessConfi
     """
     import contextlib
 
-    import h5py
-
     from .nuscenes import open_dataset
 
     if not versions:

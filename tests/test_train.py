@@ -144,7 +144,7 @@ def test_distributed_training_two_cpu_processes(cache, tmp_path):
         "import os, sys, torch\n"
         "torch.set_num_threads(1)\n"
         "from crplace_cli.train import TrainConfig, train\n"
-        f"cfg = TrainConfig(model='crplace', preset='tiny', epochs=1, batch_size=2, negatives=2, max_queries=4, eval_batch_size=8, seed=3)\n"
+        "cfg = TrainConfig(model='crplace', preset='tiny', epochs=1, batch_size=2, negatives=2, max_queries=4, eval_batch_size=8, seed=3)\n"
         "train(sys.argv[1], sys.argv[2], cfg)\n"
     )
     env = dict(os.environ, MASTER_ADDR="127.0.0.1", MASTER_PORT=str(_free_port()), WORLD_SIZE="2")

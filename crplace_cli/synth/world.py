@@ -291,7 +291,7 @@ def build_city(cfg: CityConfig) -> City:
     xs = cfg.origin[0] + np.concatenate([[0.0], np.cumsum(widths_x)])
     ys = cfg.origin[1] + np.concatenate([[0.0], np.cumsum(widths_y)])
 
-    walls, cyls, reflectors = [], [], []
+    walls, reflectors = [], []
     # palettes: brick, sandstone, concrete, painted, dark glass
     palette = np.array([[0.55, 0.27, 0.2], [0.62, 0.34, 0.25], [0.78, 0.7, 0.55], [0.7, 0.68, 0.64],
                         [0.5, 0.5, 0.52], [0.86, 0.83, 0.76], [0.35, 0.38, 0.42], [0.66, 0.55, 0.42],
