@@ -48,15 +48,12 @@ def register(group) -> None:
     @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists and is not empty.")
     @click.option("--json", "as_json", is_flag=True, help="Print what was written as JSON on stdout.")
     def synth(out, preset, seed, version, image_size, workers, overwrite, as_json):
-        from .synth.generate import PRESETS, SynthOptions, generate, plan_jobs
+        from .synth.generate import SynthOptions, generate
 
         check_writable(out, "dataset")
         opts = SynthOptions(preset=preset, seed=seed, version=version, image_size=image_size, workers=workers,
                             overwrite=overwrite)
-        w, h = image_size or PRESETS[preset].image_size
-        n_jobs = len(plan_jobs(PRESETS[preset], seed, w, h)[1])
-        with progress(n_jobs, f"synth {preset}: scenes") as bar:
-            res = generate(out, opts, progress=bar)
+        res = generate(out, opts, progress=progress)
         t = res["tables"]
         info(f"wrote {res['out']}: {t['scene']} scenes, {t['sample']} samples, {t['sample_data']} sample_data, "
              f"{t['sample_annotation']} annotations, {res['bytes'] / 1e6:.1f} MB in {res['seconds']:.1f} s")

@@ -20,10 +20,18 @@ class DemoConfig:
     synth_preset: str = "demo"
     model: str = "crplace"
     preset: str = "small"
-    epochs: int = 4
+    # The CPU budget (about 4 minutes of training): in-batch mining, database frames as extra
+    # anchors with positives from other runs, lr 0.01 and no depth loss. The paper's recipe is
+    # `crplace train` without options (cached mining, lr 0.001, depth loss weight 3); at this
+    # budget the depth loss dominates and the descriptor does not learn (see docs/results.md).
+    epochs: int = 3
     batch_size: int = 8
-    mining: str = "inbatch"      # the CPU budget; `crplace train --mining cached` is the paper's
-    max_queries: int | None = None
+    mining: str = "inbatch"
+    max_queries: int | None = 160
+    lr: float = 0.01
+    depth_loss: bool = False
+    anchors: str = "train+database"
+    cross_scene_positives: bool = True
     workers: int = 2
     device: str = "auto"
     show_queries: int = 5
@@ -80,7 +88,8 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
                             workers=cfg.workers, progress=progress))
     tcfg = TrainConfig(model=cfg.model, preset=cfg.preset, overrides=dict(cfg.overrides), epochs=cfg.epochs,
                        batch_size=cfg.batch_size, mining=cfg.mining, max_queries=cfg.max_queries, seed=cfg.seed,
-                       device=cfg.device)
+                       device=cfg.device, lr=cfg.lr, depth_loss=cfg.depth_loss, anchors=cfg.anchors,
+                       cross_scene_positives=cfg.cross_scene_positives)
     step("train", lambda: _train_finished(p["run"], cfg.epochs),
          lambda: train(p["cache"], p["run"], tcfg, resume=(p["run"] / "last.pt").exists(), progress=progress, log=log))
     step("build-db", lambda: p["map"].exists(),

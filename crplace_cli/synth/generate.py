@@ -8,6 +8,7 @@ each radar at ~13 Hz (each with its own phase); annotations of the vehicles and 
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import os
 import shutil
@@ -270,6 +271,8 @@ def _simulate_star(job):
 def generate(out, options: SynthOptions, progress=None) -> dict:
     """Write the dataset to `out` and return the summary (counts per table, split sizes, conditions).
 
+    `progress(total, desc)` is a context-manager factory like `common.progress` (optional).
+
     `out` must be absent or empty unless options.overwrite. Everything is written to a temporary
     sibling folder first and renamed to `out` at the end.
     """
@@ -308,29 +311,31 @@ def generate(out, options: SynthOptions, progress=None) -> dict:
                                              f"{'-0400' if cfg.location == 'boston-seaport' else '+0800'}"))
         stats = {"scenes": 0, "samples": 0, "rain_scenes": 0, "night_scenes": 0, "rain_samples": 0, "night_samples": 0}
         frames = {"tokens": [], "ts": [], "x": [], "y": [], "scene": [], "rain": [], "night": []}
-        for job, samples in _run_jobs(jobs, options.workers, progress):
-            sp = job.plan
-            scene = w.add_scene(log_tok[job.log_index], sp.name, sp.description)
-            instances = {}
-            for smp in samples:
-                st = w.add_sample(scene, smp.timestamp)
-                for ch, ts, pose, is_key, payload in smp.data:
-                    w.add_sample_data(st, ch, ts, ego_pose=pose, is_key_frame=is_key, data=payload)
-                    if ch == "RADAR_FRONT" and is_key and job.city_cfg.location == "boston-seaport":
-                        frames["tokens"].append(st); frames["ts"].append(ts); frames["x"].append(pose[0][0])
-                        frames["y"].append(pose[0][1]); frames["scene"].append(sp.name)
-                        frames["rain"].append(sp.rain); frames["night"].append(sp.night)
-                for a in smp.annotations:
-                    if a["object_id"] not in instances:
-                        instances[a["object_id"]] = w.add_instance(cat_tok[a["category"]])
-                    w.add_sample_annotation(st, instances[a["object_id"]], a["translation"], a["size"], a["rotation"],
-                                            visibility_token=vis_tok[a["visibility"] - 1],
-                                            attribute_tokens=[attr_tok[a["attribute"]]],
-                                            num_lidar_pts=a["num_lidar_pts"], num_radar_pts=a["num_radar_pts"])
-            stats["scenes"] += 1
-            stats["samples"] += len(samples)
-            stats["rain_scenes"] += int(sp.rain); stats["night_scenes"] += int(sp.night)
-            stats["rain_samples"] += len(samples) * int(sp.rain); stats["night_samples"] += len(samples) * int(sp.night)
+        bar_ctx = progress(len(jobs), f"synth {options.preset}: scenes") if progress else contextlib.nullcontext()
+        with bar_ctx as bar:
+            for job, samples in _run_jobs(jobs, options.workers, bar):
+                sp = job.plan
+                scene = w.add_scene(log_tok[job.log_index], sp.name, sp.description)
+                instances = {}
+                for smp in samples:
+                    st = w.add_sample(scene, smp.timestamp)
+                    for ch, ts, pose, is_key, payload in smp.data:
+                        w.add_sample_data(st, ch, ts, ego_pose=pose, is_key_frame=is_key, data=payload)
+                        if ch == "RADAR_FRONT" and is_key and job.city_cfg.location == "boston-seaport":
+                            frames["tokens"].append(st); frames["ts"].append(ts); frames["x"].append(pose[0][0])
+                            frames["y"].append(pose[0][1]); frames["scene"].append(sp.name)
+                            frames["rain"].append(sp.rain); frames["night"].append(sp.night)
+                    for a in smp.annotations:
+                        if a["object_id"] not in instances:
+                            instances[a["object_id"]] = w.add_instance(cat_tok[a["category"]])
+                        w.add_sample_annotation(st, instances[a["object_id"]], a["translation"], a["size"], a["rotation"],
+                                                visibility_token=vis_tok[a["visibility"] - 1],
+                                                attribute_tokens=[attr_tok[a["attribute"]]],
+                                                num_lidar_pts=a["num_lidar_pts"], num_radar_pts=a["num_radar_pts"])
+                stats["scenes"] += 1
+                stats["samples"] += len(samples)
+                stats["rain_scenes"] += int(sp.rain); stats["night_scenes"] += int(sp.night)
+                stats["rain_samples"] += len(samples) * int(sp.rain); stats["night_samples"] += len(samples) * int(sp.night)
         from crplace_cli.nuscenes.tables import TABLES
         counts = {t: len(w.records(t)) for t in TABLES}
         w.close()
