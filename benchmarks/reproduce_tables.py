@@ -44,6 +44,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from crplace_cli.demo import DemoConfig  # noqa: E402
+
+_DEMO = DemoConfig()
 VERSION = "v1.0-mini"
 
 # name -> (model variant, model overrides); the names are the rows of our tables
@@ -99,14 +102,18 @@ TABLE3_ROWS = [("NetVLAD", "crplace-netvlad"), ("GeM", "crplace-gem"), ("DFT", "
 
 @dataclass
 class Budget:
-    """What every variant gets: the same preset, epochs, batch, mining and seed."""
+    """What every variant gets: the same preset, epochs, batch, mining, seed — by default exactly
+    the training budget of `crplace demo` (crplace_cli/demo.py, DemoConfig)."""
 
-    preset: str = "small"
-    epochs: int = 10
-    batch_size: int = 8
-    mining: str = "inbatch"        # the CPU budget; "cached" is the paper's recipe
-    max_queries: int | None = None
-    lr: float = 1e-3
+    preset: str = _DEMO.preset
+    epochs: int = _DEMO.epochs
+    batch_size: int = _DEMO.batch_size
+    mining: str = _DEMO.mining     # the CPU budget; "cached" is the paper's recipe
+    max_queries: int | None = _DEMO.max_queries
+    lr: float = _DEMO.lr
+    depth_loss: bool = _DEMO.depth_loss
+    anchors: str = _DEMO.anchors
+    cross_scene_positives: bool = _DEMO.cross_scene_positives
     seed: int = 0
     device: str = "auto"
 
@@ -163,7 +170,8 @@ def train_config(name: str, budget: Budget):
     model, overrides = VARIANTS[name]
     return TrainConfig(model=model, preset=budget.preset, overrides=dict(overrides), epochs=budget.epochs,
                        batch_size=budget.batch_size, mining=budget.mining, max_queries=budget.max_queries,
-                       lr=budget.lr, seed=budget.seed, device=budget.device)
+                       lr=budget.lr, seed=budget.seed, device=budget.device, depth_loss=budget.depth_loss,
+                       anchors=budget.anchors, cross_scene_positives=budget.cross_scene_positives)
 
 
 def epochs_done(run: Path) -> list[dict]:
@@ -416,11 +424,14 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
     L.append(_table(["set", "samples", "rain", "night", "clear"],
                     [[s, counts[s]["n"], counts[s]["rain"], counts[s]["night"], counts[s]["clear"]]
                      for s in ("database", "train", "val", "test")]) + "\n")
-    steps = -(-min(counts["train"]["n"], b.max_queries or counts["train"]["n"]) // b.batch_size)
+    n_anchors = counts["train"]["n"] + (counts["database"]["n"] if b.anchors == "train+database" else 0)
+    steps = -(-min(n_anchors, b.max_queries or n_anchors) // b.batch_size)
     L.append(f"Budget, the same for every variant: preset `{b.preset}`, {b.epochs} epochs × {steps} steps of "
              f"{b.batch_size} tuples ({counts['train']['n']} training queries{'' if not b.max_queries else f', at most {b.max_queries} per epoch'}), "
              f"`{b.mining}` mining ({'the paper' if b.mining == 'cached' else 'not the paper'}'s recipe; the paper mines "
-             f"k = 10 hard negatives from cached descriptors), SGD lr {b.lr}, seed {b.seed}, device `{ctx['device']}`, "
+             f"k = 10 hard negatives from cached descriptors), SGD lr {b.lr}, depth loss {'on (weight 3)' if b.depth_loss else 'off'}, "
+             f"anchors `{b.anchors}`{', positives from other scenes only' if b.cross_scene_positives else ''} "
+             f"(the demo's budget, crplace_cli/demo.py), seed {b.seed}, device `{ctx['device']}`, "
              f"torch threads {ctx['threads']}. The best epoch by validation R@1 is the one evaluated.\n")
     L.append("Metrics (DESIGN §8): a retrieval is correct when the database frame lies within 9 m; R@N in %, "
              "max F1 and AP from the top-1 PR curve. Paper: nuScenes Boston test set (3696 queries); ours: "
@@ -536,7 +547,7 @@ def main(argv=None) -> int:
     ap.add_argument("--epochs", type=int, default=Budget.epochs)
     ap.add_argument("--batch-size", type=int, default=Budget.batch_size)
     ap.add_argument("--mining", choices=("inbatch", "cached"), default=Budget.mining)
-    ap.add_argument("--max-queries", type=int, default=None, help="cap on training queries per epoch")
+    ap.add_argument("--max-queries", type=int, default=Budget.max_queries, help="cap on training queries per epoch")
     ap.add_argument("--preset", default=Budget.preset)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", default="auto")
