@@ -106,8 +106,8 @@ def report(r: dict) -> str:
     for s in r["stages"]:
         lines.append(f"{s['stage']:<16}{s['ms']:>9.1f}{s['gflop']:>9.2f}{s['gflops']:>9.1f}{s['vs_matmul']:>10.2f}")
     lines.append(f"{'full forward':<16}{r['forward_ms']:>9.1f}{r['total_gflop']:>9.2f}")
-    lines.append("(pooling's GFLOP is what FlopCounterMode counts for the sparse-matrix product as if dense; "
-                 "its real arithmetic is far smaller)")
+    lines.append("(pooling is a sparse-matrix product: FlopCounterMode's count for it is not the arithmetic "
+                 "done, so its GFLOP/s is not comparable)")
     ok_t = ("ok" if r["after_backbone_over_backbone"] <= 0.5 else "MISSED") if r["preset"] == "paper" else "n/a: the goal is for paper"
     ok_m = "ok" if r["process_peak_mb"] < 3072 else "MISSED"
     lines.append(f"after-backbone / backbone time: {r['after_backbone_over_backbone']:.2f}  (goal <= 0.5 on paper: {ok_t})")
