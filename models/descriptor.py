@@ -87,7 +87,7 @@ class DFTHead(nn.Module):
         return self.conv(F.pad(polar, (1, 1, 0, 0), mode="circular"))[:, 0]
 
     def from_polar_map(self, pm: torch.Tensor) -> torch.Tensor:
-        spec = torch.fft.fft2(pm, norm="ortho").abs()
+        spec = torch.fft.fft2(pm.float(), norm="ortho").abs()  # float32: no FFT in bf16 (autocast)
         spec = torch.fft.fftshift(spec, dim=(-2, -1))
         return F.normalize(centre_crop(spec, self.crop).flatten(1), dim=1)
 
