@@ -427,7 +427,7 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
     n_anchors = counts["train"]["n"] + (counts["database"]["n"] if b.anchors == "train+database" else 0)
     steps = -(-min(n_anchors, b.max_queries or n_anchors) // b.batch_size)
     L.append(f"Budget, the same for every variant: preset `{b.preset}`, {b.epochs} epochs × {steps} steps of "
-             f"{b.batch_size} tuples ({counts['train']['n']} training queries{'' if not b.max_queries else f', at most {b.max_queries} per epoch'}), "
+             f"{b.batch_size} tuples (anchors: {counts['train']['n']} training queries{' + the database frames' if b.anchors == 'train+database' else ''}{'' if not b.max_queries else f', at most {b.max_queries} per epoch'}), "
              f"`{b.mining}` mining ({'the paper' if b.mining == 'cached' else 'not the paper'}'s recipe; the paper mines "
              f"k = 10 hard negatives from cached descriptors), SGD lr {b.lr}, depth loss {'on (weight 3)' if b.depth_loss else 'off'}, "
              f"anchors `{b.anchors}`{', positives from other scenes only' if b.cross_scene_positives else ''} "
@@ -603,8 +603,8 @@ def main(argv=None) -> int:
         smoke.append(f"{args.epochs} epoch(s) instead of the default {Budget.epochs}.")
     if set(names) != set(VARIANTS):
         smoke.append(f"Only {len(names)} of the {len(VARIANTS)} variants ({', '.join(names)}).")
-    if args.max_queries:
-        smoke.append(f"At most {args.max_queries} training queries per epoch.")
+    if args.max_queries and args.max_queries < (Budget.max_queries or args.max_queries + 1):
+        smoke.append(f"At most {args.max_queries} training queries per epoch (default {Budget.max_queries}).")
     out = Path(args.out)
     pr_png = workdir / "pr_curves.png"
     plot_curves(results, pr_png)
