@@ -8,7 +8,9 @@ Writes a synthetic dataset (NuScenesWriter) with nuScenes-like radar: 5 radars a
 The devkit runs in its own venv (crplace_cli/nuscenes/devkit.py), timed inside that process.
 Goal: >= 20x parsing, >= 5x accumulation.
 
-usage: .venv/bin/python benchmarks/bench_radar.py [--samples 20] [--points 100] [--repeats 4]
+Also prints whole-sample preprocess samples/s (synthetic tiny city with 1600x900 cameras).
+
+usage: .venv/bin/python benchmarks/bench_radar.py [--samples 20] [--points 100] [--repeats 4] [--no-preprocess]
 """
 from __future__ import annotations
 
@@ -67,6 +69,9 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=20)
     ap.add_argument("--points", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=4)
+    ap.add_argument("--no-preprocess", action="store_true", help="skip the preprocess samples/s measurement")
+    ap.add_argument("--preprocess-size", type=lambda v: tuple(int(x) for x in v.split("x")), default=(1600, 900),
+                    metavar="WxH", help="camera size of the city preprocessed (default 1600x900, as nuScenes)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench_radar_") as tmp:
         root = Path(tmp) / "nuscenes"
@@ -97,6 +102,23 @@ def main() -> None:
           f"ratio {dk['parse_s'] / ours_parse:6.1f}x  (goal >= 20x)")
     print(f"accumulation ours {ours_acc * 1e3:9.2f} ms/sample devkit {dk['accumulate_s'] * 1e3:9.2f} ms/sample "
           f"ratio {dk['accumulate_s'] / ours_acc:6.1f}x  (goal >= 5x)")
+    if not args.no_preprocess:
+        bench_preprocess(args.preprocess_size)
+
+
+def bench_preprocess(image_wh=(1600, 900)) -> None:
+    """Whole-sample preprocess speed (6 JPEGs resized to 256x704, 5 radars x 6 sweeps, LiDAR depth)
+    on the synthetic `tiny` city rendered at `image_wh`, with 1 and 2 workers."""
+    from crplace_cli.preprocess import PreprocessConfig, preprocess
+    from crplace_cli.synth.generate import SynthOptions, generate
+
+    with tempfile.TemporaryDirectory(prefix="bench_pre_") as tmp:
+        city = Path(tmp) / "city"
+        generate(city, SynthOptions(preset="tiny", image_size=tuple(image_wh), workers=2))
+        for workers in (0, 2):
+            res = preprocess(city, ["v1.0-mini"], Path(tmp) / f"cache{workers}", PreprocessConfig(), workers=workers)
+            print(f"preprocess   {res['processed']} samples, {image_wh[0]}x{image_wh[1]} JPEGs -> 256x704, "
+                  f"workers {workers or 1}: {res['samples_per_s']:.1f} samples/s")
 
 
 if __name__ == "__main__":
