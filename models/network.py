@@ -108,7 +108,3 @@ class CRPlaceNet(nn.Module):
         bev = self.fuse(cam, radar, mask)
         descriptor, signature = self.head(bev)
         return {"descriptor": descriptor, "yaw_signature": signature, "depth": depth, "mask": mask, "bev": bev}
-
-
-def build_network(cfg: ModelConfig) -> CRPlaceNet:
-    return CRPlaceNet(cfg)
