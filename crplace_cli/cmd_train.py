@@ -49,7 +49,7 @@ def register_train(group) -> None:
              "cache has LiDAR depth. --mining inbatch is a cheaper in-batch mode for CPU budgets (not the "
              "paper's). RUN receives config.json, last.pt, best.pt (best validation Recall@1) and metrics.csv.",
              epilog=TRAIN_EPILOG)
-    @click.argument("cache", type=click.Path(exists=True, file_okay=False))
+    @click.argument("cache", type=click.Path())
     @click.option("-o", "--output", "run_dir", required=True, type=click.Path(file_okay=False), help="Run directory.")
     @click.option("--model", default="crplace", show_default=True, help="Variant: crplace, crplace-no-bamg, bamg-convfuser, bevfusion-cr, bevfusion-c, bevfusion-r, netvlad-front.")
     @click.option("--preset", default="small", show_default=True, type=click.Choice(["paper", "small", "tiny"]), help="Model size preset.")

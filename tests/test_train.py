@@ -183,3 +183,8 @@ def test_database_anchors_and_cross_scene_positives(cache):
     q_scene = dict(zip(cross.queries, c.meta(cross.queries)["scene_names"]))
     for q, p in zip(cross.queries, cross.positives):
         assert len(p) and all(scene_of[cross.database[i]] != q_scene[q] for i in p)
+
+
+def test_cli_missing_cache_is_exit_1_like_the_other_commands(tmp_path):
+    r = CliRunner().invoke(cli, ["train", str(tmp_path / "nowhere"), "-o", str(tmp_path / "r")])
+    assert r.exit_code == 1 and "no such cache directory" in r.output
