@@ -25,6 +25,7 @@ takes a disjoint slice of the epoch's queries.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
@@ -89,6 +90,8 @@ class TupleIndex:
     database: list[str]
     positives: list[np.ndarray]
     near: list[np.ndarray]
+    query_xy: np.ndarray
+    database_xy: np.ndarray
 
     @classmethod
     def build(cls, cache, cfg: TrainConfig) -> "TupleIndex":
@@ -118,7 +121,7 @@ class TupleIndex:
         keep = [i for i, p in enumerate(pos) if len(p) and len(near[i]) < len(db_tok)]
         if not keep:
             raise CRPlaceError(f"{cache.path}: no training query has a database positive within {cfg.pos_radius} m and a negative beyond {cfg.neg_radius} m")
-        return cls([q_tok[i] for i in keep], db_tok, [pos[i] for i in keep], [near[i] for i in keep])
+        return cls([q_tok[i] for i in keep], db_tok, [pos[i] for i in keep], [near[i] for i in keep], q_xy[keep], db_xy)
 
 
 def negative_mask(near: np.ndarray, n: int) -> np.ndarray:
@@ -185,26 +188,24 @@ def inbatch_triplet_loss(q, p, q_xy, p_xy, k: int, margin: float, neg_radius: fl
 
 def encode_tokens(model, cache, tokens, device, batch_size: int = 16, amp: bool = False) -> np.ndarray:
     """Descriptors [N, D] float32 of `tokens`, model in eval mode, no gradients."""
-    import torch
+    from .encode import encode_batch
 
     was_training = model.training
     model.eval()
     out = []
-    with torch.no_grad(), _autocast(device, amp):
+    with _autocast(device, amp):
         for s in range(0, len(tokens), batch_size):
-            batch = cache.batch(tokens[s:s + batch_size]).to(device)
-            out.append(model(batch)["descriptor"].float().cpu().numpy())
+            out.append(encode_batch(model, cache.batch(tokens[s:s + batch_size]), device)[0])
     model.train(was_training)
     return np.concatenate(out, 0) if out else np.zeros((0, 0), np.float32)
 
 
-def validate(model, cache, device, cfg: TrainConfig, db_desc: np.ndarray | None = None) -> dict:
+def validate(model, cache, device, cfg: TrainConfig) -> dict:
     """Recall@1/5/10 (within `pos_radius`) of the validation queries against the database."""
     from db.metrics import planar_distances, recall_at
 
     db_tok, val_tok = cache.tokens("database"), cache.tokens("val")
-    if db_desc is None:
-        db_desc = encode_tokens(model, cache, db_tok, device, cfg.eval_batch_size, cfg.amp)
+    db_desc = encode_tokens(model, cache, db_tok, device, cfg.eval_batch_size, cfg.amp)
     val_desc = encode_tokens(model, cache, val_tok, device, cfg.eval_batch_size, cfg.amp)
     d2 = ((val_desc[:, None, :] - db_desc[None, :, :]) ** 2).sum(-1)
     ranked = np.argsort(d2, axis=1, kind="stable")[:, :10]
@@ -318,8 +319,6 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         sched.load_state_dict(extra["scheduler"])
 
     idx = TupleIndex.build(cache, cfg)
-    db_xy = cache.meta(idx.database)["xy"]
-    q_xy_all = cache.meta(idx.queries)["xy"]
     use_depth = cfg.depth_loss and cache.has_depth and getattr(model, "has_camera", True)
     if is_main:
         run.mkdir(parents=True, exist_ok=True)
@@ -347,7 +346,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         my_steps += my_steps[-1:] * (n_my - len(my_steps))
         net.train()
         losses = []
-        ctx = progress(n_my, f"epoch {epoch + 1}/{cfg.epochs}") if (progress and is_main) else _null_ctx()
+        ctx = progress(n_my, f"epoch {epoch + 1}/{cfg.epochs}") if (progress and is_main) else contextlib.nullcontext()
         with ctx as bar:
             for s in my_steps:
                 sl = slice(s * cfg.batch_size, (s + 1) * cfg.batch_size)
@@ -364,8 +363,8 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
                 if neg_i is not None:
                     loss = triplet_loss(q, p, d[2 * b:].reshape(b, cfg.negatives, -1), cfg.margin)
                 else:
-                    qxy = torch.as_tensor(q_xy_all[qs], dtype=torch.float32, device=device)
-                    pxy = torch.as_tensor(db_xy[ps], dtype=torch.float32, device=device)
+                    qxy = torch.as_tensor(idx.query_xy[qs], dtype=torch.float32, device=device)
+                    pxy = torch.as_tensor(idx.database_xy[ps], dtype=torch.float32, device=device)
                     loss = inbatch_triplet_loss(q, p, qxy, pxy, cfg.negatives, cfg.margin, cfg.neg_radius)
                 if use_depth and out.get("depth") is not None:
                     loss = loss + depth_loss(out["depth"].float(), batch.depth, mcfg)
@@ -404,14 +403,6 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
 
         dist.barrier()
     return {"run": str(run), "best": best, "history": history, "best_checkpoint": str(run / "best.pt"), "last_checkpoint": str(last)}
-
-
-class _null_ctx:
-    def __enter__(self):
-        return None
-
-    def __exit__(self, *a):
-        return False
 
 
 def _write_metrics(path: Path, history: list[dict]) -> None:
