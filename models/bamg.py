@@ -16,15 +16,16 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .bev_pool import flat_cell_index
 from .grid import BEVGrid
 
 
 def voxelize(xy: torch.Tensor, batch_idx: torch.Tensor, grid: BEVGrid, batch_size: int) -> torch.Tensor:
     """Occupancy [B, G, G] (bool) of points `xy` [Q, 2] (metres) on `grid`; outside points dropped."""
     g = grid.size
-    ix, iy, inside = grid.cell_index(xy)
+    flat = flat_cell_index(xy, batch_idx, grid)
     occ = torch.zeros(batch_size * g * g, dtype=torch.bool, device=xy.device)
-    occ[(batch_idx * g * g + ix * g + iy)[inside]] = True
+    occ[flat[flat >= 0]] = True
     return occ.view(batch_size, g, g)
 
 

@@ -22,6 +22,18 @@ from .config import ModelConfig
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class ImageNorm(nn.Module):
+    """ImageNet mean/std normalisation of images in [0, 1], as torchvision backbones expect."""
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean.to(x.dtype)) / self.std.to(x.dtype)
 Z_RANGE = (-10.0, 10.0)   # frustum points outside this height band (metres, LiDAR z) are dropped
 
 
@@ -138,8 +150,7 @@ class CameraStream(nn.Module):
         self.D, self.C = cfg.depth_bins, cfg.context_channels
         self.depth_net = nn.Conv2d(cfg.fpn_channels, self.D + self.C, 1)
         self.bev_down = BEVDownsample(self.C, cfg.bev_channels, cfg.bev_downsample)
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.image_norm = ImageNorm()
         self.register_buffer("depths", depth_values(cfg.dbound), persistent=False)
         self._pixels: dict = {}
 
@@ -147,8 +158,7 @@ class CameraStream(nn.Module):
     def backbone_features(self, images: torch.Tensor) -> list[torch.Tensor]:
         """[B, N, 3, H, W] (or [L, 3, H, W]) images in [0, 1] -> features at strides 8/16/32."""
         x = images.flatten(0, 1) if images.dim() == 5 else images
-        x = (x - self.mean.to(x.dtype)) / self.std.to(x.dtype)
-        return self.backbone(x)
+        return self.backbone(self.image_norm(x))
 
     def neck(self, feats: list[torch.Tensor]) -> torch.Tensor:
         """[L, fpn_channels, H/8, W/8]."""

@@ -78,8 +78,7 @@ class DeformableAttention(nn.Module):
         b, l, _ = query.shape
         h, w = hw
         off = self.sampling_offsets(query).view(b, l, self.heads, self.points, 2)
-        norm = torch.tensor([w, h], dtype=query.dtype, device=query.device)
-        locations = reference[:, :, None, None, :] + off / norm
+        locations = reference[:, :, None, None, :] + off / off.new_tensor((w, h))
         weights = self.attention_weights(query).view(b, l, self.heads, self.points).softmax(-1)
         return locations, weights
 

@@ -96,13 +96,18 @@ class DFTHead(nn.Module):
         return self.from_polar_map(pm), pm
 
 
+def mean_signature(bev: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """Yaw signature of the orderless heads: the polar map [B, rings, S] of the BEV's channel mean."""
+    return polar_resample(bev.mean(1, keepdim=True), grid)[:, 0]
+
+
 class GeMHead(nn.Module):
     """3x3 conv + ReLU, generalised-mean pooling over cells (p learnable), L2. Not rotation invariant."""
 
-    def __init__(self, cfg, in_channels: int | None = None):
+    def __init__(self, cfg):
         super().__init__()
         c = cfg.bev_channels
-        self.proj = nn.Conv2d(in_channels or c, c, 3, padding=1)
+        self.proj = nn.Conv2d(c, c, 3, padding=1)
         self.p = nn.Parameter(torch.tensor(float(cfg.gem_p)))
         self.eps = 1e-6
         self.register_buffer("grid", polar_sampling_grid(cfg.polar_rings, cfg.polar_sectors), persistent=False)
@@ -113,7 +118,7 @@ class GeMHead(nn.Module):
 
     def forward(self, bev: torch.Tensor):
         d = F.normalize(self.pool(F.relu(self.proj(bev))), dim=1)
-        return d, polar_resample(bev.mean(1, keepdim=True), self.grid)[:, 0]
+        return d, mean_signature(bev, self.grid)
 
 
 class NetVLAD(nn.Module):
@@ -145,17 +150,17 @@ class NetVLADHead(nn.Module):
 
     def forward(self, bev: torch.Tensor, with_signature: bool = True):
         d = self.vlad(self.proj(bev))
-        sig = polar_resample(bev.mean(1, keepdim=True), self.grid)[:, 0] if with_signature else None
+        sig = mean_signature(bev, self.grid) if with_signature else None
         return d, sig
 
 
-def build_head(cfg, in_channels: int | None = None) -> nn.Module:
+def build_head(cfg) -> nn.Module:
     if cfg.aggregator == "dft":
         return DFTHead(cfg)
     if cfg.aggregator == "gem":
-        return GeMHead(cfg, in_channels)
+        return GeMHead(cfg)
     if cfg.aggregator == "netvlad":
-        return NetVLADHead(cfg, in_channels)
+        return NetVLADHead(cfg)
     raise ModelError(f"unknown aggregator {cfg.aggregator!r}")
 
 

@@ -31,8 +31,3 @@ class BEVGrid:
         ix, iy = ij[..., 0], ij[..., 1]
         inside = (ix >= 0) & (ix < self.size) & (iy >= 0) & (iy < self.size)
         return ix, iy, inside
-
-    def cell_centres(self, device=None, dtype=torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
-        """x and y of cell centres, each [NX, NY]."""
-        c = (torch.arange(self.size, device=device, dtype=dtype) + 0.5) * self.cell - self.half_range
-        return torch.meshgrid(c, c, indexing="ij")

@@ -41,16 +41,14 @@ class FrontCameraNetVLAD(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         from .backbones import build_backbone
-        from .camera import IMAGENET_MEAN, IMAGENET_STD
+        from .camera import ImageNorm
 
         self.backbone = build_backbone(cfg.backbone, cfg.backbone_weights)
         self.head = NetVLADHead(cfg, in_channels=self.backbone.out_channels[-1])
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.image_norm = ImageNorm()
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = (images[:, 0] - self.mean.to(images.dtype)) / self.std.to(images.dtype)
-        return self.head(self.backbone(x)[-1], with_signature=False)[0]
+        return self.head(self.backbone(self.image_norm(images[:, 0]))[-1], with_signature=False)[0]
 
 
 class CRPlaceNet(nn.Module):
@@ -60,9 +58,8 @@ class CRPlaceNet(nn.Module):
         self.config = cfg
         v = cfg.variant
         self.has_camera = v in USES_CAMERA          # camera BEV stream (depth logits, depth loss)
-        self.uses_images = self.has_camera or v == "netvlad-front"
         self.front = FrontCameraNetVLAD(cfg) if v == "netvlad-front" else None
-        if v in USES_CAMERA:
+        if self.has_camera:
             from .camera import CameraStream
 
             self.camera = CameraStream(cfg)

@@ -13,16 +13,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .bev_pool import flat_cell_index
 from .grid import BEVGrid
 
 POINT_FEATURES_EXTRA = 4  # (dx, dy) to the pillar centre, (dx, dy) to the pillar's point mean
-
-
-def pillar_index(xy: torch.Tensor, batch_idx: torch.Tensor, grid: BEVGrid) -> tuple[torch.Tensor, torch.Tensor]:
-    """(flat pillar id = b * G * G + ix * G + iy, inside mask) of points `xy` [P, 2]."""
-    ix, iy, inside = grid.cell_index(xy)
-    g = grid.size
-    return batch_idx * g * g + ix * g + iy, inside
 
 
 def decorate_points(points: torch.Tensor, flat: torch.Tensor, n_pillars: int, grid: BEVGrid) -> torch.Tensor:
@@ -51,7 +45,8 @@ class RadarStream(nn.Module):
         g = self.grid.size
         n_pillars = batch_size * g * g
         c = self.linear.out_features
-        flat, inside = pillar_index(points[:, :2], batch_idx, self.grid)
+        flat = flat_cell_index(points[:, :2], batch_idx, self.grid)  # pillar id, -1 outside
+        inside = flat >= 0
         points, flat = points[inside], flat[inside]
         x = self.linear(decorate_points(points, flat, n_pillars, self.grid))
         # BatchNorm needs two values per channel to form batch statistics; with fewer points
