@@ -7,6 +7,7 @@ checkpoint recorded in the map.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 
@@ -78,38 +79,19 @@ def _open_map(map_path: str, threads):
     return m, index, iinfo
 
 
-class _MapFile:
-    """The open map file (h5py) with `.approximate` set when its index gives approximate distances."""
+@contextlib.contextmanager
+def _map_rows(map_path: str, needed: bool):
+    """The open map file (h5py) when `needed` (rows to read: exact re-ranking, yaw signatures), else None."""
+    from db.store import open_descriptors
 
-    def __init__(self, f, approximate: bool):
-        self._f, self.approximate = f, approximate
-
-    def __getitem__(self, k):
-        return self._f[k]
-
-    def __contains__(self, k):
-        return k in self._f
-
-
-class _open_map_rows:
-    """Context: the open map when needed (approximate index, or `always`), else None."""
-
-    def __init__(self, map_path: str, iinfo: dict, always: bool = False):
-        self.path, self.iinfo, self.always, self.f = map_path, iinfo, always, None
-
-    def __enter__(self):
-        from db.retrieval import is_approximate
-        from db.store import open_descriptors
-
-        approx = is_approximate(self.iinfo.get("factory", ""))
-        if not approx and not self.always:
-            return None
-        self.f = open_descriptors(self.path)
-        return _MapFile(self.f, approx)
-
-    def __exit__(self, *exc):
-        if self.f is not None:
-            self.f.close()
+    if not needed:
+        yield None
+        return
+    f = open_descriptors(map_path)
+    try:
+        yield f
+    finally:
+        f.close()
 
 
 def _clamp_k(k: int, n: int, map_path: str) -> int:
@@ -136,7 +118,7 @@ def query_files(map_path: str, input_path: str, top_k: int = 10, *, set_name: st
                 version=None, scenes=(), device: str = "auto", batch_size: int = 8, threads=None,
                 allow_mismatch: bool = False) -> list[dict]:
     """Top-k matches of every query as records (see `db.retrieval.matches_to_records`)."""
-    from db.retrieval import matches_to_records, retrieve
+    from db.retrieval import is_approximate, matches_to_records, retrieve
 
     m, index, iinfo = _open_map(map_path, threads)
     q = _load_queries(input_path, set_name, checkpoint, m.attrs, yaw=True, version=version, scenes=scenes,
@@ -144,13 +126,14 @@ def query_files(map_path: str, input_path: str, top_k: int = 10, *, set_name: st
     check_compatible(m.attrs, q.attrs, map_path, input_path, allow_mismatch)
     k = _clamp_k(top_k, len(m), map_path)
     qyaw = q.yaw_signatures
-    with _open_map_rows(map_path, iinfo, always=qyaw is not None) as f:
+    approx = is_approximate(iinfo.get("factory", ""))
+    with _map_rows(map_path, approx or qyaw is not None) as f:
         myaw = f["yaw_signatures"] if f is not None and "yaw_signatures" in f else None
         if myaw is not None and qyaw is not None and myaw.shape[1:] != qyaw.shape[1:]:
             warn(f"yaw signatures of {input_path} and {map_path} differ in shape; no headings")
             myaw = None
         res = retrieve(index, m.xy, q.descriptors, k, query_xy=q.xy, map_yaw=myaw, query_yaw=qyaw,
-                       params=iinfo["search"], exact_rows=f["descriptors"] if f is not None and f.approximate else None)
+                       params=iinfo["search"], exact_rows=f["descriptors"] if approx else None)
     return matches_to_records(res, q.sample_tokens, m.sample_tokens, m.xy, q.xy)
 
 
@@ -159,8 +142,8 @@ def evaluate_files(map_path: str, queries_path: str, radius: float = 9.0, recall
                    device: str = "auto", threads=None, allow_mismatch: bool = False) -> dict:
     """The `crplace eval --json` dict: queries, no_positive, recall {N: fraction}, max_f1, ap, conditions
     (plus `model`); writes the PR curve to `pr_png` / `pr_csv` when given."""
-    from db.metrics import evaluate, has_positive
-    from db.retrieval import rerank_exact, top_k
+    from db.metrics import evaluate
+    from db.retrieval import is_approximate, retrieve
 
     ns = [int(n) for n in recall_ns]
     if not (0 < radius < float("inf")):  # also refuses nan (every comparison false: all queries "no positive")
@@ -176,12 +159,10 @@ def evaluate_files(map_path: str, queries_path: str, radius: float = 9.0, recall
     if k > len(m):
         warn(f"Recall@{k} asked but the map {map_path} has {len(m)} entries; using top-{len(m)}")
         k = len(m)
-    dist, idx = top_k(index, q.descriptors, k, iinfo["search"])
-    with _open_map_rows(map_path, iinfo) as f:
-        if f is not None:
-            dist, idx = rerank_exact(f["descriptors"], q.descriptors, dist, idx)
-    pos = has_positive(q.xy, m.xy, radius)
-    res = evaluate(q.xy, m.xy, idx, dist, radius, ns, q.conditions, by_condition, positives=pos)
+    approx = is_approximate(iinfo.get("factory", ""))
+    with _map_rows(map_path, approx) as f:
+        res = retrieve(index, m.xy, q.descriptors, k, params=iinfo["search"], exact_rows=f["descriptors"] if approx else None)
+    res = evaluate(q.xy, m.xy, res.indices, res.distances, radius, ns, q.conditions, by_condition)
     curve = res.pop("curve")
     model = m.attrs.get("model") or "model"
     if pr_csv:

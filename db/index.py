@@ -23,7 +23,6 @@ import numpy as np
 from . import DBError
 from .store import _attr_value, open_descriptors, read_attrs, scan_descriptors
 
-KINDS = ("flat", "hnsw", "ivfpq")
 
 
 def _faiss():

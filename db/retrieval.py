@@ -26,14 +26,22 @@ class Matches:
     heading: np.ndarray | None   # [Q, k] relative heading in degrees, or None without signatures
 
 
-def top_k(index, query_descriptors: np.ndarray, k: int, params: dict | None = None):
-    return search(index, query_descriptors, k, params)
-
-
 def is_approximate(factory: str) -> bool:
     """True when the index reports compressed-code distances (PQ, SQ, LSH, ...), not exact L2."""
     f = (factory or "").upper()
     return any(tag in f for tag in ("PQ", "SQ", "LSH", "RQ", "LSQ"))
+
+
+def gather_rows(src, idx: np.ndarray):
+    """(block, pos, valid) for the retrieved rows `idx` [Q, k] (-1 = none) of `src`, an array or an
+    h5py dataset of which only those rows are read: `block[pos[i, j]]` is row `idx[i, j]`.
+    None when nothing was retrieved."""
+    valid = idx >= 0
+    rows = np.unique(idx[valid])
+    if len(rows) == 0:
+        return None
+    block = np.asarray(src[rows] if isinstance(src, np.ndarray) else src[rows.tolist()])
+    return block, np.searchsorted(rows, np.where(valid, idx, rows[0])), valid
 
 
 def rerank_exact(map_descriptors, query_descriptors: np.ndarray, dist: np.ndarray, idx: np.ndarray):
@@ -42,14 +50,11 @@ def rerank_exact(map_descriptors, query_descriptors: np.ndarray, dist: np.ndarra
     `map_descriptors`: an array or an h5py dataset (only the retrieved rows are read).
     """
     q = np.asarray(query_descriptors, np.float32)
-    valid = idx >= 0
-    rows = np.unique(idx[valid])
-    if len(rows) == 0:
+    got = gather_rows(map_descriptors, idx)
+    if got is None:
         return dist, idx
-    block = np.asarray(map_descriptors[rows.tolist()] if not isinstance(map_descriptors, np.ndarray)
-                       else map_descriptors[rows], np.float32)
-    pos = np.searchsorted(rows, np.where(valid, idx, rows[0]))
-    diff = block[pos] - q[:, None, :]
+    block, pos, valid = got
+    diff = block.astype(np.float32)[pos] - q[:, None, :]
     exact = np.sqrt((diff.astype(np.float64) ** 2).sum(-1)).astype(np.float32)
     exact[~valid] = np.inf
     order = np.argsort(exact, axis=1, kind="stable")
@@ -97,7 +102,7 @@ def retrieve(index, map_xy: np.ndarray, query_descriptors: np.ndarray, k: int, q
     `exact_rows`: the map's descriptors (array or h5py dataset) to replace approximate index
     distances with exact L2 (see `rerank_exact`).
     """
-    dist, idx = top_k(index, query_descriptors, k, params)
+    dist, idx = search(index, query_descriptors, k, params)
     if exact_rows is not None:
         dist, idx = rerank_exact(exact_rows, query_descriptors, dist, idx)
     q = len(idx)
@@ -111,11 +116,9 @@ def retrieve(index, map_xy: np.ndarray, query_descriptors: np.ndarray, k: int, q
     heading = None
     if map_yaw is not None and query_yaw is not None and q:
         # only the matched rows are read (map_yaw may be an h5py dataset of a large map)
-        valid = idx >= 0
-        rows = np.unique(idx[valid])
-        if len(rows):
-            block = np.asarray(map_yaw[rows] if isinstance(map_yaw, np.ndarray) else map_yaw[rows.tolist()])
-            pos = np.searchsorted(rows, np.where(valid, idx, rows[0]))
+        got = gather_rows(map_yaw, idx)
+        if got is not None:
+            block, pos, valid = got
             fn = yaw_fn or relative_heading
             qy = np.asarray(query_yaw)
             heading = np.full(idx.shape, np.nan)

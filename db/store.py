@@ -36,7 +36,6 @@ from . import DBError
 KIND = "descriptors"
 FORMAT_VERSION = 1
 PARTIAL_SUFFIX = ".partial"
-CONDITION_BITS = {"rain": 1, "night": 2}
 READ_BYTES = 8 << 20  # bytes per read when scanning descriptors (8192 rows at 256-d)
 STR = h5py.string_dtype("utf-8")
 # Attributes two files must share to be merged or compared (model identity).
@@ -72,10 +71,6 @@ class DescriptorSet:
 
     def __len__(self) -> int:
         return len(self.sample_tokens)
-
-    @property
-    def dim(self) -> int:
-        return int(self.attrs["dim"])
 
     @property
     def xy(self) -> np.ndarray:
@@ -556,11 +551,6 @@ def describe(path, verify: bool = True) -> dict:
         return out
 
 
-def identity(attrs: dict) -> dict:
-    """The attributes that say which model produced the descriptors."""
-    return {k: str(attrs.get(k, "")) for k in IDENTITY_ATTRS}
-
-
 def identity_mismatch(a: dict, b: dict) -> list[str]:
     """Names of identity attributes that differ between two files (config compared as JSON)."""
     out = []
@@ -587,13 +577,3 @@ def iter_rows(path, chunk: int | None = None):
                        poses=_read(f, "poses", path, sl), timestamps=_read(f, "timestamps", path, sl),
                        scene_names=_read(f, "scene_names", path, sl), conditions=_read(f, "conditions", path, sl),
                        yaw_signatures=_read(f, "yaw_signatures", path, sl) if has_yaw else None)
-
-
-def read_attrs_of(path) -> dict:
-    with open_descriptors(path) as f:
-        return read_attrs(f)
-
-
-def read_tokens(path) -> np.ndarray:
-    with open_descriptors(path) as f:
-        return _read(f, "sample_tokens", path)
