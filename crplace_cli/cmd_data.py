@@ -90,11 +90,7 @@ def describe_path(path) -> dict:
                                f"build-db command to resume it; `crplace info {path}.partial` describes it)")
         raise CRPlaceError(f"{path}: no such file or directory")
     if os.path.isdir(path) or os.path.basename(path) in ("samples.h5", "split.json", "samples.h5.partial"):
-        from .cache import SampleCache
-
-        cache_dir = path if os.path.isdir(path) else os.path.dirname(os.path.abspath(path))
-        with SampleCache(cache_dir) as cache:
-            return cache.summary()
+        return _cache_summary(path if os.path.isdir(path) else os.path.dirname(os.path.abspath(path)))
     kind = _h5_kind(path)
     if kind == "descriptors":
         try:
@@ -103,11 +99,15 @@ def describe_path(path) -> dict:
             raise CRPlaceError(f"{path}: descriptor files cannot be described by this build (db.store: {e})") from None
         return describe(path)
     if kind == "sample_cache":
-        from .cache import SampleCache
-
-        with SampleCache(os.path.dirname(os.path.abspath(path))) as cache:
-            return cache.summary()
+        return _cache_summary(os.path.dirname(os.path.abspath(path)))
     raise CRPlaceError(f"{path}: not a file crplace knows (kind={kind!r}); expected a cache directory or a descriptor file")
+
+
+def _cache_summary(cache_dir: str) -> dict:
+    from .cache import SampleCache
+
+    with SampleCache(cache_dir) as cache:
+        return cache.summary()
 
 
 def _h5_kind(path):

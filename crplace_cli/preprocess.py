@@ -15,7 +15,6 @@ The cache layout is documented in `cache.py`.
 """
 from __future__ import annotations
 
-import io
 import json
 import os
 import time
@@ -24,6 +23,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .errors import CRPlaceError
+from .nuscenes.images import encode_jpeg
 from .split import SETS, SplitParams, split_datasets
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
@@ -100,12 +100,6 @@ def pack_depth(d: np.ndarray) -> np.ndarray:
     return np.stack([d[:, 0], d[:, 1], np.clip(np.round(d[:, 2] * 100.0), 0, 65535)], 1).astype(np.uint16)
 
 
-def encode_jpeg(img: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(img).save(buf, format="JPEG", quality=quality)
-    return buf.getvalue()
 
 
 def process_sample(ds, token: str, cfg: PreprocessConfig) -> dict:

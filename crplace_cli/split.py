@@ -213,8 +213,6 @@ def collect_frames(datasets, location: str = "boston-seaport", trim: int = 2):
 def split_datasets(datasets, params: SplitParams = SplitParams()) -> tuple[dict, dict]:
     """`boston_split` over the frames of `datasets`; returns (split dict, {token: version})."""
     frames, version_of, n_before = collect_frames(datasets, params.location, params.trim)
-    if len(frames.tokens) == 0:
-        raise CRPlaceError(f"split: no frames left in location {params.location!r} after dropping {params.trim} samples at each scene end")
     out = boston_split(frames, params, trim=False)
     out["counts"]["frames"] = n_before
     return out, version_of

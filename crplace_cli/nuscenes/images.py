@@ -13,7 +13,7 @@ import numpy as np
 from PIL import Image
 
 from crplace_cli.errors import CRPlaceError
-from crplace_cli.nuscenes._files import atomic_write_bytes, read_bytes
+from crplace_cli.nuscenes._files import read_bytes
 
 RESIZED_WIDTH_PER_MODEL_WIDTH = 768 / 704
 
@@ -63,26 +63,9 @@ def load_camera_image(path, out_hw=(256, 704)) -> tuple[np.ndarray, np.ndarray]:
     return resize_crop(img, out_hw, src_hw)
 
 
-def image_size(path) -> tuple[int, int]:
-    """(height, width) of an image file, read from its header only."""
-    try:
-        with Image.open(path) as img:
-            return img.height, img.width
-    except FileNotFoundError:
-        raise CRPlaceError(f"{path}: file not found") from None
-    except Exception as e:
-        raise CRPlaceError(f"{path}: not a readable image ({type(e).__name__})") from None
-
-
 def encode_jpeg(image, quality: int = 90) -> bytes:
     """JPEG bytes of a uint8 HxWx3 array (or a PIL image)."""
     img = image if isinstance(image, Image.Image) else Image.fromarray(np.asarray(image, dtype=np.uint8))
     out = io.BytesIO()
     img.convert("RGB").save(out, format="JPEG", quality=quality)
     return out.getvalue()
-
-
-def write_jpeg(path, image, quality: int = 90):
-    """Write an image (uint8 HxWx3 array, PIL image, or already-encoded JPEG bytes) as a JPEG file."""
-    data = bytes(image) if isinstance(image, (bytes, bytearray, memoryview)) else encode_jpeg(image, quality)
-    return atomic_write_bytes(path, data)

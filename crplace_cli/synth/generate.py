@@ -20,6 +20,8 @@ import numpy as np
 
 from crplace_cli.errors import CRPlaceError
 from crplace_cli.nuscenes._files import replace_dir
+from crplace_cli.nuscenes.geometry import yaw_to_quat
+from crplace_cli.nuscenes.images import encode_jpeg
 
 from . import render as R
 from . import routes as RT
@@ -119,11 +121,7 @@ class SampleOut:
 
 
 def _ego_pose(state) -> tuple:
-    return ((float(state["xy"][0]), float(state["xy"][1]), 0.0), tuple(float(v) for v in R_yaw_quat(state["yaw"])))
-
-
-def R_yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    return ((float(state["xy"][0]), float(state["xy"][1]), 0.0), tuple(float(v) for v in yaw_to_quat(state["yaw"])))
 
 
 def _objects_at(parked: W.Objects, traffic: W.Traffic, t: float, ego_xy, radius: float = 110.0) -> W.Objects:
@@ -175,7 +173,7 @@ def simulate_scene(job: SceneJob) -> list[SampleOut]:
             cxy, ch_h, cyaw = S.sensor_pose(sc["xy"], sc["yaw"], c)
             img = R.render_camera(city, w2, c2, cxy, ch_h, cyaw, c.intrinsic, job.width, job.height, look,
                                   frame_seed=plan.seed * 31 + i * 7 + S.CAMERAS.index(ch))
-            samples[i].data.append((ch, job.start_us + tc, _ego_pose(sc), True, R.encode_jpeg(img)))
+            samples[i].data.append((ch, job.start_us + tc, _ego_pose(sc), True, encode_jpeg(img, 88)))
         samples[i].annotations = _annotations(objs, st, pobj, job.annotate_radius)
 
     # radar sweeps (~13 Hz, each radar with its own phase); key frame = the sweep nearest the sample
@@ -237,7 +235,7 @@ def _annotations(objs: W.Objects, st, lidar_obj: np.ndarray, radius: float) -> l
         n = n_pts[oid]
         out.append({"object_id": oid, "category": cat, "attribute": attr,
                     "translation": (float(objs.center[k, 0]), float(objs.center[k, 1]), float(objs.size[k, 2] / 2)),
-                    "size": tuple(float(v) for v in objs.size[k]), "rotation": tuple(float(v) for v in R_yaw_quat(objs.yaw[k])),
+                    "size": tuple(float(v) for v in objs.size[k]), "rotation": tuple(float(v) for v in yaw_to_quat(objs.yaw[k])),
                     "num_lidar_pts": int(n), "visibility": 4 if n >= 40 else 3 if n >= 15 else 2 if n >= 5 else 1})
     return out
 
@@ -262,10 +260,6 @@ def plan_jobs(preset: Preset, seed: int, width: int, height: int) -> tuple[list,
             sp.description = RT.describe(sp.rain, sp.night, sp.density, int(sp.wait > 0), np.random.default_rng(sp.seed))
             jobs.append(SceneJob(sp, cfg, li, start, width, height, preset.lidar_azimuths, preset.annotate_radius))
     return logs, jobs
-
-
-def _simulate_star(job):
-    return simulate_scene(job)
 
 
 def generate(out, options: SynthOptions, progress=None) -> dict:
@@ -365,7 +359,7 @@ def _run_jobs(jobs, workers: int, progress):
 
     ctx = mp.get_context("fork") if hasattr(os, "fork") else mp.get_context()
     with ctx.Pool(workers) as pool:
-        for job, res in zip(jobs, pool.imap(_simulate_star, jobs)):
+        for job, res in zip(jobs, pool.imap(simulate_scene, jobs)):
             if progress is not None:
                 progress.advance(1)
             yield job, res

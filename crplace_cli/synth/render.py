@@ -12,7 +12,6 @@ adds fog, streaks, droplets and blur; night darkens everything and lights window
 """
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass
 
 import numpy as np
@@ -489,7 +488,3 @@ def rain_effects(img: np.ndarray, look: Look, frame_seed: int) -> np.ndarray:
     return np.clip(arr, 0, 255).astype(np.uint8)
 
 
-def encode_jpeg(img: np.ndarray, quality: int = 88) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(img).save(buf, format="JPEG", quality=quality)
-    return buf.getvalue()

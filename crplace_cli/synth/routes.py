@@ -79,7 +79,7 @@ def resample(poly: np.ndarray, step: float) -> np.ndarray:
     seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
     keep = np.concatenate([[True], seg > 1e-6])
     poly = poly[keep]
-    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
+    cum = arclength(poly)
     s = np.arange(0, cum[-1], step)
     return np.stack([np.interp(s, cum, poly[:, 0]), np.interp(s, cum, poly[:, 1])], 1)
 

@@ -192,10 +192,6 @@ class Cylinders:
                      ang * self.r, self.obj)
 
 
-def concat_cylinders(parts) -> Cylinders:
-    return Cylinders.concat(parts)
-
-
 # ------------------------------------------------------------------------------------ the city
 
 @dataclass(frozen=True)
@@ -232,10 +228,6 @@ class City:
     ped_mats: list
     truck_mats: list
     bus_mat: int
-
-    @property
-    def bounds(self) -> tuple:
-        return (self.xs[0], self.xs[-1], self.ys[0], self.ys[-1])
 
     # -- the ground --------------------------------------------------------------------------
     def ground_kind(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -276,9 +268,6 @@ class City:
         kind = np.where(out, np.where(x < self.xs[0] - hw - sw, G_WATER, G_GRASS), kind)
         return kind
 
-    def is_drivable(self, x, y) -> np.ndarray:
-        k = self.ground_kind(np.asarray(x, float), np.asarray(y, float))
-        return (k == G_ROAD) | (k == G_MARK_WHITE) | (k == G_MARK_YELLOW) | (k == G_CROSSWALK)
 
 
 def build_city(cfg: CityConfig) -> City:
