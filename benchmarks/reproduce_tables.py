@@ -151,7 +151,8 @@ def prepare_data(city: Path, cache: Path, seed: int, workers: int, image_size: t
 
 def split_counts(cache: Path) -> dict:
     """Samples per split set, with their rain / night counts (from the cache index)."""
-    from crplace_cli.cache import COND_NIGHT, COND_RAIN, SETS, SampleCache
+    from crplace_cli.cache import COND_NIGHT, COND_RAIN, SampleCache
+    from crplace_cli.split import SETS
 
     out = {}
     with SampleCache(cache) as c:

@@ -41,8 +41,7 @@ import numpy as np
 
 from .errors import CRPlaceError
 
-SETS = ("database", "train", "val", "test")
-COND_RAIN, COND_NIGHT = 1, 2
+COND_RAIN, COND_NIGHT = 1, 2  # condition bit flags of the cache (and of descriptor files)
 
 
 class SampleCache:

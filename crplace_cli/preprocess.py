@@ -24,12 +24,12 @@ import numpy as np
 
 from .errors import CRPlaceError
 from .nuscenes.images import encode_jpeg
+from .cache import COND_NIGHT, COND_RAIN
 from .split import SETS, SplitParams, split_datasets
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 RADAR_FIELDS = ("x", "y", "z", "vx_comp", "vy_comp", "rcs", "dyn_prop", "invalid_state", "time_lag", "dynamic", "channel")
 FORMAT_VERSION = 1
-COND_RAIN, COND_NIGHT = 1, 2
 JPEG_QUALITY = 90
 MIN_DEPTH = 0.1  # m; LiDAR points closer to (or behind) the camera plane are not depth targets
 MAX_DEPTH = 655.0  # m; the cache stores depth as uint16 centimetres
