@@ -16,6 +16,7 @@ function of (x, y) (`City.ground_kind`): road, lane marks, crosswalks, sidewalk,
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -70,8 +71,25 @@ class Materials:
 
 # ------------------------------------------------------------------------------------ geometry
 
+class _Columns:
+    """Row operations of a dataclass whose fields are equal-length arrays (one row per primitive)."""
+
+    def __len__(self) -> int:
+        return len(getattr(self, dataclasses.fields(self)[0].name))
+
+    def take(self, idx):
+        return type(self)(*(getattr(self, f.name)[idx] for f in dataclasses.fields(self)))
+
+    @classmethod
+    def concat(cls, parts):
+        parts = [p for p in parts if len(p)]
+        if not parts:
+            return cls.empty()
+        return cls(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(cls)))
+
+
 @dataclass
-class Walls:
+class Walls(_Columns):
     seg: np.ndarray   # [S, 4] x0, y0, x1, y1
     zlo: np.ndarray   # [S]
     zhi: np.ndarray   # [S]
@@ -82,19 +100,6 @@ class Walls:
     @staticmethod
     def empty() -> "Walls":
         return Walls(np.zeros((0, 4)), np.zeros(0), np.zeros(0), np.zeros(0, np.int32), np.zeros(0), np.zeros(0, np.int32))
-
-    def __len__(self) -> int:
-        return len(self.seg)
-
-    def take(self, idx) -> "Walls":
-        return Walls(self.seg[idx], self.zlo[idx], self.zhi[idx], self.mat[idx], self.u0[idx], self.obj[idx])
-
-    @staticmethod
-    def concat(parts) -> "Walls":
-        parts = [p for p in parts if len(p)]
-        if not parts:
-            return Walls.empty()
-        return Walls(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("seg", "zlo", "zhi", "mat", "u0", "obj")))
 
     def near(self, xy, radius: float) -> "Walls":
         """The walls whose closest point lies within `radius` of `xy`."""
@@ -147,7 +152,7 @@ def boxes_walls(centers, yaws, sizes, zlo, mats, objs) -> Walls:
 
 
 @dataclass
-class Cylinders:
+class Cylinders(_Columns):
     xy: np.ndarray    # [C, 2]
     r: np.ndarray     # [C]
     zlo: np.ndarray
@@ -159,19 +164,6 @@ class Cylinders:
     def empty() -> "Cylinders":
         z = np.zeros(0)
         return Cylinders(np.zeros((0, 2)), z, z, z, np.zeros(0, np.int32), np.zeros(0, np.int32))
-
-    def __len__(self) -> int:
-        return len(self.xy)
-
-    def take(self, idx) -> "Cylinders":
-        return Cylinders(self.xy[idx], self.r[idx], self.zlo[idx], self.zhi[idx], self.mat[idx], self.obj[idx])
-
-    @staticmethod
-    def concat(parts) -> "Cylinders":
-        parts = [p for p in parts if len(p)]
-        if not parts:
-            return Cylinders.empty()
-        return Cylinders(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("xy", "r", "zlo", "zhi", "mat", "obj")))
 
     def near(self, xy, radius: float) -> "Cylinders":
         d = self.xy - np.asarray(xy)
