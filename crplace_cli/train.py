@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .augment import Augment, augment_batch
 from .errors import CRPlaceError
 
 
@@ -66,6 +67,9 @@ class TrainConfig:
     device: str = "auto"
     amp: bool = True               # mixed precision (CUDA only)
     eval_batch_size: int = 16
+    optimizer: str = "sgd"         # "sgd" (paper) | "adamw"
+    warmup_steps: int = 0          # linear lr warm-up over the first optimiser steps
+    augment: dict = field(default_factory=dict)  # crplace_cli.augment.Augment fields; {} = none (paper)
 
 
 # --------------------------------------------------------------------------- geometry of tuples
@@ -213,6 +217,40 @@ def validate(model, cache, device, cfg: TrainConfig) -> dict:
     return {f"val_r{n}": v for n, v in recall_at(hits, (1, 5, 10)).items()}
 
 
+def make_optimizer(model, cfg: TrainConfig):
+    """SGD (paper: lr 0.001, momentum 0.9, weight decay 0.001) or AdamW (CPU budgets), with the
+    parameters that must not be decayed (BAMG's radius r) in a group of their own."""
+    import torch
+
+    import models
+
+    no_decay = set(models.no_decay_parameters(model))
+    named = list(model.named_parameters())
+    groups = [{"params": [p for n, p in named if n not in no_decay]},
+              {"params": [p for n, p in named if n in no_decay], "weight_decay": 0.0}]
+    groups = [g for g in groups if g["params"]]
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(groups, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+    if cfg.optimizer == "adamw":
+        return torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    raise CRPlaceError(f"unknown optimizer {cfg.optimizer!r}; choose sgd or adamw")
+
+
+@contextlib.contextmanager
+def _warmup(opt, step: int, warmup_steps: int):
+    """Scale every group's lr by min(1, (step + 1) / warmup_steps) for one optimiser step, then
+    restore it, so the per-epoch StepLR schedule never sees the scaled value."""
+    base = [g["lr"] for g in opt.param_groups]
+    scale = min(1.0, (step + 1) / warmup_steps) if warmup_steps > 0 else 1.0
+    for g, lr in zip(opt.param_groups, base):
+        g["lr"] = lr * scale
+    try:
+        yield
+    finally:
+        for g, lr in zip(opt.param_groups, base):
+            g["lr"] = lr
+
+
 def _autocast(device, amp: bool):
     import contextlib
 
@@ -312,13 +350,16 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     net = model
     if ws > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
-    opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+    opt = make_optimizer(model, cfg)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
     if start_epoch:
         opt.load_state_dict(extra["optimizer"])
         sched.load_state_dict(extra["scheduler"])
 
     idx = TupleIndex.build(cache, cfg)
+    aug = Augment.parse(cfg.augment)
+    has_cam, has_radar = getattr(model, "has_camera", True), getattr(model, "radar", None) is not None
+    step_count = start_epoch * math.ceil(min(len(idx.queries), cfg.max_queries or len(idx.queries)) / cfg.batch_size / ws)
     use_depth = cfg.depth_loss and cache.has_depth and getattr(model, "has_camera", True)
     if is_main:
         run.mkdir(parents=True, exist_ok=True)
@@ -329,6 +370,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         t0 = time.time()
         rng = np.random.default_rng([cfg.seed, epoch])
         torch.manual_seed(cfg.seed * 100003 + epoch)
+        gen = torch.Generator().manual_seed(cfg.seed * 100003 + epoch)  # augmentation draws
         order = rng.permutation(len(idx.queries))
         if cfg.max_queries:
             order = order[: cfg.max_queries]
@@ -354,7 +396,10 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
                 toks = [idx.queries[i] for i in qs] + [idx.database[i] for i in ps]
                 if neg_i is not None:
                     toks += [idx.database[i] for i in neg_i[sl].reshape(-1)]
-                batch = cache.batch(toks, with_depth=use_depth).to(device)
+                batch = cache.batch(toks, with_depth=use_depth)
+                if aug.active:
+                    batch = augment_batch(batch, aug, gen, has_camera=has_cam, has_radar=has_radar)
+                batch = batch.to(device)
                 with _autocast(device, cfg.amp):
                     out = net(batch)
                 d = out["descriptor"].float()
@@ -370,7 +415,10 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
                     loss = loss + depth_loss(out["depth"].float(), batch.depth, mcfg)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
-                opt.step()
+                with _warmup(opt, step_count, cfg.warmup_steps):
+                    opt.step()
+                models.constrain_parameters(model)
+                step_count += 1
                 losses.append(float(loss.detach()))
                 if bar is not None:
                     bar.advance(1)

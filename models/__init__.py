@@ -45,6 +45,20 @@ _RIG = ((0.8, 0.0, -0.3, 0.0), (0.5, -0.5, -0.3, -55.0), (0.5, 0.5, -0.3, 55.0),
 _SRC_HW = (900, 1600)
 
 
+def no_decay_parameters(model) -> list[str]:
+    """Names of parameters that weight decay must not pull towards 0: BAMG's radius r (a length
+    in grid cells whose value, not its size, matters)."""
+    return [n for n, _ in model.named_parameters() if n.endswith("bamg.radius")]
+
+
+@torch.no_grad()
+def constrain_parameters(model) -> None:
+    """Project parameters back into their valid range after an optimiser step (BAMG: r >= 0)."""
+    bamg = getattr(model, "bamg", None)
+    if bamg is not None:
+        bamg.radius.clamp_(min=0.0)
+
+
 def _camera_geometry(cfg: ModelConfig):
     """(intrinsics [N,3,3], cam2lidar [N,4,4], img_aug [N,3,3]) of the example rig."""
     n = cfg.cameras

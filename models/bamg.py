@@ -4,8 +4,11 @@ The dynamic radar points are voxelized onto the fused BEV grid; a cell is "dynam
 least one dynamic point falls in it. The background mask M is 0 at cells whose centre lies within
 Euclidean distance r (in grid cells) of a dynamic cell's centre and 1 elsewhere (paper eq. 2).
 r is learnable (init `cfg.bamg_radius_init` = 0.5 cells, so at init only the dynamic cells
-themselves are masked). The hard threshold has no gradient, so training uses the soft mask
-sigmoid((d - r) / tau) (tau = `cfg.bamg_temperature`) and inference the hard mask d > r.
+themselves are masked) and kept >= 0 (clamped in the forward pass; the optimiser must not decay it,
+see `no_decay_parameters`). The hard threshold has no gradient, so the forward pass uses the hard
+mask d > r in training AND at inference, and the gradient reaches r through the soft mask
+sigmoid((d - r) / tau) (tau = `cfg.bamg_temperature`): a straight-through estimator,
+mask = hard + (soft - soft.detach()). Training therefore sees exactly the mask inference uses.
 
 The distance d from every cell to the nearest dynamic cell is an exact Euclidean distance
 transform, computed separably (min over rows, then over columns) with dense [G, G, G] tensors:
@@ -67,10 +70,17 @@ class BAMG(nn.Module):
         """[B, G, G] distance (cells) to the nearest dynamic cell (+inf when none)."""
         return distance_to_occupied(voxelize(xy, batch_idx, self.grid, batch_size))
 
+    @property
+    def r(self) -> torch.Tensor:
+        """The radius actually used (cells), r >= 0."""
+        return self.radius.clamp(min=0.0)
+
     def forward(self, xy: torch.Tensor, batch_idx: torch.Tensor, batch_size: int) -> torch.Tensor:
         d = self.distances(xy, batch_idx, batch_size)[:, None]
-        if self.training:
-            # Clamp +inf to a finite far distance so that sigmoid's gradient stays finite (it is 0).
-            d = d.clamp(max=4.0 * self.grid.size)
-            return torch.sigmoid((d - self.radius) / self.temperature)
-        return (d > self.radius).to(torch.float32)
+        hard = (d > self.r.detach()).to(torch.float32)
+        if not (self.training and torch.is_grad_enabled()):
+            return hard
+        # Clamp +inf to a finite far distance so that sigmoid's gradient stays finite (it is 0).
+        # The raw parameter (not the clamped one) keeps a gradient at r = 0.
+        soft = torch.sigmoid((d.clamp(max=4.0 * self.grid.size) - self.radius) / self.temperature)
+        return hard + (soft - soft.detach())  # value: exactly the hard mask; gradient: the soft mask's

@@ -46,10 +46,13 @@ class ModelConfig:
     bsf_blocks: int = 3
     attn_heads: int = 8
     attn_points: int = 4
+    bev_encoder_blocks: int = 0             # residual 3x3 blocks after fusion (0: the paper's CRPlace)
     # --- descriptor head (vDiSCO) ---
     polar_rings: int = 40
     polar_sectors: int = 120
     dft_crop: int = 16                      # 16 x 16 -> 256-d
+    polar_norm: str = "none"                # none (paper) | center (no DC term)
+    polar_supersample: int = 1              # polar samples per sector/ring side, averaged
     gem_p: float = 3.0
     netvlad_clusters: int = 64
     extra: dict = field(default_factory=dict)

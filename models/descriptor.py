@@ -66,16 +66,47 @@ def centre_crop(x: torch.Tensor, size: int) -> torch.Tensor:
     return x[..., top:top + size, left:left + size]
 
 
+POLAR_NORMS = ("none", "center")
+
+
+def normalise_polar_map(pm: torch.Tensor, mode: str) -> torch.Tensor:
+    """Per-sample normalisation of polar maps [B, rings, S] before the FFT.
+
+    "none" is the paper's head. "center" removes the map's mean, i.e. the spectrum's DC term: the
+    mean is a global brightness that weather and lighting change everywhere, and it dominated
+    trained descriptors (about half of |d|^2). The mean is a per-sample scalar, so a circular shift
+    of the map (a rotation of the BEV) does not change it: rotation invariance is kept. (Dividing
+    by the standard deviation as well would change nothing: the descriptor is L2-normalised, so a
+    global gain of the map already cancels.)
+    """
+    if mode == "none":
+        return pm
+    return pm - pm.mean(dim=(-2, -1), keepdim=True)
+
+
 class DFTHead(nn.Module):
-    """Fused BEV [B, C, NX, NY] -> (descriptor [B, crop^2], yaw_signature [B, rings, S])."""
+    """Fused BEV [B, C, NX, NY] -> (descriptor [B, crop^2], yaw_signature [B, rings, S]).
+
+    `cfg.polar_supersample` = s > 1 samples the BEV at s x s as many polar points and averages
+    each s x s block: an outer ring's sector is wider than a BEV cell, and a single bilinear
+    sample per sector misses most of a sparse (radar) BEV. A rotation by 2*pi/S is then a shift
+    by s samples, i.e. still one sector after pooling, so invariance is kept.
+    """
 
     def __init__(self, cfg):
         super().__init__()
         if cfg.dft_crop > min(cfg.polar_rings, cfg.polar_sectors):
             raise ModelError(f"dft_crop {cfg.dft_crop} exceeds polar map {cfg.polar_rings}x{cfg.polar_sectors}")
+        if cfg.polar_norm not in POLAR_NORMS:
+            raise ModelError(f"unknown polar_norm {cfg.polar_norm!r}; choose one of {', '.join(POLAR_NORMS)}")
         self.crop = cfg.dft_crop
+        self.norm = cfg.polar_norm
+        self.supersample = int(cfg.polar_supersample)
+        if self.supersample < 1:
+            raise ModelError(f"polar_supersample must be >= 1, got {cfg.polar_supersample}")
         self.conv = nn.Conv2d(cfg.bev_channels, 1, kernel_size=3, padding=(1, 0))
-        self.register_buffer("grid", polar_sampling_grid(cfg.polar_rings, cfg.polar_sectors), persistent=False)
+        s = self.supersample
+        self.register_buffer("grid", polar_sampling_grid(cfg.polar_rings * s, cfg.polar_sectors * s), persistent=False)
 
     @property
     def dim(self) -> int:
@@ -84,10 +115,13 @@ class DFTHead(nn.Module):
     def polar_map(self, bev: torch.Tensor) -> torch.Tensor:
         """1-channel polar map [B, rings, S]; circular padding keeps the conv shift-equivariant."""
         polar = polar_resample(bev, self.grid)
+        if self.supersample > 1:
+            polar = F.avg_pool2d(polar, self.supersample)
         return self.conv(F.pad(polar, (1, 1, 0, 0), mode="circular"))[:, 0]
 
     def from_polar_map(self, pm: torch.Tensor) -> torch.Tensor:
-        spec = torch.fft.fft2(pm.float(), norm="ortho").abs()  # float32: no FFT in bf16 (autocast)
+        pm = normalise_polar_map(pm.float(), self.norm)  # float32: no FFT in bf16 (autocast)
+        spec = torch.fft.fft2(pm, norm="ortho").abs()
         spec = torch.fft.fftshift(spec, dim=(-2, -1))
         return F.normalize(centre_crop(spec, self.crop).flatten(1), dim=1)
 

@@ -35,6 +35,25 @@ USES_BSF = {"crplace", "crplace-no-bamg"}
 USES_CONVFUSER = {"bamg-convfuser", "bevfusion-cr"}
 
 
+def bev_encoder(cfg: ModelConfig) -> nn.Module:
+    """Optional BEV encoder between fusion and head (`cfg.bev_encoder_blocks` residual blocks of
+    two 3x3 conv-BN-ReLU, like the BEV decoder BEVFusion runs after its fuser; 0 in the paper's
+    CRPlace, which feeds the fused map to the head directly). It lets sparse maps (radar) spread
+    to neighbouring cells before the polar resampling, and learn translation-tolerant features."""
+    c = cfg.bev_channels
+
+    class Residual(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.body = nn.Sequential(nn.Conv2d(c, c, 3, padding=1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True),
+                                      nn.Conv2d(c, c, 3, padding=1, bias=False), nn.BatchNorm2d(c))
+
+        def forward(self, x):
+            return torch.relu(x + self.body(x))
+
+    return nn.Sequential(*[Residual() for _ in range(cfg.bev_encoder_blocks)])
+
+
 class FrontCameraNetVLAD(nn.Module):
     """netvlad-front: backbone features (stride 32) of CAM_FRONT -> 3x3 conv -> NetVLAD."""
 
@@ -69,6 +88,7 @@ class CRPlaceNet(nn.Module):
         self.bamg = BAMG(cfg) if v in USES_BAMG else None
         self.bsf = BSF(cfg) if v in USES_BSF else None
         self.fuser = ConvFuser(2 * cfg.bev_channels, cfg.bev_channels) if v in USES_CONVFUSER else None
+        self.bev_encoder = bev_encoder(cfg) if self.front is None and cfg.bev_encoder_blocks else None
         self.head = build_head(cfg) if self.front is None else None
 
     @property
@@ -103,5 +123,7 @@ class CRPlaceNet(nn.Module):
         if self.bamg is not None:
             mask = self.background_mask(batch)
         bev = self.fuse(cam, radar, mask)
+        if self.bev_encoder is not None:
+            bev = self.bev_encoder(bev)
         descriptor, signature = self.head(bev)
         return {"descriptor": descriptor, "yaw_signature": signature, "depth": depth, "mask": mask, "bev": bev}

@@ -67,19 +67,67 @@ def test_hard_mask_equals_brute_force_for_several_radii():
     assert (mask[2] == 1).all()  # a sample without dynamic points is all background
 
 
-def test_soft_mask_gives_radius_a_gradient():
+def _dynamic_example():
+    # two dynamic points: their cells, the 4-neighbours and the far field all occur
+    return torch.tensor([[1.0, 2.0], [-10.0, 5.0]]), torch.tensor([0, 0])
+
+
+def test_training_mask_is_the_inference_mask_and_radius_gets_a_gradient():
     cfg = _cfg()
-    bamg = BAMG(cfg).train()
-    xy = torch.tensor([[1.0, 2.0], [-10.0, 5.0]])
-    mask = bamg(xy, torch.tensor([0, 0]), 1)
-    assert ((mask > 0) & (mask < 1)).any()
-    mask.sum().backward()
-    assert bamg.radius.grad is not None and bamg.radius.grad.abs() > 0
-    # soft and hard masks agree away from the boundary d = r
-    d = bamg.distances(xy, torch.tensor([0, 0]), 1)[:, None]
-    far = (d - bamg.radius.detach()).abs() > 4 * cfg.bamg_temperature
-    hard = bamg.eval()(xy, torch.tensor([0, 0]), 1)
-    assert ((mask.detach() - hard).abs()[far] < 0.02).all()
+    bamg = BAMG(cfg)
+    xy, bidx = _dynamic_example()
+    d = bamg.distances(xy, bidx, 1)[:, None]
+    for r in (0.0, 0.5, 1.0, 1.7):
+        with torch.no_grad():
+            bamg.radius.fill_(r)
+        train_mask = bamg.train()(xy, bidx, 1)
+        hard = bamg.eval()(xy, bidx, 1)
+        # every cell, the dynamic cells (d = 0) and their neighbours (d = 1) included
+        assert torch.equal(train_mask.detach(), hard)
+        assert torch.equal(hard, (d > r).float())
+        assert (hard[d == 0] == 0).all() and (hard[torch.isinf(d)] == 1).all()
+        bamg.zero_grad()
+        bamg.train()(xy, bidx, 1).sum().backward()
+        assert bamg.radius.grad is not None and bamg.radius.grad.abs() > 0  # straight-through
+        assert bamg.radius.grad < 0  # a larger radius masks more cells: the sum falls
+
+
+def test_negative_radius_masks_nothing_in_training_and_inference_and_is_projected_back():
+    cfg = _cfg()
+    net = models.build_model("crplace", cfg)
+    bamg = net.bamg
+    xy, bidx = _dynamic_example()
+    with torch.no_grad():
+        bamg.radius.fill_(-0.4)
+    d = bamg.distances(xy, bidx, 1)[:, None]
+    for mode in (True, False):
+        m = bamg.train(mode)(xy, bidx, 1).detach()
+        # r is used as max(r, 0): the dynamic cells themselves (d = 0) stay unmasked only at r < 0
+        # if the clamp were missing; with it they are masked exactly like at r = 0
+        assert torch.equal(m, (d > 0).float())
+    models.constrain_parameters(net)
+    assert bamg.radius.item() == 0.0
+
+
+def test_radius_is_not_weight_decayed():
+    from crplace_cli.train import TrainConfig, make_optimizer
+
+    net = models.build_model("crplace", _cfg())
+    assert models.no_decay_parameters(net) == ["bamg.radius"]
+    for name in ("sgd", "adamw"):
+        opt = make_optimizer(net, TrainConfig(optimizer=name, weight_decay=0.5))
+        groups = [g for g in opt.param_groups if any(p is net.bamg.radius for p in g["params"])]
+        assert len(groups) == 1 and groups[0]["weight_decay"] == 0.0 and len(groups[0]["params"]) == 1
+        others = [g for g in opt.param_groups if g is not groups[0]]
+        assert others and all(g["weight_decay"] == 0.5 for g in others)
+    # one decoupled step with zero gradient leaves r where it is and shrinks other weights
+    opt = make_optimizer(net, TrainConfig(optimizer="adamw", lr=0.1, weight_decay=0.5))
+    before_r, w = net.bamg.radius.item(), net.head.conv.weight.detach().clone()
+    for p in net.parameters():
+        p.grad = torch.zeros_like(p)
+    opt.step()
+    assert net.bamg.radius.item() == before_r
+    assert net.head.conv.weight.abs().sum() < w.abs().sum()
 
 
 def test_radar_stream_sees_no_dynamic_points():

@@ -34,6 +34,34 @@ def test_masked_radar_cell_only_reaches_its_conv_neighbourhood():
         assert diff_open[~near].max() > 1e-3
 
 
+def test_masked_camera_cell_only_reaches_its_conv_neighbourhood():
+    """The camera twin of the test above: fails when camera DSA or I2R ignores the mask (a masked
+    camera value would then reach other cells' queries through the sampling points)."""
+    torch.manual_seed(3)
+    c, g = CFG.bev_channels, CFG.grid.size
+    block = BSFBlock(c, CFG.attn_heads, CFG.attn_points, last=False).eval()
+    cam, radar = torch.randn(1, c, g, g), torch.randn(1, c, g, g)
+    mask = torch.ones(1, 1, g, g)
+    mask[0, 0, 4, 11] = 0
+    cam2 = cam.clone()
+    cam2[0, :, 4, 11] += 5.0 * torch.randn(c)
+    pos = sine_position_embedding(g, g, c)
+    ref = reference_points(g, g)
+    near = torch.zeros(g, g, dtype=torch.bool)
+    near[3:6, 10:13] = True
+    with torch.no_grad():
+        out1, next1 = block(cam, radar, mask, pos, ref)
+        out2, next2 = block(cam2, radar, mask, pos, ref)
+        diff = (out2 - out1).abs().amax(1)[0]
+        assert diff[~near].max() < 1e-5 and diff[near].max() > 1e-3
+        # the radar branch (through I2R) never sees the masked camera value, not even at its cell
+        torch.testing.assert_close(next2, next1, atol=1e-5, rtol=0)
+        open1, onext1 = block(cam, radar, None, pos, ref)
+        open2, onext2 = block(cam2, radar, None, pos, ref)
+        assert (open2 - open1).abs().amax(1)[0][~near].max() > 1e-3
+        assert (onext2 - onext1).abs().max() > 1e-3
+
+
 def test_all_ones_mask_equals_no_mask():
     torch.manual_seed(1)
     bsf = BSF(CFG.replace(bsf_blocks=2)).eval()

@@ -108,3 +108,46 @@ def test_gem_p_is_learnable():
     head = _head(GeMHead).train()
     head(torch.rand(2, CFG.bev_channels, 8, 8))[0].sum().backward()
     assert head.p.grad is not None and head.p.grad != 0
+
+
+def test_centred_polar_map_has_no_dc_term_and_keeps_rot90_invariance():
+    torch.manual_seed(4)
+    head = DFTHead(CFG.replace(polar_norm="center", polar_supersample=2)).eval()
+    bev = torch.rand(2, CFG.bev_channels, CFG.grid.size, CFG.grid.size)
+    with torch.no_grad():
+        d0, _ = head(bev)
+        # the zero frequency sits at (crop // 2, crop // 2) of the centre crop: its value is 0
+        dc = d0.view(2, CFG.dft_crop, CFG.dft_crop)[:, CFG.dft_crop // 2, CFG.dft_crop // 2]
+        assert dc.abs().max() < 1e-6
+        for k in (1, 2, 3):
+            torch.testing.assert_close(head(torch.rot90(bev, k, dims=(-2, -1)))[0], d0, atol=1e-5, rtol=0)
+
+
+def test_centred_head_ignores_global_gain_and_offset_of_the_polar_map_and_the_paper_head_does_not():
+    torch.manual_seed(5)
+    pm = torch.randn(3, CFG.polar_rings, CFG.polar_sectors)
+    centred, paper = DFTHead(CFG.replace(polar_norm="center")).eval(), DFTHead(CFG).eval()
+    torch.testing.assert_close(centred.from_polar_map(2.5 * pm + 4.0), centred.from_polar_map(pm), atol=1e-5, rtol=0)
+    # gain alone cancels in the L2 normalisation of both; the offset is the DC term of the paper's
+    torch.testing.assert_close(paper.from_polar_map(2.5 * pm), paper.from_polar_map(pm), atol=1e-5, rtol=0)
+    assert not torch.allclose(paper.from_polar_map(pm + 4.0), paper.from_polar_map(pm), atol=1e-3)
+
+
+def test_supersampling_averages_finer_polar_samples():
+    """s = 2: each polar value is the mean of the 2 x 2 finer samples (a brute-force reference)."""
+    from models.descriptor import polar_resample, polar_sampling_grid
+
+    torch.manual_seed(6)
+    cfg = CFG.replace(polar_supersample=2)
+    head = DFTHead(cfg).eval()
+    bev = torch.rand(1, cfg.bev_channels, cfg.grid.size, cfg.grid.size)
+    fine = polar_resample(bev, polar_sampling_grid(2 * cfg.polar_rings, 2 * cfg.polar_sectors))
+    want = torch.zeros(1, cfg.bev_channels, cfg.polar_rings, cfg.polar_sectors)
+    for i in range(cfg.polar_rings):
+        for k in range(cfg.polar_sectors):
+            want[..., i, k] = fine[..., 2 * i:2 * i + 2, 2 * k:2 * k + 2].mean(dim=(-2, -1))
+    with torch.no_grad():
+        got = head.conv(torch.nn.functional.pad(want, (1, 1, 0, 0), mode="circular"))[:, 0]
+        torch.testing.assert_close(head.polar_map(bev), got, atol=1e-6, rtol=0)
+    with pytest.raises(models.ModelError):
+        DFTHead(CFG.replace(polar_norm="bogus"))

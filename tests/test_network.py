@@ -41,13 +41,14 @@ def test_forward_backward_tiny(variant, aggregator, batch):
     assert not missing, missing  # every parameter takes part
 
 
-def test_mask_is_soft_in_training_and_hard_at_inference(batch):
+def test_training_forward_uses_the_hard_inference_mask_with_a_gradient(batch):
     net = models.build_model("crplace", TINY)
-    soft = net.train()(batch)["mask"]
+    train_mask = net.train()(batch)["mask"]
     with torch.no_grad():
         hard = net.eval()(batch)["mask"]
-    assert ((soft > 0) & (soft < 1)).any()
     assert set(hard.unique().tolist()) == {0.0, 1.0}
+    assert torch.equal(train_mask.detach(), hard)
+    assert train_mask.requires_grad  # straight-through: r still learns
 
 
 def test_bamg_mask_changes_crplace_descriptor_but_not_no_bamg(batch):
