@@ -102,6 +102,29 @@ Then go on with the files it leaves:
 """
 
 
+def print_baseline_comparison(ev: dict, baseline: dict, model: str) -> None:
+    """R@1 of the trained model beside the non-learned camera baseline, per condition."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from .baselines import BASELINES
+
+    t = Table(title="R@1 [%]: trained model vs a non-learned baseline on the same test queries")
+    t.add_column("method", justify="left")
+    conds = ["all"] + [c for c in ("clear", "rain", "night") if c in ev["conditions"]]
+    for c in conds:
+        t.add_column(c, justify="right")
+
+    def pct(v):
+        return "-" if v is None else f"{100 * v:.1f}"
+
+    mine = [ev["recall"]["1"]] + [ev["conditions"][c]["recall"]["1"] for c in conds[1:]]
+    t.add_row(f"{model} (trained)", *[pct(v) for v in mine])
+    for name, r in baseline.items():
+        t.add_row(BASELINES[name], *[pct(r.get(c)) for c in conds])
+    Console().print(t)
+
+
 def register_demo(group) -> None:
     @command(group, "demo", help="Run the whole pipeline on the synthetic demo city, in about 10 minutes on 2 CPU cores.\n\n"
              "Generates the `demo` city (crplace synth), preprocesses it, trains the small CRPlace model "
@@ -128,6 +151,7 @@ def register_demo(group) -> None:
             return
         print_query_table(res["queries"])
         print_eval_table(res["eval"], [1, 5, 10], res["model"], 9.0)
+        print_baseline_comparison(res["eval"], res["baseline"], res["model"])
         p = res["paths"]
         click.echo(f"PR curve: {p['pr_png']}")
         click.echo("files: " + ", ".join(p[k] for k in ("map", "queries", "checkpoint", "eval", "pr_csv", "query_results")))

@@ -1,7 +1,8 @@
 """`crplace demo`: the whole pipeline on the synthetic `demo` city, one step after another.
 
 synth -> preprocess -> train (small CRPlace) -> build-db (database set) -> encode the test queries
--> a few queries -> eval with rain/night rows and the PR curve. Each step is skipped when its
+-> a few queries -> eval with rain/night rows and the PR curve -> the non-learned camera baseline
+(thumbnail nearest neighbour, crplace_cli/baselines.py) on the same queries, for comparison. Each step is skipped when its
 output is already complete, so a rerun (or a run after an interruption) reuses finished work.
 """
 from __future__ import annotations
@@ -42,7 +43,7 @@ def paths(workdir) -> dict:
     w = Path(workdir)
     return {"city": w / "city", "cache": w / "cache", "run": w / "run", "checkpoint": w / "run" / "best.pt",
             "map": w / "map.h5", "queries": w / "queries.h5", "eval": w / "eval.json", "pr_png": w / "pr.png",
-            "pr_csv": w / "pr.csv", "query_results": w / "query_results.jsonl"}
+            "pr_csv": w / "pr.csv", "query_results": w / "query_results.jsonl", "baseline": w / "baseline.json"}
 
 
 def _train_finished(run: Path, epochs: int) -> bool:
@@ -59,6 +60,7 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
     """Run (or resume) every step; returns {"paths", "eval", "queries", "seconds"}."""
     import models
 
+    from .baselines import score_cache
     from .encode import encode_cache
     from .evaluate import evaluate_files, query_files
     from .preprocess import PreprocessConfig, preprocess
@@ -103,9 +105,16 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
             f.write(json.dumps(r) + "\n")
     res = evaluate_files(str(p["map"]), str(p["queries"]), by_condition=True, pr_png=str(p["pr_png"]), pr_csv=str(p["pr_csv"]))
     model_name = res.pop("model")  # eval.json is exactly `crplace eval --json`
-    tmp = str(p["eval"]) + ".partial"
-    with open(tmp, "w") as f:
-        json.dump(res, f, indent=2)
-    os.replace(tmp, p["eval"])
+    _write_json(p["eval"], res)
     times["query+eval"] = round(time.time() - t0, 1)
-    return {"paths": {k: str(v) for k, v in p.items()}, "model": model_name, "eval": res, "queries": recs[: cfg.show_queries], "seconds": times}
+    step("baseline", lambda: p["baseline"].exists(), lambda: _write_json(p["baseline"], score_cache(p["city"], version, p["cache"], "test", ("camera",))))
+    baseline = json.loads(p["baseline"].read_text())
+    return {"paths": {k: str(v) for k, v in p.items()}, "model": model_name, "eval": res, "baseline": baseline,
+            "queries": recs[: cfg.show_queries], "seconds": times}
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = str(path) + ".partial"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2)
+    os.replace(tmp, path)

@@ -150,8 +150,9 @@ def evaluate(query_xy, map_xy, top_idx, top_dist, radius: float = 9.0, recall_ns
         if conditions is None:
             raise DBError("by-condition evaluation needs condition flags")
         conds = np.asarray(conditions).astype(np.uint8)
-        for name, bit in CONDITIONS.items():
-            sel = (conds & bit) > 0
+        subsets = {name: (conds & bit) > 0 for name, bit in CONDITIONS.items()}
+        subsets["clear"] = conds == 0  # neither rain nor night
+        for name, sel in subsets.items():
             sub = _summary(hits[sel], top_dist[sel, 0], positives[sel], recall_ns)
             sub.pop("curve")
             res["conditions"][name] = sub

@@ -88,7 +88,8 @@ def test_eval_json_shape_and_values(mapq):
         hits = [(np.linalg.norm(m["poses"][ranked[i, :n]] - qxy[i], axis=1) <= 9).any() for i in range(30)]
         assert res["recall"][str(n)] == pytest.approx(np.mean(hits))
     assert 0 <= res["recall"]["1"] <= res["recall"]["5"] <= res["recall"]["10"] <= 27 / 30
-    assert set(res["conditions"]) == {"rain", "night"} and res["conditions"]["rain"]["queries"] == 15
+    assert set(res["conditions"]) == {"rain", "night", "clear"} and res["conditions"]["rain"]["queries"] == 15
+    assert res["conditions"]["clear"]["queries"] == 8  # flags 0 of 0..3 repeating: rows 0, 4, ..., 28
     assert (tmp / "pr.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     rows = list(csv.DictReader(open(tmp / "pr.csv")))
     f1 = max(float(x["f1"]) for x in rows)

@@ -18,7 +18,13 @@ def test_demo_runs_every_step_then_reuses_them(tmp_path):
         assert (tmp_path / "w").joinpath(p[k].split("/w/", 1)[1]).exists(), k
     ev = json.loads(open(p["eval"]).read())
     assert set(ev) == {"queries", "no_positive", "recall", "max_f1", "ap", "conditions"}
-    assert set(ev["conditions"]) == {"rain", "night"}
+    assert set(ev["conditions"]) == {"rain", "night", "clear"}
+    n_cond = {c: ev["conditions"][c]["queries"] for c in ("rain", "night", "clear")}
+    assert n_cond["clear"] <= ev["queries"] and n_cond["clear"] + n_cond["rain"] >= ev["queries"] - n_cond["night"]
+    # the non-learned camera baseline on the same test queries, for the comparison the demo prints
+    cam = res["baseline"]["camera"]
+    assert set(cam) == {"all", "clear", "rain", "night"}
+    assert all(v is None or 0.0 <= v <= 1.0 for v in cam.values())
     # eval.json is exactly what `crplace eval --json` prints for the same files
     r = CliRunner().invoke(cli, ["eval", p["map"], p["queries"], "--by-condition", "--json", "-q"])
     assert r.exit_code == 0, r.output
@@ -31,5 +37,15 @@ def test_demo_runs_every_step_then_reuses_them(tmp_path):
     logs.clear()
     again = run_demo(cfg, log=logs.append)
     reused = [l for l in logs if "up to date" in l]
-    assert len(reused) == 5, logs                 # synth, preprocess, train, build-db, queries
+    assert len(reused) == 6, logs                 # synth, preprocess, train, build-db, queries, baseline
     assert again["eval"] == res["eval"]
+
+
+def test_baseline_comparison_table_shows_both_rows(capsys):
+    from crplace_cli.cmd_train import print_baseline_comparison
+
+    ev = {"recall": {"1": 0.5}, "conditions": {"clear": {"recall": {"1": 0.75}}, "rain": {"recall": {"1": 0.25}}}}
+    print_baseline_comparison(ev, {"camera": {"all": 0.4, "clear": 0.6, "rain": 0.125, "night": None}}, "crplace")
+    out = capsys.readouterr().out
+    assert "crplace (trained)" in out and "thumbnail" in out
+    assert "50.0" in out and "75.0" in out and "25.0" in out and "40.0" in out and "12.5" in out

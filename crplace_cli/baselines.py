@@ -1,0 +1,101 @@
+"""Non-learned place-recognition baselines: what a trained model has to beat.
+
+- camera: nearest neighbour on small grayscale thumbnails (32x18) of the six full camera frames,
+  each thumbnail normalised to zero mean and unit variance, concatenated, L2 distance;
+- radar: nearest neighbour on a static-radar occupancy grid: 5 radars x 6 sweeps moved into the key
+  frame's ego frame with the ego poses (DESIGN §4), the devkit's default filters, points whose
+  compensated speed is below 1 m/s, 2 m cells over +-50 m, 3x3 blurred, L2-normalised, L2 distance.
+
+Both read the dataset itself (not the sample cache), so they see the full frames and every sweep.
+`benchmarks/synth_difficulty.py`, `benchmarks/reproduce_tables.py` and `crplace demo` use them.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .nuscenes.geometry import apply
+from .nuscenes.pcd import COL, read_radar_pcd
+
+CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+RADARS = ("RADAR_FRONT", "RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT")
+THUMB = (32, 18)
+BASELINES = {"camera": "non-learned camera (thumbnail NN)", "radar": "non-learned radar (occupancy NN)"}
+
+
+def camera_descriptor(ds, sample) -> np.ndarray:
+    from PIL import Image
+
+    parts = []
+    for ch in CAMERAS:
+        with Image.open(ds.path(ds.sample_data(sample, ch))) as im:
+            im.draft("L", (THUMB[0] * 2, THUMB[1] * 2))
+            a = np.asarray(im.convert("L").resize(THUMB, Image.BILINEAR), np.float32).ravel()
+        parts.append((a - a.mean()) / (a.std() + 1e-6))
+    return np.concatenate(parts)
+
+
+def radar_descriptor(ds, sample, cell: float = 2.0, half: float = 50.0, n_sweeps: int = 6) -> np.ndarray:
+    n = int(2 * half / cell)
+    grid = np.zeros((n, n), np.float32)
+    key = ds.sample_data(sample, "RADAR_FRONT")
+    to_ego = ds.ego_to_global(key, inverse=True)
+    for ch in RADARS:
+        for sd in ds.sweeps(ds.sample_data(sample, ch), n_sweeps):
+            pts = read_radar_pcd(ds.path(sd))
+            if not len(pts):
+                continue
+            static = np.hypot(pts[:, COL["vx_comp"]], pts[:, COL["vy_comp"]]) < 1.0
+            xyz = apply(to_ego @ ds.ego_to_global(sd) @ ds.sensor_to_ego(sd), pts[static, :3])
+            ij = np.floor((xyz[:, :2] + half) / cell).astype(int)
+            ok = (ij >= 0).all(1) & (ij < n).all(1)
+            grid[ij[ok, 0], ij[ok, 1]] = 1.0
+    # 3x3 box blur (tolerates small offsets), then unit norm
+    p = np.pad(grid, 1)
+    g = sum(p[i:i + n, j:j + n] for i in range(3) for j in range(3))
+    v = g.ravel()
+    return v / (np.linalg.norm(v) + 1e-6)
+
+
+DESCRIPTORS = {"camera": camera_descriptor, "radar": radar_descriptor}
+
+
+def top1_hits(q_desc, q_xy, db_desc, db_xy, radius: float = 9.0) -> np.ndarray:
+    """Per query: is its nearest database descriptor (L2) within `radius` metres?"""
+    d = (q_desc ** 2).sum(1)[:, None] - 2 * q_desc @ db_desc.T + (db_desc ** 2).sum(1)[None]
+    top = np.argmin(d, axis=1)
+    return np.linalg.norm(q_xy - db_xy[top], axis=1) <= radius
+
+
+def by_condition(hit: np.ndarray, rain: np.ndarray, night: np.ndarray) -> dict:
+    """R@1 on all / clear / rain / night queries (None for an empty subset)."""
+    clear = ~rain & ~night
+
+    def mean(m):
+        return float(hit[m].mean()) if m.any() else None
+
+    return {"all": float(hit.mean()) if len(hit) else None, "clear": mean(clear), "rain": mean(rain), "night": mean(night)}
+
+
+def score(ds, db_tokens, q_tokens, db_xy, q_xy, q_rain, q_night, which=("camera", "radar")) -> dict:
+    """R@1 by condition of each non-learned baseline in `which`, queries `q_tokens` against `db_tokens`."""
+    out = {}
+    for name in which:
+        fn = DESCRIPTORS[name]
+        db = np.stack([fn(ds, ds.get("sample", t)) for t in db_tokens])
+        q = np.stack([fn(ds, ds.get("sample", t)) for t in q_tokens])
+        out[name] = by_condition(top1_hits(q, np.asarray(q_xy), db, np.asarray(db_xy)), np.asarray(q_rain), np.asarray(q_night))
+    return out
+
+
+def score_cache(dataroot, version: str, cache_path, query_set: str = "test", which=("camera",)) -> dict:
+    """The baselines on a preprocess cache's split: its database and `query_set` tokens, positions
+    and condition flags, with the images and radar read from the dataset at `dataroot`."""
+    from .cache import COND_NIGHT, COND_RAIN, SampleCache
+    from .nuscenes.tables import open_dataset
+
+    ds = open_dataset(dataroot, version)
+    with SampleCache(cache_path) as cache:
+        db_tok, q_tok = cache.tokens("database"), cache.tokens(query_set)
+        dbm, qm = cache.meta(db_tok), cache.meta(q_tok)
+    cond = qm["conditions"]
+    return score(ds, db_tok, q_tok, dbm["xy"], qm["xy"], (cond & COND_RAIN) > 0, (cond & COND_NIGHT) > 0, which)
