@@ -39,18 +39,36 @@ import os
 
 import numpy as np
 
+from typing import NamedTuple
+
 from .errors import CRPlaceError
 
 COND_RAIN, COND_NIGHT = 1, 2  # condition bit flags of the cache (and of descriptor files)
 
 
+class Needs(NamedTuple):
+    """What to read of a sample: the first `cameras` cameras' JPEGs and geometry (0: none), the
+    radar points, the LiDAR depth maps. A model's own needs: `Needs.of(model)`."""
+
+    cameras: int = 6
+    radar: bool = True
+    depth: bool = False
+
+    @classmethod
+    def of(cls, model, depth: bool = False) -> "Needs":
+        """The inputs `model.forward` reads (`models.network.CRPlaceNet.needs`), plus depth maps
+        when the loss wants them."""
+        return cls(**model.needs, depth=depth)
+
+
 class SampleCache:
     """Read access to a cache directory. Keeps the HDF5 file open (reopened after a fork)."""
 
-    def __init__(self, path):
+    def __init__(self, path, keep_decoded: bool = False):
         import h5py
 
         self.path = os.fspath(path)
+        self._decoded = {} if keep_decoded else None  # (token, needs) -> decoded arrays
         if os.path.isfile(self.path) and self.path.endswith(".h5"):
             self.path = os.path.dirname(os.path.abspath(self.path))
         if not os.path.isdir(self.path):
@@ -164,15 +182,17 @@ class SampleCache:
         except KeyError:
             raise CRPlaceError(f"{self.h5_path}: no sample {token!r} in the cache") from None
 
-    def sample(self, token: str, with_depth: bool = False) -> dict:
-        """Raw arrays of one sample: images uint8 [6,H,W,3], intrinsics, cam2lidar, img_aug,
-        radar [P, F] (columns `radar_fields`), and depth [6,H,W] float32 when asked."""
+    def sample(self, token: str, with_depth: bool = False, cameras: int | None = None, with_radar: bool = True) -> dict:
+        """Raw arrays of one sample: images uint8 [N,H,W,3] (the first `cameras` cameras, default
+        all), intrinsics, cam2lidar, img_aug (the same N), radar [P, F] (columns `radar_fields`)
+        unless `with_radar` is false, and depth [N,H,W] float32 when asked."""
         from PIL import Image
 
         g = self._group(token)
         H, W = self.image_size
+        n = len(self.cameras) if cameras is None else cameras
         imgs = []
-        for i, b in enumerate(g["images"][()]):
+        for i, b in enumerate(g["images"][:n] if n else ()):
             try:
                 im = np.asarray(Image.open(io.BytesIO(b.tobytes())).convert("RGB"))
             except OSError as e:
@@ -181,59 +201,53 @@ class SampleCache:
                 raise CRPlaceError(f"{self.h5_path}: sample {token} camera {i}: image {im.shape[1]}x{im.shape[0]}, expected {W}x{H}")
             imgs.append(im)
         out = {
-            "images": np.stack(imgs),
-            "intrinsics": g["intrinsics"][()],
-            "cam2lidar": g["cam2lidar"][()],
-            "img_aug": g["img_aug"][()],
-            "radar": g["radar"][()].reshape(-1, len(self.radar_fields)),
+            "images": np.stack(imgs) if imgs else np.zeros((0, H, W, 3), np.uint8),
+            "intrinsics": g["intrinsics"][:n],
+            "cam2lidar": g["cam2lidar"][:n],
+            "img_aug": g["img_aug"][:n],
         }
+        if with_radar:
+            out["radar"] = g["radar"][()].reshape(-1, len(self.radar_fields))
         if with_depth:
             if "depth" not in g:
                 raise CRPlaceError(f"{self.h5_path}: sample {token} has no LiDAR depth")
-            out["depth"] = rasterise_depth(g["depth"][()], g["depth_offsets"][()], (H, W))
+            out["depth"] = rasterise_depth(g["depth"][()], g["depth_offsets"][()][: n + 1], (H, W))
         return out
 
-    def batch(self, tokens, with_depth: bool = False):
-        """A `models.batch.Batch` of these samples: images in [0, 1]; radar split into static points
-        (columns RADAR_FEATURES) and dynamic x, y by the dynamic flag; depth [B,6,H,W] when asked."""
-        import torch
+    def decode(self, token: str, needs: Needs = Needs()) -> dict:
+        """One sample as `collate` takes it, reading only what `needs` asks for: images uint8
+        [N,H,W,3] and the camera geometry of the first `needs.cameras` cameras, static radar
+        [P, RADAR_FEATURES] and dynamic x, y [Q, 2] split by the dynamic flag (empty without
+        `needs.radar`), depth [N,H,W] with `needs.depth`. With `keep_decoded` the result is kept
+        and reused (the arrays are never modified: collate copies)."""
+        key = (token, needs)
+        if self._decoded is not None and key in self._decoded:
+            return self._decoded[key]
+        from models.batch import RADAR_FEATURES
 
-        from models.batch import RADAR_FEATURES, Batch
+        s = self.sample(token, needs.depth, needs.cameras, needs.radar)
+        if needs.radar:
+            r = s.pop("radar")
+            dyn = r[:, self.radar_fields.index("dynamic")] > 0.5
+            cols = [self.radar_fields.index(c) for c in RADAR_FEATURES]
+            xy = [self.radar_fields.index("x"), self.radar_fields.index("y")]
+            s["static"] = np.ascontiguousarray(r[~dyn][:, cols], np.float32)
+            s["dynamic"] = np.ascontiguousarray(r[dyn][:, xy], np.float32)
+        else:
+            s["static"] = np.zeros((0, len(RADAR_FEATURES)), np.float32)
+            s["dynamic"] = np.zeros((0, 2), np.float32)
+        if self._decoded is not None:
+            self._decoded[key] = s
+        return s
 
+    def batch(self, tokens, with_depth: bool = False, needs: Needs | None = None):
+        """A `models.batch.Batch` of these samples (see `collate`); `needs` defaults to
+        everything, depth as `with_depth` says."""
         tokens = list(tokens)
         if not tokens:
             raise CRPlaceError("batch: no tokens given")
-        cols = [self.radar_fields.index(c) for c in RADAR_FEATURES]
-        xy_cols = [self.radar_fields.index("x"), self.radar_fields.index("y")]
-        dyn_col = self.radar_fields.index("dynamic")
-        imgs, K, c2l, aug, depth = [], [], [], [], []
-        rp, rb, dp, db = [], [], [], []
-        for b, t in enumerate(tokens):
-            s = self.sample(t, with_depth)
-            imgs.append(s["images"])
-            K.append(s["intrinsics"])
-            c2l.append(s["cam2lidar"])
-            aug.append(s["img_aug"])
-            r = s["radar"]
-            dyn = r[:, dyn_col] > 0.5
-            rp.append(r[~dyn][:, cols])
-            rb.append(np.full(int((~dyn).sum()), b, np.int64))
-            dp.append(r[dyn][:, xy_cols])
-            db.append(np.full(int(dyn.sum()), b, np.int64))
-            if with_depth:
-                depth.append(s["depth"])
-        images = torch.from_numpy(np.stack(imgs)).permute(0, 1, 4, 2, 3).float().div_(255.0)
-        return Batch(
-            images=images,
-            intrinsics=torch.from_numpy(np.stack(K)).float(),
-            cam2lidar=torch.from_numpy(np.stack(c2l)).float(),
-            img_aug=torch.from_numpy(np.stack(aug)).float(),
-            radar_points=torch.from_numpy(np.concatenate(rp).astype(np.float32)).reshape(-1, len(RADAR_FEATURES)),
-            radar_batch=torch.from_numpy(np.concatenate(rb)),
-            dynamic_points=torch.from_numpy(np.concatenate(dp).astype(np.float32)).reshape(-1, 2),
-            dynamic_batch=torch.from_numpy(np.concatenate(db)),
-            depth=torch.from_numpy(np.stack(depth)) if with_depth else None,
-        )
+        needs = needs or Needs(cameras=len(self.cameras), depth=with_depth)
+        return collate([self.decode(t, needs) for t in tokens])
 
     # ---------------------------------------------------------------- summary
     def summary(self) -> dict:
@@ -261,6 +275,38 @@ class SampleCache:
             "params": self.params,
             "size_mb": round(os.path.getsize(self.h5_path) / 2**20, 2),
         }
+
+
+def collate(samples: list) -> "Batch":
+    """`SampleCache.decode` outputs -> a `models.batch.Batch`: images float32 in [0, 1]
+    [B,N,3,H,W], static radar points with their sample index, dynamic x, y with theirs, depth
+    [B,N,H,W] when the samples hold it. The one place samples become a batch (training,
+    validation, build-db, the DataLoader of `loader.py`)."""
+    import torch
+
+    from models.batch import RADAR_FEATURES, Batch
+
+    def stacked(key):
+        return torch.from_numpy(np.stack([s[key] for s in samples]))
+
+    def points(key, width):
+        arr = np.concatenate([s[key] for s in samples]).astype(np.float32, copy=False)
+        idx = np.concatenate([np.full(len(s[key]), b, np.int64) for b, s in enumerate(samples)])
+        return torch.from_numpy(arr).reshape(-1, width), torch.from_numpy(idx)
+
+    radar_points, radar_batch = points("static", len(RADAR_FEATURES))
+    dynamic_points, dynamic_batch = points("dynamic", 2)
+    return Batch(
+        images=stacked("images").permute(0, 1, 4, 2, 3).float().div_(255.0),
+        intrinsics=stacked("intrinsics").float(),
+        cam2lidar=stacked("cam2lidar").float(),
+        img_aug=stacked("img_aug").float(),
+        radar_points=radar_points,
+        radar_batch=radar_batch,
+        dynamic_points=dynamic_points,
+        dynamic_batch=dynamic_batch,
+        depth=stacked("depth") if "depth" in samples[0] else None,
+    )
 
 
 def rasterise_depth(depth: np.ndarray, offsets: np.ndarray, hw) -> np.ndarray:

@@ -46,6 +46,12 @@ class Batch:
     def batch_size(self) -> int:
         return self.images.shape[0]
 
-    def to(self, device) -> "Batch":
-        moved = {f.name: (v.to(device) if isinstance(v := getattr(self, f.name), torch.Tensor) else v) for f in fields(self)}
-        return Batch(**moved)
+    def to(self, device, non_blocking: bool = False) -> "Batch":
+        return self._map(lambda v: v.to(device, non_blocking=non_blocking))
+
+    def pin_memory(self) -> "Batch":
+        """Page-locked copy (what `DataLoader(pin_memory=True)` calls), for async copies to CUDA."""
+        return self._map(lambda v: v.pin_memory())
+
+    def _map(self, fn) -> "Batch":
+        return Batch(**{f.name: (fn(v) if isinstance(v := getattr(self, f.name), torch.Tensor) else v) for f in fields(self)})

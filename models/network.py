@@ -75,6 +75,14 @@ class CRPlaceNet(nn.Module):
     def descriptor_dim(self) -> int:
         return self.front.head.dim if self.front is not None else self.head.dim
 
+    @property
+    def needs(self) -> dict:
+        """What `forward` reads of a Batch, so a loader can skip the rest: `cameras`, how many
+        leading cameras (images and geometry; 0 = none, netvlad-front only CAM_FRONT), `radar`."""
+        v = self.config.variant
+        cameras = 1 if v == "netvlad-front" else (self.config.cameras if self.has_camera else 0)
+        return {"cameras": cameras, "radar": v in USES_RADAR}
+
     # -- stages (kept separate for benchmarks) -----------------------------------------------
     def radar_bev(self, batch: Batch) -> torch.Tensor:
         return self.radar(batch.radar_points, batch.radar_batch, batch.batch_size)
