@@ -64,15 +64,24 @@ def register_train(group) -> None:
     @click.option("--cross-scene-positives", is_flag=True, help="Positives only from other scenes than the anchor (not in the paper; helps small datasets).")
     @click.option("--max-queries", default=None, type=click.IntRange(1), help="Use at most this many training queries per epoch.")
     @click.option("--no-depth-loss", is_flag=True, help="Ignore LiDAR depth supervision.")
+    @click.option("--optimizer", default="sgd", show_default=True, type=click.Choice(["sgd", "adamw"]),
+                  help="sgd = the paper's (momentum 0.9); adamw suits short CPU budgets (not the paper's). BAMG's r is never weight-decayed.")
+    @click.option("--warmup", "warmup_steps", default=0, show_default=True, type=click.IntRange(0), help="Linear lr warm-up over this many optimiser steps.")
+    @click.option("--augment", default="none", show_default=True, metavar="SPEC",
+                  help="Training augmentation (not in the paper), comma-separated KEY[=VALUE]: yaw (random turn of the whole sample), "
+                       "photometric=P (brightness/contrast/fog/blur/noise, probability per sample), camera_dropout=P (blank the "
+                       "cameras of fusion models), radar_dropout=F (fraction of radar points), radar_jitter=M (metres).")
     @click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda"]))
     @click.option("--no-amp", is_flag=True, help="Disable mixed precision on CUDA.")
     @click.option("--workers", default=0, show_default=True, type=click.IntRange(0), help="torch intra-op threads (0: torch default).")
     @click.option("--seed", default=0, show_default=True, type=int)
     @click.option("--resume", is_flag=True, help="Continue from RUN/last.pt.")
     @click.option("--json", "as_json", is_flag=True, help="Print the training summary as JSON.")
-    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, mining, negatives, anchors, cross_scene_positives, max_queries, no_depth_loss, device, no_amp, workers, seed, resume, as_json):
+    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, mining, negatives, anchors, cross_scene_positives, max_queries, no_depth_loss, optimizer, warmup_steps, augment, device, no_amp, workers, seed, resume, as_json):
         from . import train as T
+        from .augment import Augment
 
+        augment = Augment.parse(augment).to_dict() if augment != "none" else {}
         if workers:
             import torch
 
@@ -82,7 +91,7 @@ def register_train(group) -> None:
             overrides["aggregator"] = aggregator
         cfg = T.TrainConfig(model=model, preset=preset, overrides=overrides, epochs=epochs, batch_size=batch_size, lr=lr,
                             mining=mining, negatives=negatives, anchors=anchors, cross_scene_positives=cross_scene_positives, max_queries=max_queries, depth_loss=not no_depth_loss,
-                            seed=seed, device=device, amp=not no_amp)
+                            seed=seed, device=device, amp=not no_amp, optimizer=optimizer, warmup_steps=warmup_steps, augment=augment)
         summary = T.train(cache, run_dir, cfg, resume=resume, progress=progress, log=info)
         if as_json:
             emit_json(summary)
