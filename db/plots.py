@@ -1,4 +1,7 @@
-"""The PR curve as a PNG (max-F1 point marked) and as CSV; both written atomically."""
+"""The PR curve as a PNG (max-F1 point marked) and as CSV; both written atomically.
+
+The other pictures (training curves, the eval report, `crplace show`) are in crplace_cli/viz.py;
+this module stays here because db/ must not import torch and its users need only matplotlib."""
 from __future__ import annotations
 
 import contextlib
@@ -39,16 +42,19 @@ def write_pr_csv(path, curve: dict) -> str:
     return path
 
 
-def plot_pr(path, curves: dict, title: str = "Precision-recall (top-1)") -> str:
-    """`curves`: {label: curve dict}; each curve drawn with its max-F1 point marked."""
+def pyplot():
+    """matplotlib.pyplot on the headless Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    path = os.fspath(path)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig, ax = plt.subplots(figsize=(5, 4.5), dpi=120)
+    return plt
+
+
+def plot_pr(path, curves: dict, title: str = "Precision-recall (top-1)") -> str:
+    """`curves`: {label: curve dict}; each curve drawn with its max-F1 point marked."""
+    fig, ax = pyplot().subplots(figsize=(5, 4.5), dpi=120)
     for label, c in curves.items():
         r, p, f1 = np.asarray(c["recall"]), np.asarray(c["precision"]), np.asarray(c["f1"])
         if len(r) == 0:
@@ -64,9 +70,19 @@ def plot_pr(path, curves: dict, title: str = "Precision-recall (top-1)") -> str:
     ax.grid(True, alpha=0.3)
     ax.set_title(title)
     ax.legend(loc="lower left", fontsize=8)
-    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def save_figure(fig, path) -> str:
+    """Write a matplotlib figure atomically (format from the extension: png, pdf, svg; else png),
+    creating the folder; the figure is closed either way."""
+    import matplotlib.pyplot as plt
+
+    path = os.fspath(path)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     ext = os.path.splitext(path)[1].lstrip(".").lower() or "png"
     try:
+        fig.tight_layout()
         with _atomic(path) as tmp:
             fig.savefig(tmp, format=ext if ext in ("png", "pdf", "svg") else "png")
     finally:

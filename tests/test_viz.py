@@ -1,0 +1,94 @@
+"""crplace_cli.viz: the training-curve figures (RUN/curves.png, the variants' learning curves)
+and `crplace show` on a cache and on a dataroot."""
+from __future__ import annotations
+
+import csv
+import os
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from crplace_cli import viz
+
+
+def _history(n=3):
+    return [{"epoch": e, "loss": 1.0 / e, "lr": 1e-3 * 0.5 ** (e // 2), "val_r1": 0.1 * e, "val_r5": 0.2 * e,
+             "val_r10": 0.25 * e, "seconds": 1.5} for e in range(1, n + 1)]
+
+
+def _png(path) -> tuple[int, int]:
+    with Image.open(path) as im:
+        assert im.format == "PNG"
+        im.load()
+        return im.size
+
+
+def test_training_curves_png_from_rows_and_from_metrics_csv(tmp_path):
+    p = viz.plot_training_curves(_history(), tmp_path / "run" / "curves.png")
+    w, h = _png(p)
+    assert w > 300 and h > 200
+    # rows read back from metrics.csv are strings, with empty cells where a value is missing
+    with open(tmp_path / "m.csv", "w", newline="") as f:
+        wr = csv.DictWriter(f, fieldnames=list(_history()[0]))
+        wr.writeheader()
+        wr.writerows(_history())
+    rows = list(csv.DictReader(open(tmp_path / "m.csv")))
+    rows[0]["val_r5"] = ""
+    _png(viz.plot_training_curves(rows, tmp_path / "c2.png"))
+    assert sorted(os.listdir(tmp_path / "run")) == ["curves.png"]  # no temporary file left
+
+
+def test_training_curves_draw_the_values(tmp_path, monkeypatch):
+    """The lines carry exactly the history's numbers (recall in per cent)."""
+    seen = {}
+    real = viz.save_figure
+
+    def grab(fig, path):
+        for ax in fig.axes:
+            for line in ax.get_lines():
+                seen[(ax.get_ylabel(), line.get_label())] = np.asarray(line.get_ydata(), float)
+        return real(fig, path)
+
+    monkeypatch.setattr(viz, "save_figure", grab)
+    h = _history(4)
+    viz.plot_training_curves(h, tmp_path / "c.png")
+    np.testing.assert_allclose(seen[("training loss", "loss")], [r["loss"] for r in h])
+    np.testing.assert_allclose(seen[("learning rate", "lr")], [r["lr"] for r in h])
+    np.testing.assert_allclose(seen[("validation recall [%]", "R@10")], [100 * r["val_r10"] for r in h])
+    seen.clear()
+    viz.plot_learning_curves({"a": h, "b": h[:2]}, tmp_path / "l.png")
+    np.testing.assert_allclose(seen[("validation R@1 [%]", "b")], [100 * r["val_r1"] for r in h[:2]])
+    np.testing.assert_allclose(seen[("training loss", "a")], [r["loss"] for r in h])
+    _png(tmp_path / "l.png")
+
+
+def test_interrupted_plot_leaves_no_file(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    def boom(self, *a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", boom)
+    with pytest.raises(KeyboardInterrupt):
+        viz.plot_training_curves(_history(), tmp_path / "curves.png")
+    assert os.listdir(tmp_path) == []
+
+
+def test_train_keeps_curves_png_each_epoch(tmp_path, monkeypatch):
+    """`crplace train` rewrites RUN/curves.png after every epoch from the metrics.csv rows."""
+    from test_train import SCENES, _cfg
+    from conftest_split import make_dataset
+    from crplace_cli.preprocess import PreprocessConfig, preprocess
+    from crplace_cli.train import train
+
+    make_dataset(tmp_path / "nus", scenes=SCENES, lidar_points=50)
+    preprocess(tmp_path / "nus", ["v1.0-mini"], tmp_path / "c", PreprocessConfig(sweeps=1, image_size=(64, 160)))
+    calls = []
+    real = viz.plot_training_curves
+    monkeypatch.setattr(viz, "plot_training_curves", lambda h, p: calls.append([dict(r) for r in h]) or real(h, p))
+    train(tmp_path / "c", tmp_path / "run", _cfg(epochs=2))
+    assert [len(h) for h in calls] == [1, 2]
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    assert [float(r["loss"]) for r in rows] == pytest.approx([h["loss"] for h in calls[-1]], rel=1e-6)
+    _png(tmp_path / "run" / "curves.png")
