@@ -114,6 +114,9 @@ class Budget:
     depth_loss: bool = _DEMO.depth_loss
     anchors: str = _DEMO.anchors
     cross_scene_positives: bool = _DEMO.cross_scene_positives
+    optimizer: str = _DEMO.optimizer
+    warmup_steps: int = _DEMO.warmup_steps
+    augment: dict = dataclasses.field(default_factory=lambda: dict(_DEMO.augment))
     seed: int = 0
     device: str = "auto"
 
@@ -172,7 +175,8 @@ def train_config(name: str, budget: Budget):
     return TrainConfig(model=model, preset=budget.preset, overrides=dict(overrides), epochs=budget.epochs,
                        batch_size=budget.batch_size, mining=budget.mining, max_queries=budget.max_queries,
                        lr=budget.lr, seed=budget.seed, device=budget.device, depth_loss=budget.depth_loss,
-                       anchors=budget.anchors, cross_scene_positives=budget.cross_scene_positives)
+                       anchors=budget.anchors, cross_scene_positives=budget.cross_scene_positives,
+                       optimizer=budget.optimizer, warmup_steps=budget.warmup_steps, augment=dict(budget.augment))
 
 
 def epochs_done(run: Path) -> list[dict]:
@@ -318,54 +322,72 @@ def baseline_r1(baselines: dict | None, which: str, subset: str):
     return None if baselines is None else baselines[which].get(subset)
 
 
-def check_goals(results: dict, baselines: dict | None) -> list[dict]:
-    """The three goals of issue 6, each {"goal", "met" (True/False/None: not evaluable), "detail"}."""
+def _noise(a: float, b: float, n: int) -> float:
+    """Two standard errors (points) of the difference of two R@1 values on n queries (binomial,
+    treated as independent): a difference smaller than this is inside the noise."""
+    return 200 * ((a * (1 - a) + b * (1 - b)) / max(n, 1)) ** 0.5
+
+
+def _greater(results, counts, hi: str, lo: str, subset: str = "all"):
+    """(met, text) for R@1 hi > lo on `subset`; a met difference inside the noise is said so."""
+    a, b = r1(results, hi, subset), r1(results, lo, subset)
+    if a is None or b is None:
+        return None, f"{hi} or {lo} not run"
+    n = counts["test"]["n" if subset == "all" else subset]
+    d, z = 100 * (a - b), _noise(a, b, n)
+    return a > b, f"{hi} {_pct(a)} vs {lo} {_pct(b)} ({d:+.1f} points{'' if abs(d) >= z else f', inside the noise of ±{z:.1f}'})"
+
+
+def check_goals(results: dict, baselines: dict | None, counts: dict) -> list[dict]:
+    """The goals of issue "Descriptors that learn places", each {"goal", "met" (True / False /
+    None: not evaluable), "detail"}. Reported, never asserted."""
     goals = []
 
-    # (a) crplace > bevfusion-cr > every single-modality variant, R@1 on all test queries
-    singles = [n for n in CAMERA_ONLY + RADAR_ONLY if r1(results, n) is not None]
-    c, cr = r1(results, "crplace"), r1(results, "bevfusion-cr")
-    if c is None or cr is None or not singles:
-        met, detail = None, "needs crplace, bevfusion-cr and at least one single-modality variant"
-    else:
-        best_single = max(singles, key=lambda n: r1(results, n))
-        met = c > cr > r1(results, best_single)
-        detail = (f"R@1 crplace {_pct(c)}, bevfusion-cr {_pct(cr)}, best single modality {best_single} "
-                  f"{_pct(r1(results, best_single))} (singles: " + ", ".join(f"{n} {_pct(r1(results, n))}" for n in singles) + ")")
-    goals.append({"goal": "(a) R@1: crplace > bevfusion-cr > every single-modality variant", "met": met, "detail": detail})
+    def add(goal, parts):
+        oks = [m for m, _ in parts]
+        met = None if any(m is None for m in oks) or not oks else all(oks)
+        goals.append({"goal": goal, "met": met, "detail": "; ".join(t for _, t in parts)})
 
-    # (b) rain: camera-only falls (clear - rain >= 10 points), fusion holds (clear - rain <= 5 points)
-    parts, oks = [], []
-    for n in CAMERA_ONLY + FUSION:
-        a, b = r1(results, n, "clear"), r1(results, n, "rain")
-        if a is None or b is None:
-            continue
-        drop = 100 * (a - b)
-        ok = drop >= 10 if n in CAMERA_ONLY else drop <= 5
-        oks.append(ok)
-        parts.append(f"{n} clear {_pct(a)} -> rain {_pct(b)} ({-drop:+.1f}; {'ok' if ok else 'no'})")
-    have_cam = any(r1(results, n, "rain") is not None for n in CAMERA_ONLY)
-    have_fus = any(r1(results, n, "rain") is not None for n in FUSION)
-    met = all(oks) if (have_cam and have_fus) else None
-    goals.append({"goal": "(b) rain: camera-only R@1 falls by >= 10 points from clear to rain, fusion (bevfusion-cr, crplace) by <= 5",
-                  "met": met, "detail": "; ".join(parts) or "needs a camera-only and a fusion variant"})
-
-    # (c) crplace beats the best non-learned baseline by >= 10 R@1 points on clear and on rain
-    parts, oks = [], []
-    for subset in ("clear", "rain"):
+    # 1. crplace >= best non-learned baseline + 10 points on all / clear / rain; night >= 30
+    parts = []
+    for subset in ("all", "clear", "rain"):
         c = r1(results, "crplace", subset)
         bl = {w: baseline_r1(baselines, w, subset) for w in BASELINES}
         bl = {w: v for w, v in bl.items() if v is not None}
         if c is None or not bl:
+            parts.append((None, f"{subset}: needs crplace and the baselines"))
             continue
         w = max(bl, key=bl.get)
         margin = 100 * (c - bl[w])
-        oks.append(margin >= 10)
-        parts.append(f"{subset}: crplace {_pct(c)} vs best baseline ({w}) {_pct(bl[w])} = {margin:+.1f} points")
-    met = all(oks) if len(oks) == 2 else None
-    goals.append({"goal": "(c) crplace R@1 >= best non-learned baseline + 10 points, on clear and on rain queries",
-                  "met": met, "detail": "; ".join(parts) or "needs crplace and the baselines"})
+        parts.append((margin >= 10, f"{subset}: crplace {_pct(c)} vs {w} baseline {_pct(bl[w])} = {margin:+.1f} points"))
+    night = r1(results, "crplace", "night")
+    parts.append((None if night is None else night >= 0.30, f"night: crplace {_pct(night)} (goal >= 30)"))
+    add("1. crplace R@1 >= best non-learned baseline + 10 points on all, clear and rain queries, and >= 30 on night", parts)
+
+    # 2. the paper's orderings
+    singles = [n for n in CAMERA_ONLY + RADAR_ONLY if r1(results, n) is not None]
+    add("2a. crplace > bevfusion-cr > each single modality (Table I)",
+        [_greater(results, counts, "crplace", "bevfusion-cr")] + [_greater(results, counts, "bevfusion-cr", n) for n in singles])
+    add("2b. crplace > crplace-no-bamg and > bamg-convfuser (Table II)",
+        [_greater(results, counts, "crplace", n) for n in ("crplace-no-bamg", "bamg-convfuser")])
+    add("2c. DFT > GeM and NetVLAD on CRPlace (Table III)",
+        [_greater(results, counts, "crplace", n) for n in ("crplace-gem", "crplace-netvlad")])
+    parts = []
+    for n, rule in (("bevfusion-c", "falls"), ("crplace", "holds")):
+        a, b = r1(results, n, "clear"), r1(results, n, "rain")
+        if a is None or b is None:
+            parts.append((None, f"{n} not run"))
+            continue
+        drop = 100 * (a - b)
+        ok = drop >= 10 if rule == "falls" else drop <= 5
+        parts.append((ok, f"{n} clear {_pct(a)} -> rain {_pct(b)} ({-drop:+.1f} points)"))
+    add("2d. rain: bevfusion-c falls >= 10 points from clear, crplace <= 5", parts)
     return goals
+
+
+def _augment_text(aug: dict) -> str:
+    on = {k: v for k, v in (aug or {}).items() if v}
+    return "none" if not on else "`" + ",".join(k if v is True else f"{k}={v:g}" for k, v in on.items()) + "`"
 
 
 def _pct(v) -> str:
@@ -430,7 +452,7 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
     L.append(f"Budget, the same for every variant: preset `{b.preset}`, {b.epochs} epochs × {steps} steps of "
              f"{b.batch_size} tuples (anchors: {counts['train']['n']} training queries{' + the database frames' if b.anchors == 'train+database' else ''}{'' if not b.max_queries else f', at most {b.max_queries} per epoch'}), "
              f"`{b.mining}` mining ({'the paper' if b.mining == 'cached' else 'not the paper'}'s recipe; the paper mines "
-             f"k = 10 hard negatives from cached descriptors), SGD lr {b.lr}, depth loss {'on (weight 3)' if b.depth_loss else 'off'}, "
+             f"k = 10 hard negatives from cached descriptors), {b.optimizer.upper() if b.optimizer == 'sgd' else 'AdamW'} lr {b.lr}{f' with {b.warmup_steps} warm-up steps' if b.warmup_steps else ''}, augmentation {_augment_text(b.augment)}, depth loss {'on (weight 3)' if b.depth_loss else 'off'}, "
              f"anchors `{b.anchors}`{', positives from other scenes only' if b.cross_scene_positives else ''} "
              f"(the demo's budget, crplace_cli/demo.py), seed {b.seed}, device `{ctx['device']}`, "
              f"torch threads {ctx['threads']}. The best epoch by validation R@1 is the one evaluated.\n")
@@ -556,6 +578,7 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2, help="processes for synth / preprocess")
     ap.add_argument("--no-baselines", action="store_true", help="skip the non-learned baselines (goal (c) not evaluated)")
     ap.add_argument("--out", default=str(REPO / "docs" / "results.md"))
+    ap.add_argument("--curves", default=None, help="learning curves PNG (default: learning_curves.png beside --out)")
     args = ap.parse_args(argv)
 
     names = [n.strip() for n in args.variants.split(",") if n.strip()]
@@ -598,7 +621,7 @@ def main(argv=None) -> int:
         res["history"] = tr["history"]
         results[name] = res
 
-    goals = check_goals(results, baselines)
+    goals = check_goals(results, baselines, counts)
     smoke = []
     if args.epochs < Budget.epochs:
         smoke.append(f"{args.epochs} epoch(s) instead of the default {Budget.epochs}.")
@@ -609,6 +632,11 @@ def main(argv=None) -> int:
     out = Path(args.out)
     pr_png = workdir / "pr_curves.png"
     plot_curves(results, pr_png)
+    curves_png = Path(args.curves) if args.curves else out.parent / "learning_curves.png"
+    if results:
+        from crplace_cli.viz import plot_learning_curves
+
+        plot_learning_curves({n: r["history"] for n, r in results.items()}, curves_png)
     ctx = {"budget": budget, "counts": counts, "smoke": " ".join(smoke),
            "command": ".venv/bin/python benchmarks/reproduce_tables.py " + shlex.join(sys.argv[1:] if argv is None else argv),
            "commit": _git_commit(), "when": time.strftime("%Y-%m-%d %H:%M %Z"),
@@ -621,7 +649,7 @@ def main(argv=None) -> int:
     tmp = out.with_name(out.name + ".partial")
     tmp.write_text(text)
     os.replace(tmp, out)
-    log(f"wrote {out} (PR curves: {pr_png})")
+    log(f"wrote {out} (PR curves: {pr_png}, learning curves: {curves_png})")
     for g in goals:
         log(f"  {'met' if g['met'] else ('not met' if g['met'] is False else 'n/a')}: {g['goal']}")
     return 0

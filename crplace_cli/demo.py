@@ -33,6 +33,9 @@ class DemoConfig:
     depth_loss: bool = False
     anchors: str = "train+database"
     cross_scene_positives: bool = True
+    optimizer: str = "sgd"
+    warmup_steps: int = 0
+    augment: dict = field(default_factory=dict)
     workers: int = 2
     device: str = "auto"
     show_queries: int = 5
@@ -91,7 +94,8 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
     tcfg = TrainConfig(model=cfg.model, preset=cfg.preset, overrides=dict(cfg.overrides), epochs=cfg.epochs,
                        batch_size=cfg.batch_size, mining=cfg.mining, max_queries=cfg.max_queries, seed=cfg.seed,
                        device=cfg.device, lr=cfg.lr, depth_loss=cfg.depth_loss, anchors=cfg.anchors,
-                       cross_scene_positives=cfg.cross_scene_positives)
+                       cross_scene_positives=cfg.cross_scene_positives, optimizer=cfg.optimizer,
+                       warmup_steps=cfg.warmup_steps, augment=dict(cfg.augment))
     step("train", lambda: _train_finished(p["run"], cfg.epochs),
          lambda: train(p["cache"], p["run"], tcfg, resume=(p["run"] / "last.pt").exists(), progress=progress, log=log))
     step("build-db", lambda: p["map"].exists(),
