@@ -1,0 +1,43 @@
+"""benchmarks/reproduce_tables.py goal checks on crafted results (the full run is an hour of CPU)."""
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+import reproduce_tables as rt  # noqa: E402
+
+
+def _res(all_, clear, rain, night):
+    return {"eval": {"recall": {"1": all_}, "conditions": {"rain": {"recall": {"1": rain}}, "night": {"recall": {"1": night}},
+                                                      "clear": {"recall": {"1": clear}}}},
+            "clear": {"recall": {"1": clear}}}
+
+
+COUNTS = {"test": {"n": 200, "clear": 100, "rain": 70, "night": 30}}
+
+
+def test_goals_by_hand():
+    results = {"crplace": _res(0.70, 0.80, 0.78, 0.35), "bevfusion-cr": _res(0.60, 0.7, 0.6, 0.2),
+               "bevfusion-c": _res(0.50, 0.65, 0.40, 0.0), "bevfusion-r": _res(0.40, 0.4, 0.4, 0.3),
+               "netvlad-front": _res(0.30, 0.4, 0.2, 0.0), "crplace-no-bamg": _res(0.69, 0.8, 0.7, 0.3),
+               "bamg-convfuser": _res(0.50, 0.6, 0.5, 0.2), "crplace-gem": _res(0.2, 0.2, 0.2, 0.2),
+               "crplace-netvlad": _res(0.75, 0.8, 0.7, 0.3)}
+    baselines = {"camera": {"all": 0.55, "clear": 0.65, "rain": 0.45, "night": 0.0},
+                 "radar": {"all": 0.3, "clear": 0.3, "rain": 0.3, "night": 0.05}}
+    goals = {g["goal"][:3]: g for g in rt.check_goals(results, baselines, COUNTS)}
+    assert goals["1. "]["met"] is True            # +15, +15, +33 points and night 35
+    assert goals["2a."]["met"] is True
+    assert goals["2b."]["met"] is True
+    assert "inside the noise" in goals["2b."]["detail"]  # 70 vs 69 on 200 queries
+    assert goals["2c."]["met"] is False           # NetVLAD head 75 > DFT 70
+    assert goals["2d."]["met"] is True            # bevfusion-c -25, crplace -2
+    results["crplace"] = _res(0.70, 0.80, 0.70, 0.25)
+    goals = {g["goal"][:3]: g for g in rt.check_goals(results, baselines, COUNTS)}
+    assert goals["1. "]["met"] is False and goals["2d."]["met"] is False
+    goals = {g["goal"][:3]: g for g in rt.check_goals({}, None, COUNTS)}
+    assert all(g["met"] is None for g in goals.values())
+
+
+def test_noise_is_two_standard_errors():
+    assert abs(rt._noise(0.5, 0.5, 100) - 200 * (0.5 / 100) ** 0.5) < 1e-12
+    assert rt._augment_text({}) == "none" and rt._augment_text({"yaw": True, "photometric": 0.5}) == "`yaw,photometric=0.5`"
