@@ -137,7 +137,7 @@ def print_baseline_comparison(ev: dict, baseline: dict, model: str) -> None:
 def register_demo(group) -> None:
     @command(group, "demo", help="Run the whole pipeline on the synthetic demo city, in about 10 minutes on 2 CPU cores.\n\n"
              "Generates the `demo` city (crplace synth), preprocesses it, trains the small CRPlace model "
-             "(a CPU budget: in-batch mining, database anchors, lr 0.01, no depth loss; `crplace train` defaults to the paper recipe), builds the map database from the database set, encodes the "
+             "(a CPU budget: in-batch mining, database anchors, lr 0.01, no depth loss, photometric / camera-dropout / radar augmentation; `crplace train` defaults to the paper recipe), builds the map database from the database set, encodes the "
              "test queries, prints a few query results and the evaluation table with rain and night rows. "
              "Leaves DIR/map.h5, DIR/queries.h5, DIR/run/best.pt, DIR/eval.json (the `crplace eval --json` "
              "output) and DIR/pr.png. A rerun reuses every finished step.", epilog=DEMO_EPILOG)

@@ -21,11 +21,14 @@ class DemoConfig:
     synth_preset: str = "demo"
     model: str = "crplace"
     preset: str = "small"
-    # The CPU budget (about 4 minutes of training): in-batch mining, database frames as extra
-    # anchors with positives from other runs, lr 0.01 and no depth loss. The paper's recipe is
-    # `crplace train` without options (cached mining, lr 0.001, depth loss weight 3); at this
-    # budget the depth loss dominates and the descriptor does not learn (see docs/results.md).
-    epochs: int = 3
+    # The CPU budget (a few minutes of training): in-batch mining, database frames as extra
+    # anchors with positives from other runs, SGD lr 0.01, no depth loss, and augmentation
+    # (photometric changes, blanked cameras, radar point dropout and jitter), which kept the
+    # validation recall rising where the unaugmented model only fitted its anchors (docs/results.md).
+    # The paper's recipe is `crplace train` without options (cached mining, lr 0.001, depth loss
+    # weight 3, no augmentation); at this budget the depth loss dominates and the descriptor does
+    # not learn.
+    epochs: int = 4
     batch_size: int = 8
     mining: str = "inbatch"
     max_queries: int | None = 160
@@ -35,7 +38,8 @@ class DemoConfig:
     cross_scene_positives: bool = True
     optimizer: str = "sgd"
     warmup_steps: int = 0
-    augment: dict = field(default_factory=dict)
+    augment: dict = field(default_factory=lambda: {"photometric": 0.5, "camera_dropout": 0.2,
+                                                   "radar_dropout": 0.1, "radar_jitter": 0.1})
     workers: int = 2
     device: str = "auto"
     show_queries: int = 5

@@ -112,12 +112,17 @@ class ModelConfig:
 
 PRESETS: dict[str, ModelConfig] = {
     "paper": ModelConfig(),
-    # CPU-sized: 1.6 m cells over +-51.2 m (64x64), ResNet-18, 2-m depth bins, 2 BSF blocks.
+    # CPU-sized: 3.2 m cells over +-51.2 m (32x32), ResNet-18, 2-m depth bins, 2 BSF blocks; and two
+    # choices made on the demo city's validation set (docs/results.md, the closing notes of the
+    # learning issue): the polar map is centred before the FFT (no DC term, which held 80 % of
+    # |d|^2 and is a global brightness), and two residual BEV blocks run before the head (the
+    # radar-only model did not learn without them). 32x32 instead of 64x64 makes a training step
+    # 1.7x cheaper on CPU at no loss on validation.
     "small": ModelConfig(
         image_size=(64, 192), backbone="resnet18", fpn_channels=64, dbound=(1.0, 61.0, 2.0),
-        context_channels=32, camera_bev_cell=0.8, bev_downsample=2, bev_channels=32,
+        context_channels=32, camera_bev_cell=1.6, bev_downsample=2, bev_channels=32,
         pillar_channels=32, bsf_blocks=2, attn_heads=4, attn_points=4, polar_rings=24, polar_sectors=60,
-        dft_crop=16, netvlad_clusters=16,
+        dft_crop=16, netvlad_clusters=16, polar_norm="center", bev_encoder_blocks=2,
     ),
     # Unit tests: 16x16 fused grid, 8 channels, one block.
     "tiny": ModelConfig(
