@@ -8,6 +8,7 @@ import click
 
 from .common import check_writable, command, emit_json, info, progress, warn
 from .errors import CRPlaceError
+from .guards import CACHE_FILES, DATA_FOLDERS, check_outputs
 
 PREPROCESS_EPILOG = """\b
 Examples:
@@ -57,6 +58,8 @@ def register(group) -> None:
         from .preprocess import PreprocessConfig, preprocess
         from .split import SplitParams
 
+        check_outputs([os.path.join(out_dir, n) for n in CACHE_FILES],
+                      [os.path.join(dataroot, d) for d in (*versions, *DATA_FOLDERS)])
         check_writable(os.path.join(out_dir, "samples.h5"), "cache")
         cfg = PreprocessConfig(sweeps=sweeps, image_size=image_size, split=SplitParams(location=location))
         res = preprocess(dataroot, list(versions), out_dir, cfg, workers=workers, skip_bad=skip_bad, progress=progress)

@@ -14,6 +14,7 @@ from .common import check_writable, command, emit_json, info
 from .dbfiles import build_from_npz, merge_files, parse_shard
 from .errors import CRPlaceError
 from .evaluate import evaluate_files, query_files
+from .guards import check_outputs, map_checkpoint, refuse_existing
 
 INDEX_HELP = "Index: flat (exact L2, default), hnsw, ivfpq, or any FAISS factory string (e.g. 'IVF1024,Flat')."
 
@@ -83,7 +84,8 @@ Examples:
   crplace build-db /data/nuscenes --version v1.0-trainval --scene scene-0061 --checkpoint best.pt -o map.h5
   crplace build-db cache --set database --checkpoint best.pt --shard 2/4 -o map.2.h5
   crplace build-db --from-npz mine.npz -o mine.h5 --index hnsw
-A rerun of an interrupted build resumes it (OUT.partial).""")
+A rerun of an interrupted build resumes it (OUT.partial) when its inputs are unchanged.
+An existing OUT is replaced only with --overwrite.""")
     @click.argument("input_path", metavar="INPUT", required=False)
     @click.option("-o", "--output", "out", required=True, type=click.Path(dir_okay=False), help="Descriptor file to write.")
     @click.option("--checkpoint", type=click.Path(dir_okay=False), help="Trained model checkpoint (.pt).")
@@ -98,13 +100,17 @@ A rerun of an interrupted build resumes it (OUT.partial).""")
     @click.option("--from-npz", "npz", type=click.Path(dir_okay=False), default=None,
                   help="Bring descriptors computed elsewhere: arrays descriptors, poses (N x 7/3/2), sample_tokens, optional timestamps, conditions, scene_names.")
     @click.option("--model", "model_name", default=None, help="Model name recorded with --from-npz (default 'external').")
+    @click.option("--skip-bad", is_flag=True, help="With a dataroot: skip samples with unreadable files (as preprocess does).")
+    @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
     @click.option("--json", "as_json", is_flag=True, help="Print the file summary as JSON.")
     def build_db(input_path, out, checkpoint, set_name, version, scenes, index_kind, batch_size, device, shard,
-                 threads, npz, model_name, as_json):
-        from db.store import describe
+                 threads, npz, model_name, skip_bad, overwrite, as_json):
+        from db.store import describe, partial_path
 
         sh = parse_shard(shard)
         check_counts(batch_size=batch_size, threads=threads)
+        check_outputs([out, partial_path(out)], [input_path, npz, checkpoint])
+        refuse_existing(out, overwrite)
         check_writable(out, "descriptor file")
         if npz:
             if input_path:
@@ -119,7 +125,7 @@ A rerun of an interrupted build resumes it (OUT.partial).""")
 
             path = encode.encode_input(input_path, out, checkpoint, set_name=set_name or "database", version=version,
                                        scenes=scenes, device=device, batch_size=batch_size, shard=sh,
-                                       threads=threads, index=index_kind)
+                                       threads=threads, index=index_kind, skip_bad=skip_bad)
         d = describe(path, verify=False)
         if as_json:
             emit_json(d)
@@ -150,6 +156,7 @@ Examples:
               threads, allow_mismatch):
         check_counts(batch_size=batch_size, threads=threads)
         if out:
+            check_outputs([out], [map_path, input_path, checkpoint or map_checkpoint(map_path)])
             check_writable(out, "results")
         recs = query_files(map_path, input_path, top_k, set_name=set_name, checkpoint=checkpoint, version=version,
                            scenes=scenes, device=device, batch_size=batch_size, threads=threads,
@@ -186,6 +193,7 @@ Examples:
                  checkpoint, device, threads, allow_mismatch):
         ns = parse_recall_at(recall_at)
         check_counts(threads=threads)
+        check_outputs([pr_png, pr_csv], [map_path, queries_path, checkpoint or map_checkpoint(map_path)])
         for p, what in ((pr_png, "PR plot"), (pr_csv, "PR points")):
             if p:
                 check_writable(p, what)
@@ -207,11 +215,14 @@ Examples:
     @click.option("-o", "--output", "out", required=True, type=click.Path(dir_okay=False))
     @click.option("--index", "index_kind", default=None, help=INDEX_HELP + " Default: the first input's kind.")
     @click.option("--threads", type=int, default=None)
+    @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
     @click.option("--json", "as_json", is_flag=True, help="Print the merged file's summary as JSON.")
-    def merge_db(inputs, out, index_kind, threads, as_json):
-        from db.store import describe
+    def merge_db(inputs, out, index_kind, threads, overwrite, as_json):
+        from db.store import describe, partial_path
 
         check_counts(threads=threads)
+        check_outputs([out, partial_path(out)], inputs)
+        refuse_existing(out, overwrite)
         check_writable(out, "merged file")
         path = merge_files(list(inputs), out, index_kind, threads)
         d = describe(path, verify=False)

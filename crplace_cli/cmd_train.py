@@ -3,7 +3,10 @@ from __future__ import annotations
 
 import click
 
+import os
+
 from .common import command, emit_json, info, progress
+from .guards import check_outputs
 
 TRAIN_EPILOG = """\b
 Examples:
@@ -80,6 +83,8 @@ def register_train(group) -> None:
         overrides = parse_set_options(sets)
         if aggregator:
             overrides["aggregator"] = aggregator
+        check_outputs([os.path.join(run_dir, n) for n in ("config.json", "last.pt", "best.pt", "metrics.csv")],
+                      [cache, overrides.get("backbone_weights")])
         cfg = T.TrainConfig(model=model, preset=preset, overrides=overrides, epochs=epochs, batch_size=batch_size, lr=lr,
                             mining=mining, negatives=negatives, anchors=anchors, cross_scene_positives=cross_scene_positives, max_queries=max_queries, depth_loss=not no_depth_loss,
                             seed=seed, device=device, amp=not no_amp)

@@ -9,6 +9,15 @@ import os
 
 from .common import info, progress, warn
 from .errors import CRPlaceError
+from .guards import check_outputs, inputs_identity
+
+
+def report_resume(w, what: str) -> None:
+    """Say whether a DescriptorWriter resumed its partial file, or why it started again."""
+    if w.restarted:
+        warn(w.restarted)
+    if w.resumed:
+        info(f"resuming {w.partial}: {w.resumed} {what}")
 
 
 def parse_shard(value: str | None):
@@ -121,13 +130,13 @@ def build_from_npz(npz: str, out: str, index: str = "flat", shard=None, model: s
     from db.index import check_factory
 
     check_factory(index, rows.stop - rows.start, dim)
-    attrs = {"model": model or "external", "dataset": os.path.abspath(npz), "source": "npz"}
+    attrs = {"model": model or "external", "dataset": os.path.abspath(npz), "source": "npz",
+             "inputs": inputs_identity([npz])}
     if shard:
         attrs["shard"] = f"{shard[0]}/{shard[1]}"
     with DescriptorWriter(out, dim, attrs, yaw_shape=None if yaw is None else tuple(yaw[0][1:]),
                           yaw_dtype=None if yaw is None else yaw[1], overwrite=force) as w:
-        if w.resumed:
-            info(f"resuming {w.partial}: {w.resumed} samples already written")
+        report_resume(w, "samples already written")
         total = rows.stop - rows.start
         with progress(total, "build-db") as bar:
             for s in range(rows.start, rows.stop, batch):
@@ -142,10 +151,9 @@ def build_from_npz(npz: str, out: str, index: str = "flat", shard=None, model: s
 def merge_files(inputs: list[str], out: str, index_kind: str | None = None, threads: int | None = None) -> str:
     """Concatenate descriptor files of one model; refuses other models, checkpoints or shared tokens."""
     from db.index import index_for_build, stored_index_info
-    from db.store import DescriptorWriter, identity_mismatch, iter_rows, open_descriptors, read_attrs
+    from db.store import DescriptorWriter, identity_mismatch, iter_rows, open_descriptors, partial_path, read_attrs
 
-    if os.path.abspath(out) in {os.path.abspath(p) for p in inputs}:
-        raise CRPlaceError(f"{out}: the output cannot also be an input")
+    check_outputs([out, partial_path(out)], inputs)
     metas = []
     for p in inputs:
         with open_descriptors(p) as f:
@@ -186,7 +194,9 @@ def merge_files(inputs: list[str], out: str, index_kind: str | None = None, thre
     datasets = sorted({str(a.get("dataset", "")) for _, a, *_ in metas})
     if len(datasets) > 1:
         attrs["dataset"] = ";".join(datasets)
+    attrs["inputs"] = inputs_identity([p for p, *_ in metas])
     with DescriptorWriter(out, int(a0["dim"]), attrs, yaw_shape=y0, yaw_dtype=ydt0 or "float32") as w:
+        report_resume(w, "samples already written")
         for p, *_ in metas:
             for rows in iter_rows(p):
                 w.append(**rows)

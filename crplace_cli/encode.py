@@ -16,6 +16,8 @@ import numpy as np
 
 from .common import debug, info, progress, warn
 from .errors import CRPlaceError
+from .dbfiles import report_resume
+from .guards import inputs_identity
 
 
 def resolve_device(name: str = "auto"):
@@ -83,7 +85,8 @@ def _partial_layout(out: str, sha: str):
 
 
 def encode_tokens_to_file(model, sha: str, checkpoint: str, cache, tokens: list, out: str, *, dataset: str,
-                          device, batch_size: int = 8, shard=None, index: str = "flat", threads=None) -> str:
+                          device, batch_size: int = 8, shard=None, index: str = "flat", threads=None,
+                          inputs: str | None = None) -> str:
     """Encode `tokens` of `cache` into the descriptor file `out` (resuming `<out>.partial`)."""
     from db.index import index_for_build
     from db.store import DescriptorWriter
@@ -95,6 +98,7 @@ def encode_tokens_to_file(model, sha: str, checkpoint: str, cache, tokens: list,
                            f"{checkpoint} expects {model.config.image_size[0]}x{model.config.image_size[1]}; "
                            "preprocess again with --image-size to match")
     attrs = model_attrs(model, checkpoint, sha, dataset)
+    attrs["inputs"] = inputs if inputs is not None else inputs_identity([cache.path])
     if shard:
         attrs["shard"] = f"{shard[0]}/{shard[1]}"
     meta = cache.meta(tokens)
@@ -110,8 +114,7 @@ def encode_tokens_to_file(model, sha: str, checkpoint: str, cache, tokens: list,
 
     check_factory(index, len(tokens), layout[0])
     with DescriptorWriter(out, layout[0], attrs, yaw_shape=layout[1]) as w:
-        if w.resumed:
-            info(f"resuming {w.partial}: {w.resumed} of {len(tokens)} samples already encoded")
+        report_resume(w, f"of {len(tokens)} samples already encoded")
         todo = [t for t in tokens if t not in w.written]
 
         def put(toks, d, y):
@@ -145,7 +148,7 @@ def _set_threads(threads):
 
 def encode_cache(cache_path: str, out: str, checkpoint: str, set_name: str = "database", *, device="auto",
                  batch_size: int = 8, shard=None, threads=None, index: str = "flat", scenes=(),
-                 dataset: str | None = None) -> str:
+                 dataset: str | None = None, inputs: str | None = None) -> str:
     """Encode one split set (or, with `scenes`, those scenes' samples of every set) of a cache."""
     from .cache import SampleCache
     from .dbfiles import shard_rows
@@ -169,7 +172,7 @@ def encode_cache(cache_path: str, out: str, checkpoint: str, set_name: str = "da
             label = f"{os.path.abspath(cache_path)} set={set_name}"
         tokens = tokens[shard_rows(len(tokens), shard)]
         return encode_tokens_to_file(model, sha, checkpoint, cache, tokens, out, dataset=dataset or label, device=dev,
-                                     batch_size=batch_size, shard=shard, index=index, threads=threads)
+                                     batch_size=batch_size, shard=shard, index=index, threads=threads, inputs=inputs)
 
 
 def _versions_of(dataroot: str, version: str | None) -> list[str]:
@@ -181,13 +184,18 @@ def _versions_of(dataroot: str, version: str | None) -> list[str]:
     return found
 
 
+def looks_like_cache(path: str) -> bool:
+    """A cache directory, complete or not (its SampleCache says what is missing, e.g. split.json)."""
+    return os.path.isdir(path) and any(os.path.exists(os.path.join(path, n)) for n in ("samples.h5", "samples.h5.partial"))
+
+
 def is_cache(path: str) -> bool:
     return os.path.isdir(path) and os.path.exists(os.path.join(path, "split.json")) and (
         os.path.exists(os.path.join(path, "samples.h5")) or os.path.exists(os.path.join(path, "samples.h5.partial")))
 
 
 def encode_dataroot(dataroot: str, out: str, checkpoint: str, version: str | None = None, scenes=(),
-                    set_name: str = "database", **kw) -> str:
+                    set_name: str = "database", skip_bad: bool = False, **kw) -> str:
     """Preprocess a nuScenes dataroot into a temporary cache (model image size), then encode it."""
     from models.checkpoint import read_checkpoint
 
@@ -197,22 +205,30 @@ def encode_dataroot(dataroot: str, out: str, checkpoint: str, version: str | Non
     image_size = tuple(read_checkpoint(checkpoint)["config"].get("image_size", PreprocessConfig().image_size))
     label = f"{os.path.abspath(dataroot)} {','.join(versions)}" + (
         f" scenes={','.join(scenes)}" if scenes else f" set={set_name}")
+    # the temporary cache is new each run: a resume is keyed to the dataroot's tables instead
+    tables = sorted(os.path.join(dataroot, v, n) for v in versions if os.path.isdir(os.path.join(dataroot, v))
+                    for n in os.listdir(os.path.join(dataroot, v)) if n.endswith(".json"))
     with tempfile.TemporaryDirectory(prefix="crplace-encode-") as tmp:
         info(f"preprocessing {dataroot} ({', '.join(versions)}) on the fly at {image_size[0]}x{image_size[1]}")
-        preprocess(dataroot, versions, tmp, PreprocessConfig(image_size=image_size), progress=progress)
-        return encode_cache(tmp, out, checkpoint, set_name, scenes=scenes, dataset=label, **kw)
+        res = preprocess(dataroot, versions, tmp, PreprocessConfig(image_size=image_size), skip_bad=skip_bad,
+                         progress=progress)
+        for token, err in res["skipped"]:
+            warn(f"skipped sample {token}: {err}")
+        return encode_cache(tmp, out, checkpoint, set_name, scenes=scenes, dataset=label,
+                            inputs=inputs_identity(tables), **kw)
 
 
 def encode_input(input_path: str, out: str, checkpoint: str, *, set_name: str | None = None, version=None,
-                 scenes=(), device="auto", batch_size: int = 8, shard=None, threads=None, index: str = "flat") -> str:
+                 scenes=(), device="auto", batch_size: int = 8, shard=None, threads=None, index: str = "flat",
+                 skip_bad: bool = False) -> str:
     """A cache directory or a nuScenes dataroot -> descriptor file `out`."""
     if not os.path.exists(input_path):
         raise FileNotFoundError(2, "no such file or directory", input_path)
     if not os.path.isdir(input_path):
         raise CRPlaceError(f"{input_path}: not a descriptor file, sample cache or nuScenes dataroot")
     kw = dict(device=device, batch_size=batch_size, shard=shard, threads=threads, index=index)
-    if is_cache(input_path):
+    if is_cache(input_path) or looks_like_cache(input_path):
         if version:
             warn("--version is ignored for a sample cache")
         return encode_cache(input_path, out, checkpoint, set_name or "database", scenes=scenes, **kw)
-    return encode_dataroot(input_path, out, checkpoint, version, scenes, set_name or "database", **kw)
+    return encode_dataroot(input_path, out, checkpoint, version, scenes, set_name or "database", skip_bad=skip_bad, **kw)

@@ -40,6 +40,9 @@ READ_BYTES = 8 << 20  # bytes per read when scanning descriptors (8192 rows at 2
 STR = h5py.string_dtype("utf-8")
 # Attributes two files must share to be merged or compared (model identity).
 IDENTITY_ATTRS = ("dim", "metric", "model", "config", "checkpoint_sha256")
+# Attributes a partial file must share with a build to be resumed by it (-> the words a restart names).
+RESUME_KEYS = {"model": "model", "config": "model config", "checkpoint_sha256": "checkpoint", "metric": "metric",
+               "dataset": "dataset", "shard": "shard", "inputs": "input files"}
 
 
 def _tool_version() -> str:
@@ -180,13 +183,14 @@ class DescriptorWriter:
         if self.dim <= 0:
             raise DBError(f"{self.path}: descriptor dimension must be positive, got {dim}")
         if os.path.exists(self.path) and not overwrite:
-            raise DBError(f"{self.path}: already exists (pass --force to overwrite)")
+            raise DBError(f"{self.path}: already exists; pass --overwrite to replace it")
         os.makedirs(os.path.dirname(os.path.abspath(self.path)), exist_ok=True)
         attrs = _norm_attrs(dict(attrs or {}))
         attrs.setdefault("metric", "l2")
         self.chunk_rows = chunk_rows or max(64, min(4096, (1 << 20) // (4 * self.dim)))
         self.written = TokenSet()
         self.resumed = 0
+        self.restarted = None  # why an existing partial file was not resumed (a line for the log)
         self._f = None
         if resume and os.path.exists(self.partial):
             self._f = self._try_resume(attrs, yaw_shape)
@@ -232,14 +236,24 @@ class DescriptorWriter:
             f = h5py.File(self.partial, "r+")
         except BlockingIOError:  # HDF5 file lock: another process is writing it; starting over would wreck its work
             raise DBError(f"{self.partial}: in use by another process (is another build-db writing {self.path}?)") from None
-        except OSError:
-            return None  # unreadable partial: start over
-        old = read_attrs(f)
-        same = old.get("kind") == KIND and int(old.get("dim", -1)) == self.dim and all(
-            str(old.get(k, "")) == str(attrs.get(k, {"metric": "l2", "config": "{}"}.get(k, ""))) for k in ("model", "config", "checkpoint_sha256", "metric", "dataset", "shard"))
-        has_yaw = "yaw_signatures" in f
-        if not same or has_yaw != (yaw_shape is not None) or (has_yaw and tuple(f["yaw_signatures"].shape[1:]) != tuple(yaw_shape)):
+        except OSError:  # unreadable partial: start over
+            self.restarted = f"{self.partial}: unreadable (damaged); starting again"
+            return None
+        try:
+            old = read_attrs(f)
+            differ = [] if old.get("kind") == KIND else ["kind"]
+            differ += [] if int(old.get("dim", -1)) == self.dim else ["dim"]
+            differ += [RESUME_KEYS[k] for k in RESUME_KEYS
+                       if str(old.get(k, "")) != str(attrs.get(k, {"metric": "l2", "config": "{}"}.get(k, "")))]
+            has_yaw = "yaw_signatures" in f
+            if has_yaw != (yaw_shape is not None) or (has_yaw and tuple(f["yaw_signatures"].shape[1:]) != tuple(yaw_shape)):
+                differ.append("yaw signature shape")
+        except Exception:  # a damaged partial file: start over
+            differ = ["unreadable"]
+        if differ:
             f.close()
+            self.restarted = (f"{self.partial}: not resumed, it was made from other inputs ({', '.join(differ)} "
+                              "differ); starting again")
             return None
         n = int(old.get("count", 0))
         # Rows past the committed count may be half-written: drop them.

@@ -217,7 +217,7 @@ def test_shards_merge_to_the_unsharded_file(tmp_path):
 def test_index_kinds_from_the_cli(tmp_path):
     _npz(tmp_path / "a.npz", n=300)
     for kind in ("hnsw", "ivfpq", "IVF4,Flat"):
-        r = run("build-db", "--from-npz", tmp_path / "a.npz", "-o", tmp_path / "m.h5", "--index", kind, "--json")
+        r = run("build-db", "--from-npz", tmp_path / "a.npz", "-o", tmp_path / "m.h5", "--index", kind, "--json", "--overwrite")
         assert r.exit_code == 0, r.output
         assert json.loads(r.stdout)["index"]["bytes"] > 0
         r = run("query", tmp_path / "m.h5", tmp_path / "m.h5", "--top-k", 1, "--json")
