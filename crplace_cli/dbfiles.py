@@ -103,6 +103,95 @@ def _row_reader(zf, name, offset, shape, dtype):
     return read
 
 
+# name -> (allowed dtype kinds, ndim, what the rows hold); the import checks every array against it
+NPZ_ARRAYS = {
+    "descriptors": ("fiu", 2, "N x D numbers"),
+    "poses": ("fiu", 2, "N x 7, N x 3 or N x 2 numbers (x, y, z, qw, qx, qy, qz)"),
+    "sample_tokens": ("US", 1, "N strings"),
+    "scene_names": ("US", 1, "N strings"),
+    "timestamps": ("iu", 1, "N integers (µs, -1 = unknown)"),
+    "conditions": ("iub", 1, "N integers 0-3 (bit 1 rain, bit 2 night)"),
+    "yaw_signatures": ("fiu", 3, "N x rings x sectors numbers"),
+}
+
+
+def check_npz_layout(npz: str, arrs: dict) -> tuple[int, int]:
+    """Shape and dtype kind of every array (no data read); returns (N, D)."""
+    for req in ("descriptors", "poses", "sample_tokens"):
+        if req not in arrs:
+            raise CRPlaceError(f"{npz}: missing array {req!r} (need descriptors, poses, sample_tokens)")
+    for name in sorted(set(arrs) - set(NPZ_ARRAYS)):
+        warn(f"{npz}: array {name!r} is not used (known: {', '.join(NPZ_ARRAYS)})")
+    shape = arrs["descriptors"][0]
+    if len(shape) != 2 or 0 in shape:
+        raise CRPlaceError(f"{npz}: descriptors must be a non-empty N x D array, got shape {tuple(shape)}")
+    n = shape[0]
+    for name, (kinds, ndim, what) in NPZ_ARRAYS.items():
+        if name not in arrs:
+            continue
+        shape, dtype, _ = arrs[name]
+        if dtype.kind not in kinds:
+            raise CRPlaceError(f"{npz}: array {name} has dtype {dtype} ({_KIND_WORDS.get(dtype.kind, dtype.kind)}); "
+                               f"expected {what}")
+        if len(shape) != ndim or (name == "poses" and shape[1] not in (2, 3, 7)) or 0 in shape[1:]:
+            raise CRPlaceError(f"{npz}: array {name} has shape {tuple(shape)}; expected {what}")
+        if shape[0] != n:
+            raise CRPlaceError(f"{npz}: array {name} has {shape[0]} rows, descriptors have {n}")
+    return n, arrs["descriptors"][0][1]
+
+
+_KIND_WORDS = {"c": "complex numbers", "U": "strings", "S": "byte strings", "b": "booleans", "V": "raw records",
+               "M": "dates", "m": "time spans", "f": "floats", "i": "integers", "u": "unsigned integers"}
+
+
+def _bad_row(npz: str, name: str, ok, start: int, why: str):
+    import numpy as np
+
+    row = start + int(np.flatnonzero(~ok)[0])
+    return CRPlaceError(f"{npz}: array {name} row {row} {why}")
+
+
+def check_npz_values(npz: str, arrs: dict, rows: slice, batch: int) -> None:
+    """Value range of every array over `rows`, read block by block: finite descriptors and yaw
+    signatures, no infinite pose, timestamps >= -1, conditions 0-3, unique UTF-8 tokens."""
+    import numpy as np
+
+    tokens = set()
+    for s in range(rows.start, rows.stop, batch):
+        e = min(rows.stop, s + batch)
+        get = {k: arrs[k][2](s, e) for k in NPZ_ARRAYS if k in arrs}
+        for k in ("descriptors", "yaw_signatures"):
+            if k in get:
+                ok = np.isfinite(get[k].reshape(e - s, -1)).all(axis=1)
+                if not ok.all():
+                    raise _bad_row(npz, k, ok, s, "holds NaN or Inf")
+        ok = ~np.isinf(get["poses"].astype(np.float64)).any(axis=1)
+        if not ok.all():
+            raise _bad_row(npz, "poses", ok, s, "holds Inf (use NaN for unknown)")
+        if "timestamps" in get:
+            t = get["timestamps"]
+            ok = (t >= -1) & (t <= np.iinfo(np.int64).max) if t.dtype.kind == "u" else t >= -1
+            if not ok.all():
+                raise _bad_row(npz, "timestamps", ok, s, f"is {t[~ok][0]}; expected µs >= 0 or -1 (unknown)")
+        if "conditions" in get:
+            c = get["conditions"].astype(np.int64)
+            ok = (c >= 0) & (c <= 3)
+            if not ok.all():
+                raise _bad_row(npz, "conditions", ok, s, f"is {c[~ok][0]}; expected 0-3 (bit 1 rain, bit 2 night)")
+        for k in ("sample_tokens", "scene_names"):
+            if k in get and get[k].dtype.kind == "S":
+                try:
+                    [v.decode("utf-8") for v in get[k].tolist()]
+                except UnicodeDecodeError:
+                    raise CRPlaceError(f"{npz}: array {k} holds bytes that are not UTF-8") from None
+        toks = [t.decode() if isinstance(t, bytes) else str(t) for t in get["sample_tokens"].tolist()]
+        if "" in toks:
+            raise CRPlaceError(f"{npz}: array sample_tokens row {s + toks.index('')} is empty")
+        tokens.update(toks)
+        if len(tokens) != e - rows.start:
+            raise CRPlaceError(f"{npz}: array sample_tokens holds duplicates (every token must be unique)")
+
+
 def build_from_npz(npz: str, out: str, index: str = "flat", shard=None, model: str | None = None,
                    threads: int | None = None, batch: int = 4096, force: bool = True) -> str:
     """Write a descriptor file from FILE.npz (descriptors, poses, sample_tokens, ...)."""
@@ -112,24 +201,13 @@ def build_from_npz(npz: str, out: str, index: str = "flat", shard=None, model: s
     if not os.path.exists(npz):
         raise FileNotFoundError(2, "no such file", npz)
     arrs = _npz_arrays(npz)
-    for req in ("descriptors", "poses", "sample_tokens"):
-        if req not in arrs:
-            raise CRPlaceError(f"{npz}: missing array {req!r} (need descriptors, poses, sample_tokens)")
-    (n, *rest), _, _ = arrs["descriptors"]
-    if len(rest) != 1 or n == 0 or rest[0] == 0:
-        raise CRPlaceError(f"{npz}: descriptors must be a non-empty N x D array, got shape {(n, *rest)}")
-    dim = rest[0]
-    for name in ("poses", "sample_tokens", "timestamps", "conditions", "scene_names", "yaw_signatures"):
-        if name in arrs and arrs[name][0][0] != n:
-            raise CRPlaceError(f"{npz}: array {name} has {arrs[name][0][0]} rows, descriptors have {n}")
-    pshape = arrs["poses"][0]
-    if len(pshape) != 2 or pshape[1] not in (2, 3, 7):
-        raise CRPlaceError(f"{npz}: poses must be N x 7, N x 3 or N x 2, got shape {tuple(pshape)}")
+    n, dim = check_npz_layout(npz, arrs)
     yaw = arrs.get("yaw_signatures")
     rows = shard_rows(n, shard)
     from db.index import check_factory
 
     check_factory(index, rows.stop - rows.start, dim)
+    check_npz_values(npz, arrs, rows, batch)  # all of it before anything is written
     attrs = {"model": model or "external", "dataset": os.path.abspath(npz), "source": "npz",
              "inputs": inputs_identity([npz])}
     if shard:
@@ -151,7 +229,8 @@ def build_from_npz(npz: str, out: str, index: str = "flat", shard=None, model: s
 def merge_files(inputs: list[str], out: str, index_kind: str | None = None, threads: int | None = None) -> str:
     """Concatenate descriptor files of one model; refuses other models, checkpoints or shared tokens."""
     from db.index import index_for_build, stored_index_info
-    from db.store import DescriptorWriter, identity_mismatch, iter_rows, open_descriptors, partial_path, read_attrs
+    from db.store import (DescriptorWriter, identity_mismatch, iter_rows, open_descriptors, partial_path, read_attrs,
+                          verify_datasets, verify_descriptors)
 
     check_outputs([out, partial_path(out)], inputs)
     metas = []
@@ -162,6 +241,8 @@ def merge_files(inputs: list[str], out: str, index_kind: str | None = None, thre
             ydt = f["yaw_signatures"].dtype if yaw else None
             st = stored_index_info(f)
             tokens = f["sample_tokens"].asstr()[:]
+            verify_descriptors(f, p)  # a damaged input must not be half-merged
+            verify_datasets(f, p)
         metas.append((p, a, yaw, ydt, st, tokens))
     p0, a0, y0, ydt0, st0, _ = metas[0]
     for p, a, y, _, _, _ in metas[1:]:

@@ -82,14 +82,15 @@ def _open_map(map_path: str, threads):
 @contextlib.contextmanager
 def _map_rows(map_path: str, needed: bool):
     """The open map file (h5py) when `needed` (rows to read: exact re-ranking, yaw signatures), else None."""
-    from db.store import open_descriptors
+    from db.store import damage_guard, open_descriptors
 
     if not needed:
         yield None
         return
     f = open_descriptors(map_path)
     try:
-        yield f
+        with damage_guard(map_path):
+            yield f
     finally:
         f.close()
 
@@ -129,6 +130,10 @@ def query_files(map_path: str, input_path: str, top_k: int = 10, *, set_name: st
     approx = is_approximate(iinfo.get("factory", ""))
     with _map_rows(map_path, approx or qyaw is not None) as f:
         myaw = f["yaw_signatures"] if f is not None and "yaw_signatures" in f else None
+        if myaw is not None and qyaw is not None:
+            from db.store import verify_datasets
+
+            verify_datasets(f, map_path, ("yaw_signatures",))  # headings come from these rows
         if myaw is not None and qyaw is not None and myaw.shape[1:] != qyaw.shape[1:]:
             warn(f"yaw signatures of {input_path} and {map_path} differ in shape; no headings")
             myaw = None

@@ -12,6 +12,7 @@ factory does not match is stale and is rebuilt (and stored again when the file i
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import math
 import os
@@ -21,7 +22,7 @@ import h5py
 import numpy as np
 
 from . import DBError
-from .store import _attr_value, open_descriptors, read_attrs, scan_descriptors
+from .store import _attr_value, damage_guard, open_descriptors, read_attrs, scan_descriptors
 
 
 
@@ -206,7 +207,6 @@ def build_from_file(f: h5py.File, path: str, factory: str, threads: int | None =
 
     Memory: the index itself plus one chunk plus the training sample.
     """
-    import hashlib
 
     set_threads(threads)
     n, dim = f["descriptors"].shape
@@ -260,7 +260,9 @@ def write_index_group(f: h5py.File, index, factory: str, params: dict, sha: str,
     g.attrs["ntotal"] = int(index.ntotal if index is not None else ntotal)
     g.attrs["descriptors_sha256"] = sha
     if factory != "Flat":
-        g.create_dataset("bytes", data=serialize(index), dtype=np.uint8)
+        buf = serialize(index)
+        g.create_dataset("bytes", data=buf, dtype=np.uint8)
+        g.attrs["bytes_sha256"] = hashlib.sha256(np.ascontiguousarray(buf)).hexdigest()  # damaged bytes: rebuilt
     f.flush()
     if "index" in f:
         del f["index"]
@@ -289,7 +291,7 @@ def load_index(path, factory: str | None = None, threads: int | None = None, sav
     """
     path = os.fspath(path)
     set_threads(threads)
-    with open_descriptors(path) as f:
+    with open_descriptors(path) as f, damage_guard(path):
         a = read_attrs(f)
         n, dim = f["descriptors"].shape
         stored = stored_index_info(f)
@@ -321,7 +323,11 @@ def load_index(path, factory: str | None = None, threads: int | None = None, sav
                 reason = "stale"
             else:
                 try:
-                    index = deserialize(f["index"]["bytes"][:])
+                    buf = f["index"]["bytes"][:]
+                    if stored.get("bytes_sha256") and hashlib.sha256(buf).hexdigest() != stored["bytes_sha256"]:
+                        reason = "damaged"
+                    else:
+                        index = deserialize(buf)
                 except Exception:
                     reason = "unreadable"
                 if index is not None and (index.ntotal != n or index.d != dim):

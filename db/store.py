@@ -22,6 +22,7 @@ reopens the partial file and skips tokens already written. Readers (`open_descri
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import hashlib
 import json
@@ -40,6 +41,9 @@ READ_BYTES = 8 << 20  # bytes per read when scanning descriptors (8192 rows at 2
 STR = h5py.string_dtype("utf-8")
 # Attributes two files must share to be merged or compared (model identity).
 IDENTITY_ATTRS = ("dim", "metric", "model", "config", "checkpoint_sha256")
+# Datasets besides the descriptors whose corruption would change a result: hashed when a file is
+# completed (attribute datasets_sha256, JSON) and checked when they are read for query/eval.
+HASHED = ("poses", "timestamps", "sample_tokens", "scene_names", "conditions", "yaw_signatures")
 # Attributes a partial file must share with a build to be resumed by it (-> the words a restart names).
 RESUME_KEYS = {"model": "model", "config": "model config", "checkpoint_sha256": "checkpoint", "metric": "metric",
                "dataset": "dataset", "shard": "shard", "inputs": "input files"}
@@ -324,6 +328,8 @@ class DescriptorWriter:
             raise DBError(f"{self.path}: no samples to write (empty set)")
         sha = descriptors_sha256(f["descriptors"])
         f.attrs["descriptors_sha256"] = sha
+        f.attrs["datasets_sha256"] = json.dumps({k: dataset_sha256(f, k, self.partial) for k in HASHED if k in f},
+                                                sort_keys=True)
         for k, v in _norm_attrs(dict(extra_attrs or {})).items():
             f.attrs[k] = v
         if before_rename is not None:
@@ -381,10 +387,85 @@ def descriptors_sha256(ds, chunk: int | None = None) -> str:
     return h.hexdigest()
 
 
+def _hash_block(h, block: np.ndarray) -> None:
+    """Add rows to a sha256: strings as length-prefixed UTF-8, numbers as little-endian bytes."""
+    if block.dtype.kind in "OUS":
+        for v in block.tolist():
+            b = (v if isinstance(v, bytes) else str(v).encode())
+            h.update(len(b).to_bytes(4, "little"))
+            h.update(b)
+    else:
+        h.update(np.ascontiguousarray(block, dtype=block.dtype.newbyteorder("<")))
+
+
+def array_sha256(a: np.ndarray) -> str:
+    """sha256 of an array as `dataset_sha256` hashes the dataset it was read from."""
+    h = hashlib.sha256()
+    _hash_block(h, np.asarray(a))
+    return h.hexdigest()
+
+
+def dataset_sha256(f: h5py.File, name: str, path: str, rows: int = 65536) -> str:
+    """sha256 of one dataset's rows (the integrity hash of every dataset but descriptors)."""
+    h = hashlib.sha256()
+    for i in range(0, f[name].shape[0], rows):
+        _hash_block(h, _read(f, name, path, slice(i, i + rows)))
+    return h.hexdigest()
+
+
+def _stored_hashes(attrs: dict, path: str) -> dict:
+    try:
+        return json.loads(attrs.get("datasets_sha256") or "{}")  # files before the hashes have none
+    except (ValueError, TypeError):
+        raise DBError(f"{path}: file is damaged (attribute datasets_sha256 unreadable)") from None
+
+
+def _mismatch(path: str, name: str) -> DBError:
+    return DBError(f"{path}: dataset {name} does not match its stored sha256 (file damaged or edited)")
+
+
+def check_arrays(attrs: dict, path: str, arrays: dict) -> None:
+    """Check arrays read from a file (name -> array) against the file's stored hashes."""
+    stored = _stored_hashes(attrs, path)
+    for name, a in arrays.items():
+        if a is not None and name in stored and array_sha256(a) != stored[name]:
+            raise _mismatch(path, name)
+
+
+def verify_datasets(f: h5py.File, path: str, names=HASHED) -> None:
+    """Check datasets of an open complete file against their stored hashes, reading them in blocks."""
+    stored = _stored_hashes(read_attrs(f), path)
+    for name in names:
+        if name in stored and name in f and dataset_sha256(f, name, path) != stored[name]:
+            raise _mismatch(path, name)
+
+
 # ----------------------------------------------------------------------------------------------
 # Reading
 
 REQUIRED = ("descriptors", "poses", "timestamps", "sample_tokens", "scene_names", "conditions")
+
+
+def _from_h5py(e: BaseException) -> bool:
+    """True when the exception was raised inside h5py (a damaged file, not a bug of ours)."""
+    tb = e.__traceback__
+    while tb is not None:
+        if f"{os.sep}h5py{os.sep}" in tb.tb_frame.f_code.co_filename:
+            return True
+        tb = tb.tb_next
+    return False
+
+
+@contextlib.contextmanager
+def damage_guard(path):
+    """Turn h5py's KeyError/RuntimeError/... on damaged HDF5 metadata into the one-line DBError."""
+    try:
+        yield
+    except (KeyError, RuntimeError, ValueError, TypeError, OSError, AttributeError) as e:
+        if isinstance(e, (DBError, FileNotFoundError)) or not _from_h5py(e):
+            raise
+        why = (str(e).splitlines() or [type(e).__name__])[0].strip("'\"")
+        raise DBError(f"{os.fspath(path)}: file is damaged ({why})") from None
 
 
 def open_descriptors(path, mode: str = "r", allow_partial: bool = False) -> h5py.File:
@@ -403,7 +484,8 @@ def open_descriptors(path, mode: str = "r", allow_partial: bool = False) -> h5py
         first = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise DBError(f"{path}: not a readable HDF5 descriptor file (truncated or corrupted: {first})") from None
     try:
-        _check_structure(f, path, allow_partial)
+        with damage_guard(path):
+            _check_structure(f, path, allow_partial)
     except BaseException:
         f.close()
         raise
@@ -442,8 +524,9 @@ def _read(f, name, path, sl=slice(None)):
         if ds.dtype.kind == "O" or h5py.check_string_dtype(ds.dtype) is not None:
             return np.asarray(ds.asstr()[sl], dtype=object)
         return ds[sl]
-    except (OSError, RuntimeError, ValueError) as e:
-        raise DBError(f"{path}: cannot read dataset {name} (file truncated or corrupted: {str(e).splitlines()[0]})") from None
+    except (OSError, RuntimeError, ValueError, KeyError, TypeError) as e:
+        why = (str(e).splitlines() or [type(e).__name__])[0]
+        raise DBError(f"{path}: cannot read dataset {name} (file is damaged: {why})") from None
 
 
 def scan_descriptors(f: h5py.File, path: str, chunk: int | None = None):
@@ -473,7 +556,7 @@ def verify_descriptors(f: h5py.File, path: str) -> str:
 def load(path, descriptors: bool = True, yaw: bool = True) -> DescriptorSet:
     """Read a complete descriptor file into memory (descriptors verified: no NaN, hash matches)."""
     path = os.fspath(path)
-    with open_descriptors(path) as f:
+    with open_descriptors(path) as f, damage_guard(path):
         attrs = read_attrs(f)
         d = None
         if descriptors:
@@ -489,10 +572,11 @@ def load(path, descriptors: bool = True, yaw: bool = True) -> DescriptorSet:
         if len(set(tokens.tolist())) != len(tokens):
             raise DBError(f"{path}: sample tokens are not unique")
         ys = _read(f, "yaw_signatures", path) if yaw and "yaw_signatures" in f else None
-        return DescriptorSet(
-            path=path, attrs=attrs, sample_tokens=tokens, poses=_read(f, "poses", path),
-            timestamps=_read(f, "timestamps", path), scene_names=_read(f, "scene_names", path),
-            conditions=_read(f, "conditions", path), descriptors=d, yaw_signatures=ys)
+        rows = dict(sample_tokens=tokens, poses=_read(f, "poses", path), timestamps=_read(f, "timestamps", path),
+                    scene_names=_read(f, "scene_names", path), conditions=_read(f, "conditions", path),
+                    yaw_signatures=ys)
+        check_arrays(attrs, path, rows)
+        return DescriptorSet(path=path, attrs=attrs, descriptors=d, **rows)
 
 
 def is_descriptor_file(path) -> bool:
@@ -513,12 +597,13 @@ def describe(path, verify: bool = True) -> dict:
     NaN-holding ones raise DBError. `verify` scans the descriptors (NaN + hash).
     """
     path = os.fspath(path)
-    with open_descriptors(path, allow_partial=True) as f:
+    with open_descriptors(path, allow_partial=True) as f, damage_guard(path):
         a = read_attrs(f)
         n = int(a.get("count", 0))
         complete = bool(a.get("complete", False)) and not path.endswith(PARTIAL_SUFFIX)
         if verify and complete:
             verify_descriptors(f, path)
+            verify_datasets(f, path)
         # aggregated block by block so that describing a large map takes little memory
         counts = {"rain": 0, "night": 0, "clear_day": 0}
         poses_known, scene_set, t_lo, t_hi = 0, set(), None, None
@@ -583,7 +668,7 @@ def identity_mismatch(a: dict, b: dict) -> list[str]:
 def iter_rows(path, chunk: int | None = None):
     """Yield dicts of row blocks of a complete file (flat memory: used by merge-db)."""
     path = os.fspath(path)
-    with open_descriptors(path) as f:
+    with open_descriptors(path) as f, damage_guard(path):
         has_yaw = "yaw_signatures" in f
         for i, block in scan_descriptors(f, path, chunk):
             sl = slice(i, i + len(block))
