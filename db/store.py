@@ -509,6 +509,8 @@ def _check_structure(f: h5py.File, path: str, allow_partial: bool) -> None:
         raise DBError(f"{path}: missing dataset(s) {', '.join(missing)}")
     n = int(attrs.get("count", -1))
     for k in REQUIRED + (("yaw_signatures",) if "yaw_signatures" in f else ()):
+        if not isinstance(f[k], h5py.Dataset):
+            raise DBError(f"{path}: file is damaged ({k} is not a dataset)")
         if f[k].shape[0] != n and not (allow_partial and f[k].shape[0] >= n):
             raise DBError(f"{path}: dataset {k} has {f[k].shape[0]} rows, expected {n} (file truncated or corrupted)")
     d = f["descriptors"]
