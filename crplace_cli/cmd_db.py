@@ -170,7 +170,11 @@ Examples:
         elif not out:
             print_query_table(recs)
 
-    @command(group, "eval", help="Recall@N, max F1 and AP of a query set against a map (DESIGN §8).",
+    @command(group, "eval", help="Recall@N, max F1 and AP of a query set against a map (DESIGN §8).\n\n"
+             "AP is AutoPlace's definition (strict d < tau, recall from the first point), kept to compare with "
+             "published tables; a perfect ranking scores below 1 there. AP std (ap_standard in --json) is the usual "
+             "average precision: the area under the step PR curve from recall 0, thresholds at every top-1 "
+             "distance inclusive; a perfect ranking scores 1.",
              epilog="""\b
 Examples:
   crplace eval map.h5 queries.h5
@@ -291,12 +295,13 @@ def print_eval_table(res: dict, ns, model: str, radius: float) -> None:
     t.add_column("queries", justify="left")
     for n in ns:
         t.add_column(f"R@{n} [%]", justify="right")
-    for col in ("max F1", "AP", "n", "no positive"):
+    for col in ("max F1", "AP", "AP std", "n", "no positive"):
         t.add_column(col, justify="right")
 
     def row(label, r):
         rec = [_fmt(None if r["recall"].get(str(n)) is None else 100 * r["recall"][str(n)], ".1f") for n in ns]
-        t.add_row(label, *rec, _fmt(r["max_f1"]), _fmt(r["ap"]), str(r["queries"]), str(r["no_positive"]))
+        t.add_row(label, *rec, _fmt(r["max_f1"]), _fmt(r["ap"]), _fmt(r.get("ap_standard")), str(r["queries"]),
+                  str(r["no_positive"]))
 
     row("all", res)
     for name, r in res["conditions"].items():

@@ -1,7 +1,7 @@
 """CLI conventions shared by every subcommand.
 
 - `command(group, name)` adds `-v/-q/--debug` and turns user errors into one line on stderr and
-  exit 1 (click's usage errors keep exit 2); `--debug` shows the traceback instead.
+  exit 1 (click's usage errors keep exit 2, internal errors exit 3); `--debug` shows the traceback.
 - `progress(total, desc)`: a rich progress bar on stderr, silent when stderr is not a terminal or
   with `-q`.
 - `info/warn/debug`: logs on stderr; `emit_json`: data on stdout.
@@ -22,6 +22,7 @@ from rich.console import Console
 from .errors import CRPlaceError
 
 _DEFAULT_STATE = {"verbosity": 0, "debug": False}
+INTERNAL_ERROR_EXIT = 3  # a bug in crplace, not the user's input (that is exit 1; usage errors 2)
 
 
 def _state() -> dict:
@@ -183,7 +184,7 @@ def common_options(f):
 
 
 def handle_errors(f):
-    """Run a command; user errors become `crplace: error: ...` on stderr and exit 1."""
+    """Run a command; user errors become `crplace: error: ...` on stderr and exit 1, bugs exit 3."""
 
     @functools.wraps(f)
     def wrapper(*args, **kwargs):
@@ -210,7 +211,7 @@ def handle_errors(f):
                 traceback.print_exc()
             else:
                 _stderr.print(f"crplace: internal error: {type(e).__name__}: {' '.join(str(e).split())} (rerun with --debug for the traceback)", markup=False, style="red")
-            sys.exit(1)
+            sys.exit(INTERNAL_ERROR_EXIT)
 
     return wrapper
 

@@ -184,4 +184,4 @@ def evaluate_files(map_path: str, queries_path: str, radius: float = 9.0, recall
         warn(f"{res['no_positive']} of {res['queries']} queries have no map entry within {radius:g} m "
              "(they count as misses)")
     return {"queries": res["queries"], "no_positive": res["no_positive"], "recall": res["recall"],
-            "max_f1": res["max_f1"], "ap": res["ap"], "conditions": res["conditions"], "model": model}
+            "max_f1": res["max_f1"], "ap": res["ap"], "ap_standard": res["ap_standard"], "conditions": res["conditions"], "model": model}

@@ -9,6 +9,12 @@
 - max F1 = max over the points of 2PR/(P+R) (0 where P+R = 0).
 - AP = sum_j P_j (R_{j+1} - R_j) over the points sorted by recall (stable: points of equal recall
   keep threshold order).
+  This is AutoPlace's definition, kept as `ap` to compare with published tables: it ignores the
+  recall from 0 to the first point and, with its strict `d < tau`, recall never reaches 1, so a
+  perfect ranking scores below 1.
+- ap_standard: the usual average precision, the area under the step PR curve from recall 0 with a
+  threshold at every distinct top-1 distance, inclusive (d <= tau): sum_k (R_k - R_{k-1}) P_k.
+  A perfect ranking scores 1.0; it equals scikit-learn's average_precision_score(correct, -distance).
 - no_positive: queries without any database entry within radius (they count in every
   denominator; they can never be hits).
 
@@ -123,6 +129,26 @@ def average_precision(p: np.ndarray, r: np.ndarray):
     return float(np.sum(ps[:-1] * np.diff(rs)))
 
 
+def ap_standard(top1_dist: np.ndarray, top1_correct: np.ndarray):
+    """Standard AP of the top-1 matches ranked by descriptor distance; None when none is correct.
+
+    Queries of equal distance form one threshold (all of them in or out together).
+    """
+    d = np.asarray(top1_dist, np.float64)
+    c = np.asarray(top1_correct, bool)
+    if d.shape != c.shape:
+        raise DBError(f"top-1 distances {d.shape} and correctness {c.shape} differ in shape")
+    pos = int(c.sum())
+    if pos == 0:
+        return None
+    order = np.argsort(d, kind="stable")
+    ds, tp = d[order], np.cumsum(c[order])
+    last = np.r_[ds[1:] != ds[:-1], True]  # the last query of each group of equal distance
+    predicted = np.arange(1, len(d) + 1)[last]
+    recall = tp[last] / pos
+    return float(np.sum(np.diff(np.r_[0.0, recall]) * tp[last] / predicted))
+
+
 def evaluate(query_xy, map_xy, top_idx, top_dist, radius: float = 9.0, recall_ns=(1, 5, 10),
              conditions=None, by_condition: bool = False, positives: np.ndarray | None = None) -> dict:
     """All metrics for one query set.
@@ -162,12 +188,12 @@ def _summary(hits, top1, positives, recall_ns) -> dict:
     q = int(hits.shape[0])
     if q == 0:
         return {"queries": 0, "no_positive": 0, "recall": {str(n): None for n in recall_ns},
-                "max_f1": None, "ap": None, "curve": _curve_dict(np.zeros(0), np.zeros(0), np.zeros(0))}
+                "max_f1": None, "ap": None, "ap_standard": None, "curve": _curve_dict(np.zeros(0), np.zeros(0), np.zeros(0))}
     rec = recall_at(hits, recall_ns)
     taus, p, r = pr_curve(top1, hits[:, 0])
     return {"queries": q, "no_positive": int((~np.asarray(positives, bool)).sum()),
             "recall": {str(n): v for n, v in rec.items()}, "max_f1": max_f1(p, r), "ap": average_precision(p, r),
-            "curve": _curve_dict(taus, p, r)}
+            "ap_standard": ap_standard(top1, hits[:, 0]), "curve": _curve_dict(taus, p, r)}
 
 
 def _curve_dict(taus, p, r) -> dict:

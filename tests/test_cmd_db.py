@@ -79,7 +79,7 @@ def test_eval_json_shape_and_values(mapq):
             "--pr-csv", tmp / "pr.csv")
     assert r.exit_code == 0, r.output
     res = json.loads(r.stdout)
-    assert set(res) == {"queries", "no_positive", "recall", "max_f1", "ap", "conditions"}
+    assert set(res) == {"queries", "no_positive", "recall", "max_f1", "ap", "ap_standard", "conditions"}
     assert res["queries"] == 30 and res["no_positive"] == 3
     assert set(res["recall"]) == {"1", "5", "10"}
     d = np.linalg.norm(qd[:, None, :] - m["descriptors"][None], axis=-1)
@@ -88,6 +88,11 @@ def test_eval_json_shape_and_values(mapq):
         hits = [(np.linalg.norm(m["poses"][ranked[i, :n]] - qxy[i], axis=1) <= 9).any() for i in range(30)]
         assert res["recall"][str(n)] == pytest.approx(np.mean(hits))
     assert 0 <= res["recall"]["1"] <= res["recall"]["5"] <= res["recall"]["10"] <= 27 / 30
+    # standard AP by brute force: each right top-1 match scores the precision of all matches no farther
+    top = d[np.arange(30), ranked[:, 0]]
+    right = np.linalg.norm(m["poses"][ranked[:, 0]] - qxy, axis=1) <= 9
+    want = np.mean([right[top <= top[i]].mean() for i in np.flatnonzero(right)])
+    assert res["ap_standard"] == pytest.approx(want, abs=1e-6)
     assert set(res["conditions"]) == {"rain", "night"} and res["conditions"]["rain"]["queries"] == 15
     assert (tmp / "pr.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     rows = list(csv.DictReader(open(tmp / "pr.csv")))

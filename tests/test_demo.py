@@ -3,9 +3,6 @@ from __future__ import annotations
 
 import json
 
-from click.testing import CliRunner
-
-from crplace_cli.cli import cli
 from crplace_cli.demo import DemoConfig, run_demo
 
 
@@ -17,13 +14,21 @@ def test_demo_runs_every_step_then_reuses_them(tmp_path):
     for k in ("map", "queries", "checkpoint", "eval", "pr_png", "pr_csv", "query_results"):
         assert (tmp_path / "w").joinpath(p[k].split("/w/", 1)[1]).exists(), k
     ev = json.loads(open(p["eval"]).read())
-    assert set(ev) == {"queries", "no_positive", "recall", "max_f1", "ap", "conditions"}
+    assert set(ev) == {"queries", "no_positive", "recall", "max_f1", "ap", "ap_standard", "conditions"}
     assert set(ev["conditions"]) == {"rain", "night"}
-    # eval.json is exactly what `crplace eval --json` prints for the same files
-    r = CliRunner().invoke(cli, ["eval", p["map"], p["queries"], "--by-condition", "--json", "-q"])
-    assert r.exit_code == 0, r.output
-    assert json.loads(r.output.strip().splitlines()[-1]) == ev
+    # eval.json against a brute-force evaluation of the files it names (exact L2, d <= 9 m)
+    import numpy as np
+
     from db.store import load
+
+    m, q = load(p["map"]), load(p["queries"])
+    dd = np.linalg.norm(q.descriptors[:, None, :].astype(np.float64) - m.descriptors[None], axis=-1)
+    ranked = np.argsort(dd, axis=1, kind="stable")
+    metric = np.linalg.norm(q.xy[:, None, :] - m.xy[ranked], axis=-1)
+    assert ev["queries"] == len(q)
+    assert ev["no_positive"] == int((np.linalg.norm(q.xy[:, None] - m.xy[None], axis=-1) > 9).all(axis=1).sum())
+    for n in (1, 5, 10):
+        assert abs(ev["recall"][str(n)] - (metric[:, :n] <= 9).any(axis=1).mean()) < 1e-9
 
     n_map = len(load(p["map"], descriptors=False, yaw=False))
     assert res["queries"] and all(len(q["matches"]) == min(5, n_map) for q in res["queries"])

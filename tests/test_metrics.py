@@ -5,44 +5,70 @@ import numpy as np
 import pytest
 
 from db import DBError
-from db.metrics import average_precision, evaluate, has_positive, max_f1, pr_curve, recall_at
+from db.metrics import ap_standard, average_precision, evaluate, has_positive, max_f1, pr_curve, recall_at
 
 
-# --- the plain reference ----------------------------------------------------------------------
+# --- references derived by hand from DESIGN §8 (not the code's formulas) -----------------------
+#
+# Group the top-1 matches by distance, g = 1..G in increasing order. With the strict rule d < tau
+# and tau the g-th distinct distance, the queries "below" are those of groups 1..g-1, so the curve
+# has one point per g = 2..G (P, R of groups < g). Summing P_g (R_{g+1} - R_g) then gives, per
+# correct query i of a group 2 <= g(i) <= G-1, the precision of everything strictly closer:
+#     ap = (1 / #correct) * sum over those i of precision(groups < g(i)).
+# The standard AP sums over every correct query the precision of everything at its distance or
+# closer (inclusive), as in scikit-learn's average_precision_score(correct, -distance).
 
-def ref_points(dist, correct):
-    """[(tau, P, R)] by the rule, one threshold at a time."""
-    pts = []
-    for tau in sorted(set(float(d) for d in dist)):
-        tp = fp = fn = tn = 0
-        for d, c in zip(dist, correct):
-            if d < tau:
-                if c:
-                    tp += 1
-                else:
-                    fp += 1
-            else:
-                if c:
-                    fn += 1
-                else:
-                    tn += 1
-        if tp + fp == 0 or tp + fn == 0:
-            continue
-        pts.append((tau, tp / (tp + fp), tp / (tp + fn)))
-    return pts
+def _groups(dist):
+    return sorted(set(float(d) for d in dist))
 
 
-def ref_max_f1(pts):
-    if not pts:
+def _precision(dist, correct, keep):
+    sel = [c for d, c in zip(dist, correct) if keep(d)]
+    return sum(sel) / len(sel)
+
+
+def ref_ap(dist, correct):
+    """AutoPlace's AP, one correct query at a time (None where the curve is empty)."""
+    g, pos = _groups(dist), sum(correct)
+    if pos == 0 or len(g) < 2:
         return None
-    return max((2 * p * r / (p + r)) if p + r > 0 else 0.0 for _, p, r in pts)
+    total = 0.0
+    for d, c in zip(dist, correct):
+        if c and g[0] < d < g[-1]:
+            total += _precision(dist, correct, lambda x: x < d)
+    return total / pos
 
 
-def ref_ap(pts):
-    if not pts:
+def ref_ap_standard(dist, correct):
+    """Standard AP, one correct query at a time: precision of all matches no farther than it."""
+    pos = sum(correct)
+    if pos == 0:
         return None
-    s = sorted(pts, key=lambda t: t[2])  # Python's sort is stable
-    return sum(s[j][1] * (s[j + 1][2] - s[j][2]) for j in range(len(s) - 1))
+    return sum(_precision(dist, correct, lambda x: x <= d) for d, c in zip(dist, correct) if c) / pos
+
+
+def ref_max_f1(dist, correct):
+    """max over 'the k closest groups are accepted' (k = 1..G-1) of 2 TP / (2 TP + FP + FN)."""
+    g, pos = _groups(dist), sum(correct)
+    if pos == 0 or len(g) < 2:
+        return None
+    best = 0.0
+    for k in range(1, len(g)):
+        tp = sum(1 for d, c in zip(dist, correct) if c and d <= g[k - 1])
+        fp = sum(1 for d, c in zip(dist, correct) if not c and d <= g[k - 1])
+        best = max(best, 2 * tp / (2 * tp + fp + (pos - tp)))
+    return best
+
+
+def _check_curve(dist, correct):
+    taus, p, r = pr_curve(np.array(dist), np.array(correct))
+    want = (ref_max_f1(dist, correct), ref_ap(dist, correct), ref_ap_standard(dist, correct))
+    got = (max_f1(p, r), average_precision(p, r), ap_standard(np.array(dist), np.array(correct)))
+    for w, x in zip(want, got):
+        assert (x is None) if w is None else x == pytest.approx(w)
+    if sum(correct):
+        assert len(taus) == len(_groups(dist)) - 1 and (np.diff(r) >= 0).all()  # one point per g >= 2
+    return taus, p, r
 
 
 def ref_recall(qxy, mxy, ranked, n, radius):
@@ -59,45 +85,50 @@ def ref_no_positive(qxy, mxy, radius):
     return sum(1 for q in qxy if not any(math.dist(q, m) <= radius for m in mxy))
 
 
-def _check_curve(dist, correct):
-    taus, p, r = pr_curve(np.array(dist), np.array(correct))
-    ref = ref_points(dist, correct)
-    assert len(taus) == len(ref)
-    for (t0, p0, r0), t, pp, rr in zip(ref, taus, p, r):
-        assert t == pytest.approx(t0) and pp == pytest.approx(p0) and rr == pytest.approx(r0)
-    mf, ap = max_f1(p, r), average_precision(p, r)
-    if ref:
-        assert mf == pytest.approx(ref_max_f1(ref)) and ap == pytest.approx(ref_ap(ref))
-    else:
-        assert mf is None and ap is None
-    return ref
-
-
 # --- crafted cases ----------------------------------------------------------------------------
 
 def test_hand_computed_case_with_ties():
     # taus 0.1, 0.2, 0.4: 0.1 has nothing below (skipped); 0.2 -> TP 1 FP 0 FN 2; 0.4 -> TP 2 FP 1 FN 1
     dist, correct = [0.1, 0.2, 0.2, 0.4], [True, False, True, True]
-    ref = _check_curve(dist, correct)
-    assert [(p, r) for _, p, r in ref] == [(1.0, 1 / 3), (2 / 3, 2 / 3)]
-    taus, p, r = pr_curve(np.array(dist), np.array(correct))
-    assert max_f1(p, r) == pytest.approx(2 / 3)
-    assert average_precision(p, r) == pytest.approx(1 / 3)
+    taus, p, r = _check_curve(dist, correct)
+    assert taus.tolist() == [0.2, 0.4] and p.tolist() == [1.0, 2 / 3] and r.tolist() == [1 / 3, 2 / 3]
+    assert max_f1(p, r) == pytest.approx(2 / 3)       # 2 (2/3)(2/3) / (4/3)
+    assert average_precision(p, r) == pytest.approx(1 / 3)  # 1.0 x (2/3 - 1/3)
+    # standard: thresholds 0.1 (P 1, R 1/3), 0.2 (P 2/3, R 2/3), 0.4 (P 3/4, R 1)
+    assert ap_standard(np.array(dist), np.array(correct)) == pytest.approx(1 / 3 + 2 / 9 + 1 / 4)
+
+
+def test_perfect_ranking_standard_ap_is_one():
+    # two right matches, then one wrong: AutoPlace's AP is 0.5 (its recall starts at 1/2), standard 1
+    dist, correct = np.array([0.1, 0.2, 0.3]), np.array([True, True, False])
+    taus, p, r = _check_curve(dist.tolist(), correct.tolist())
+    assert average_precision(p, r) == pytest.approx(0.5)
+    assert ap_standard(dist, correct) == 1.0
+    # any perfect ranking (distinct distances, every right match closer than every wrong one):
+    # AutoPlace's AP is 1 - 1/#right, the standard one 1
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        n_right, n_wrong = int(rng.integers(2, 30)), int(rng.integers(1, 30))
+        d = np.sort(rng.permutation(1000)[:n_right + n_wrong] / 100.0)
+        c = np.arange(len(d)) < n_right
+        _, p, r = pr_curve(d, c)
+        assert average_precision(p, r) == pytest.approx(1 - 1 / n_right)
+        assert ap_standard(d, c) == pytest.approx(1.0)
 
 
 def test_all_ties_gives_empty_curve():
     # one unique distance: nothing is strictly below it -> every threshold skipped
-    _check_curve([0.5, 0.5, 0.5], [True, False, True])
-    taus, p, r = pr_curve(np.array([0.5, 0.5, 0.5]), np.array([True, False, True]))
-    assert len(taus) == 0
+    taus, p, r = _check_curve([0.5, 0.5, 0.5], [True, False, True])
+    assert len(taus) == 0 and average_precision(p, r) is None
+    assert ap_standard(np.array([0.5] * 3), np.array([True, False, True])) == pytest.approx(2 / 3)  # one threshold
 
 
 def test_all_correct_and_all_wrong():
     d = [0.3, 0.1, 0.2, 0.4, 0.25]
-    ref = _check_curve(d, [True] * 5)
-    assert all(p == 1.0 for _, p, _ in ref)
-    assert ref[-1][2] == pytest.approx(4 / 5)  # the largest distance is never below a threshold
-    _check_curve(d, [False] * 5)  # R's denominator is 0 everywhere: empty curve, None metrics
+    taus, p, r = _check_curve(d, [True] * 5)
+    assert (p == 1.0).all() and r[-1] == pytest.approx(4 / 5)  # the largest distance is never below a threshold
+    taus, p, r = _check_curve(d, [False] * 5)  # R's denominator is 0 everywhere: empty curve, None metrics
+    assert len(taus) == 0 and ap_standard(np.array(d), np.zeros(5, bool)) is None
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -135,15 +166,18 @@ def test_evaluate_no_positive_and_conditions():
     for n in (1, 5):
         assert res["recall"][str(n)] == pytest.approx(ref_recall(qxy, mxy, ranked, n, 9.0))
     correct = [math.dist(qxy[i], mxy[ranked[i][0]]) <= 9 for i in range(25)]
-    ref = ref_points(dist[:, 0].tolist(), correct)
-    assert res["max_f1"] == pytest.approx(ref_max_f1(ref)) and res["ap"] == pytest.approx(ref_ap(ref))
+    d1 = dist[:, 0].tolist()
+    assert res["max_f1"] == pytest.approx(ref_max_f1(d1, correct)) and res["ap"] == pytest.approx(ref_ap(d1, correct))
+    assert res["ap_standard"] == pytest.approx(ref_ap_standard(d1, correct))
     for name, bit in (("rain", 1), ("night", 2)):
         sel = np.flatnonzero(cond & bit)
         sub = res["conditions"][name]
         assert sub["queries"] == len(sel)
         assert sub["recall"]["1"] == pytest.approx(ref_recall(qxy[sel], mxy, ranked[sel], 1, 9.0))
-        refc = ref_points(dist[sel, 0].tolist(), [correct[i] for i in sel])
-        assert sub["max_f1"] == (pytest.approx(ref_max_f1(refc)) if refc else None)
+        want = ref_max_f1(dist[sel, 0].tolist(), [correct[i] for i in sel])
+        assert sub["max_f1"] == (None if want is None else pytest.approx(want))
+        want = ref_ap_standard(dist[sel, 0].tolist(), [correct[i] for i in sel])
+        assert sub["ap_standard"] == (None if want is None else pytest.approx(want))
 
 
 def test_has_positive_large_path_matches_bruteforce():

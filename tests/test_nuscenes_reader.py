@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import numpy as np
@@ -195,3 +196,34 @@ def test_full_size_jpeg_decoded_in_draft_mode_keeps_geometry(tmp_path):
     rows, cols = np.nonzero(img[..., 0] > 128)
     assert abs(rows.min() - v0) <= 1 and abs(rows.max() + 1 - v1) <= 1
     assert abs(cols.min() - u0) <= 1 and abs(cols.max() + 1 - u1) <= 1
+
+
+BAD_FIELDS = [  # (table, field, value, words of the error after "field 'F' is ...; expected")
+    ("sample", "timestamp", "1532402927647951", "an integer"),
+    ("ego_pose", "rotation", [1.0, 0.0, 0.0], "a list of 4 numbers"),
+    ("ego_pose", "translation", [0.0, "x", 0.0], "a list of 3 numbers"),
+    ("calibrated_sensor", "camera_intrinsic", "K", "a 3x3 list of numbers or []"),
+    ("scene", "description", None, "a string"),
+    ("sample_data", "filename", 7, "a non-empty UTF-8 file name"),
+    ("sample_data", "filename", "samples/RADAR_FRONT/\udcff.pcd", "a non-empty UTF-8 file name"),
+    ("sample_data", "is_key_frame", 1, "true or false"),
+    ("sample_data", "ego_pose_token", 5, "a token"),
+]
+
+
+@pytest.mark.parametrize("table,field,value,what", BAD_FIELDS)
+def test_field_of_the_wrong_kind_names_table_record_and_field(copy_root, table, field, value, what):
+    edit_table(copy_root, table, lambda recs: recs[-1].update({field: value}))
+    one_line_error(lambda: open_dataset(copy_root, "v1.0-mini"),
+                   rf"{table}.json: record \w+ field '{field}' is .*; expected {re.escape(what)}")
+
+
+def test_non_utf8_file_name_through_preprocess_leaves_nothing(copy_root, tmp_path):
+    from click.testing import CliRunner
+
+    from crplace_cli.cli import cli
+
+    edit_table(copy_root, "sample_data", lambda recs: recs[0].update(filename="samples/\udcff.jpg"))
+    r = CliRunner().invoke(cli, ["preprocess", str(copy_root), "--version", "v1.0-mini", "-o", str(tmp_path / "c")])
+    assert r.exit_code == 1 and "sample_data.json" in r.stderr and "filename" in r.stderr, r.output
+    assert not (tmp_path / "c" / "samples.h5.partial").exists() and not (tmp_path / "c" / "split.json").exists()

@@ -37,15 +37,40 @@ REFERENCES = (
     ("sample_annotation", "instance_token", "instance", False),
     ("map", "log_tokens", "log", False),
 )
-# Fields read by this tool, checked to be present in every record.
+# Fields read by this tool, checked in every record: present and of their kind (see FIELD_KINDS).
 REQUIRED_FIELDS = {
-    "sensor": ("channel", "modality"),
-    "calibrated_sensor": ("translation", "rotation", "camera_intrinsic"),
-    "ego_pose": ("translation", "rotation", "timestamp"),
-    "log": ("location",),
-    "scene": ("name", "description"),
-    "sample": ("timestamp",),
-    "sample_data": ("filename", "timestamp", "is_key_frame"),
+    "sensor": {"channel": "text", "modality": "text"},
+    "calibrated_sensor": {"translation": "vec3", "rotation": "quat", "camera_intrinsic": "intrinsic"},
+    "ego_pose": {"translation": "vec3", "rotation": "quat", "timestamp": "int"},
+    "log": {"location": "text"},
+    "scene": {"name": "text", "description": "text"},
+    "sample": {"timestamp": "int"},
+    "sample_data": {"filename": "path", "timestamp": "int", "is_key_frame": "bool"},
+}
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+
+
+def _utf8(v) -> bool:
+    try:
+        v.encode("utf-8")  # a JSON escape such as \udcff is no UTF-8 file name or HDF5 string
+        return True
+    except UnicodeEncodeError:
+        return False
+
+
+# kind -> (check, what the field must hold)
+FIELD_KINDS = {
+    "text": (lambda v: isinstance(v, str) and _utf8(v), "a string"),
+    "path": (lambda v: isinstance(v, str) and v != "" and _utf8(v), "a non-empty UTF-8 file name"),
+    "int": (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer"),
+    "bool": (lambda v: isinstance(v, bool), "true or false"),
+    "vec3": (lambda v: isinstance(v, list) and len(v) == 3 and all(map(_number, v)), "a list of 3 numbers"),
+    "quat": (lambda v: isinstance(v, list) and len(v) == 4 and all(map(_number, v)), "a list of 4 numbers (w, x, y, z)"),
+    "intrinsic": (lambda v: isinstance(v, list) and (v == [] or (len(v) == 3 and all(
+        isinstance(r, list) and len(r) == 3 and all(map(_number, r)) for r in v))), "a 3x3 list of numbers or []"),
 }
 
 
@@ -71,9 +96,13 @@ class Dataset:
                 raise CRPlaceError(f"{self.table_path(name)}: repeated tokens")
         for name, fields in REQUIRED_FIELDS.items():
             for rec in self._tables[name]:
-                for f in fields:
+                for f, kind in fields.items():
                     if f not in rec:
                         raise CRPlaceError(f"{self.table_path(name)}: record {rec['token']} lacks field '{f}'")
+                    ok, what = FIELD_KINDS[kind]
+                    if not ok(rec[f]):
+                        raise CRPlaceError(f"{self.table_path(name)}: record {rec['token']} field '{f}' is "
+                                           f"{_shown(rec[f])}; expected {what}")
         for table, field, target, may_be_empty in REFERENCES:
             known = self._index[target]
             for rec in self._tables[table]:
@@ -81,6 +110,9 @@ class Dataset:
                     raise CRPlaceError(f"{self.table_path(table)}: record {rec['token']} lacks field '{field}'")
                 value = rec[field]
                 for tok in (value if isinstance(value, list) else (value,)):
+                    if not isinstance(tok, str):
+                        raise CRPlaceError(f"{self.table_path(table)}: record {rec['token']} field '{field}' is "
+                                           f"{_shown(tok)}; expected a token (string)")
                     if tok in known or (may_be_empty and tok == ""):
                         continue
                     raise CRPlaceError(f"{self.table_path(table)}: record {rec['token']} field '{field}' refers to "
@@ -212,6 +244,12 @@ class Dataset:
                 f"{len(self._tables['sample'])} samples)")
 
 
+def _shown(v) -> str:
+    """A field value for an error line: JSON, cut short, escapes kept (no terminal surprises)."""
+    text = json.dumps(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def load_table(path: Path) -> list[dict]:
     """One table file: a JSON list of records, each with a string 'token'."""
     try:
@@ -223,6 +261,9 @@ def load_table(path: Path) -> list[dict]:
         raise CRPlaceError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(recs, list) or not all(isinstance(r, dict) and isinstance(r.get("token"), str) for r in recs):
         raise CRPlaceError(f"{path}: expected a JSON list of records that each have a 'token'")
+    bad = next((r["token"] for r in recs if not _utf8(r["token"]) or r["token"] == ""), None)
+    if bad is not None:
+        raise CRPlaceError(f"{path}: token {_shown(bad)} is empty or not UTF-8")
     return recs
 
 
