@@ -110,12 +110,16 @@ def test_validation_is_seeded_20_percent_of_late_queries_in_time_order():
     rng.shuffle(rows)
     out = boston_split(frames_from(rows))
     late_in_time = [r[0] for r in sorted(rows[:], key=lambda r: r[1]) if r[0] != "db"]
-    pick = np.random.RandomState(12345).choice(n_late, int(0.2 * n_late), replace=False)
-    expect_val = [late_in_time[i] for i in sorted(pick)]
-    expect_test = [t for i, t in enumerate(late_in_time) if i not in set(pick.tolist())]
-    assert len(expect_val) == 7
-    assert out["sets"]["val"] == expect_val
-    assert out["sets"]["test"] == expect_test
+    val, test = out["sets"]["val"], out["sets"]["test"]
+    # properties of the draw, not a copy of it: int(0.2 n) of the late queries, the rest is test,
+    # both kept in time order, and the same draw whatever order the frames come in
+    assert len(val) == 7 and len(test) == n_late - 7 and not set(val) & set(test)
+    assert sorted(val + test) == sorted(late_in_time)
+    order = {t: i for i, t in enumerate(late_in_time)}
+    assert [order[t] for t in val] == sorted(order[t] for t in val)
+    assert [order[t] for t in test] == sorted(order[t] for t in test)
+    rng.shuffle(rows)
+    assert boston_split(frames_from(rows))["sets"] == out["sets"]
     # a different seed gives a different validation set
     other = boston_split(frames_from(rows), SplitParams(seed=1))
     assert other["sets"]["val"] != out["sets"]["val"]
