@@ -66,7 +66,7 @@ def test_user_error_is_one_line_exit_1_and_debug_shows_traceback():
 
 def test_unexpected_error_is_one_line_without_debug():
     r = CliRunner().invoke(_toy_group(), ["bug"])
-    assert r.exit_code == 1
+    assert r.exit_code == 3  # internal errors have their own exit code
     assert "Traceback" not in r.output
     assert "RuntimeError: boom" in r.output and "--debug" in r.output
 
