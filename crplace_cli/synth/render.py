@@ -233,16 +233,28 @@ def ground_color(city: W.City, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray
     kind = city.ground_kind(x, y)
     col = GROUND_COLORS[kind]
     n = hash_noise(np.floor(x * 0.7), np.floor(y * 0.7), seed=3)
-    col = col * (0.9 + 0.2 * n)[:, None]
-    side = kind == W.G_SIDEWALK
-    if side.any():
-        joint = (_frac(x[side] / 1.5) < 0.06) | (_frac(y[side] / 1.5) < 0.06)
-        col[side] = col[side] * np.where(joint, 0.8, 1.0)[:, None]
+    col *= (0.9 + 0.2 * n)[:, None]
+    side = np.flatnonzero(kind == W.G_SIDEWALK)
+    if len(side):
+        joint = side[(_frac(x[side] / 1.5) < 0.06) | (_frac(y[side] / 1.5) < 0.06)]
+        col[joint] = col[joint].astype(np.float64) * 0.8      # (in float64, as the joints always were)
     return col, kind
 
 
 def sky_color(look: Look, elev: np.ndarray, azim: np.ndarray) -> np.ndarray:
     """Sky colour by elevation (rad above the horizon) and global azimuth."""
+    return _sky(look, elev, _sky_columns(look, azim))
+
+
+def _sky_columns(look: Look, azim: np.ndarray):
+    """The azimuth-only terms of the cloud pattern (once per image column)."""
+    if look.night:
+        return None
+    return np.sin(azim * 3 + look.cloud_phase), np.sin(azim * 7 - look.cloud_phase * 1.3) * 0.5
+
+
+def _sky(look: Look, elev: np.ndarray, columns, idx=None) -> np.ndarray:
+    """Sky colour at elevations `elev` with the azimuth terms `columns` (taken at `idx` if given)."""
     e = np.clip(elev, 0, np.pi / 2)[..., None]
     if look.night:
         hor, zen = np.array([0.06, 0.07, 0.1]), np.array([0.01, 0.015, 0.04])
@@ -253,7 +265,8 @@ def sky_color(look: Look, elev: np.ndarray, azim: np.ndarray) -> np.ndarray:
     t = np.sqrt(e / (np.pi / 2))
     c = hor * (1 - t) + zen * t
     if not look.night:
-        cl = np.sin(azim * 3 + look.cloud_phase) * np.sin(elev * 9 + look.cloud_phase * 0.7) + np.sin(azim * 7 - look.cloud_phase * 1.3) * 0.5
+        a3, a7 = columns if idx is None else (columns[0][idx], columns[1][idx])
+        cl = a3 * np.sin(elev * 9 + look.cloud_phase * 0.7) + a7
         cloud = np.clip(cl - 0.3, 0, 1)[..., None] * (0.6 if not look.rain else 0.3)
         c = c * (1 - cloud) + (np.array([0.95, 0.95, 0.96]) if not look.rain else np.array([0.4, 0.41, 0.43])) * cloud
     return c.astype(np.float32)
@@ -304,6 +317,8 @@ def texture_atlas(city: W.City, look_seed: int = 0) -> dict:
     atlas = {"albedo": to8(col), "emit": to8(emit / 2.0), "period": per}
     atlas["albedo_flat"] = atlas["albedo"].reshape(-1, 3)
     atlas["emit_flat"] = atlas["emit"].reshape(-1, 3)
+    atlas["albedo_f32"] = atlas["albedo_flat"].astype(np.float32) * np.float32(1 / 255)     # as render_camera scales
+    atlas["emit_f32"] = atlas["emit_flat"].astype(np.float32) * np.float32(2 / 255)
     cache[key] = atlas
     return atlas
 
@@ -345,7 +360,11 @@ LAMP_TINT = np.array([1.0, 0.85, 0.6], np.float32)
 
 def render_camera(city: W.City, walls: W.Walls, cyl: W.Cylinders, cam_xy, cam_h: float, cam_yaw: float,
                   K: np.ndarray, width: int, height: int, look: Look, frame_seed: int = 0, layers: int = 6) -> np.ndarray:
-    """One camera image (uint8 [H, W, 3]) of a level pinhole camera at global (x, y, h) facing `cam_yaw`."""
+    """One camera image (uint8 [H, W, 3]) of a level pinhole camera at global (x, y, h) facing `cam_yaw`.
+
+    What depends only on the image column (ray direction) or on the (column, wall layer) pair is
+    computed once per column or pair and gathered per pixel; the per-pixel arithmetic is the same
+    sequence of operations as when everything was evaluated per pixel, so the images are unchanged."""
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     cam_xy = np.asarray(cam_xy, np.float64)
     cols = np.arange(width) + 0.5
@@ -361,8 +380,104 @@ def render_camera(city: W.City, walls: W.Walls, cyl: W.Cylinders, cam_xy, cam_h:
     rel1 = (ww.seg[:, 2:] - cam_xy) @ fwd
     ww = ww.take(np.flatnonzero((rel0 > 0.05) | (rel1 > 0.05)))
     dist, widx, along = ray_walls(cam_xy, ang, ww, k=layers)
+    n_layers = dist.shape[1]
     s = (dist * cosf[:, None]).astype(np.float32)               # forward depth [W, k]
     finite = np.isfinite(s)
+    layer = _wall_layers(s, finite, ww, widx, cam_h, fy, cy, height)
+    out = np.empty((height * width, 3), np.float32)
+    fog_d = 45.0 if look.rain else (160.0 if not look.night else 90.0)
+    fogc = sky_color(look, np.zeros(1), np.zeros(1))[0]
+    horizon_row = int(np.floor(cy))
+    cos_a, sin_a = np.cos(ang), np.sin(ang)
+
+    # walls: per (column, layer) pair c = column * n_layers + layer, then per pixel
+    flat = layer.ravel()
+    p = np.flatnonzero(flat >= 0)
+    if len(p):
+        vi, ui = np.divmod(p, width)
+        c = ui * n_layers + flat[p]
+        fin = np.flatnonzero(finite.ravel())
+        wi_c = widx.ravel()
+        mat_c = ww.mat[wi_c]
+        per_c = atlas["period"][mat_c]
+        u_c = along.ravel().astype(np.float32)
+        with np.errstate(invalid="ignore"):
+            iu_c = ((u_c / per_c) % 1.0 * ATLAS_U).astype(np.intp) % ATLAS_U
+        base_c = (mat_c.astype(np.intp) * ATLAS_U + iu_c) * ATLAS_H
+        d_c = dist.ravel().astype(np.float32)
+        f_c = np.exp(d_c * np.float32(-1 / fog_d))[:, None]
+        fog_c = fogc * (1 - f_c)
+        row_term = np.arange(height).astype(np.float32) + np.float32(0.5 - cy)
+        h = np.float32(cam_h) - row_term[vi] * s.ravel()[c] * np.float32(1 / fy)
+        ih = np.clip((h * (1 / ATLAS_DH)).astype(np.intp), 0, ATLAS_H - 1)
+        lin = base_c[c] + ih
+        col = atlas["albedo_f32"].take(lin, axis=0)
+        cornice = np.flatnonzero(h > (ww.zhi[wi_c] - 0.5)[c])
+        col[cornice] *= np.float32(0.7)
+        if look.night:
+            light_c = np.zeros(len(d_c), np.float32)
+            cs = np.stack([cos_a, sin_a], 1)[fin // n_layers]
+            light_c[fin] = 0.9 * _lamp_light(city, cam_xy + d_c[fin, None] * cs)
+            col = col * (0.10 + light_c[c] * np.exp(-np.maximum(h - 6, 0) / 6))[:, None] * LAMP_TINT
+            col += atlas["emit_f32"].take(lin, axis=0)
+        else:
+            e = ww.seg[wi_c[fin], 2:] - ww.seg[wi_c[fin], :2]
+            nrm = np.stack([e[:, 1], -e[:, 0]], 1) / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-9)
+            sun_c = np.zeros(len(d_c), np.float32)
+            sun_c[fin] = _sun(look, nrm)
+            col *= sun_c[c, None]
+        col *= f_c[c]
+        col += fog_c[c]
+        out[p] = col
+
+    # ground (below the horizon, not covered by a wall), on the rows below the horizon
+    r0 = horizon_row + 1
+    if r0 < height:
+        below = layer[r0:] < 0
+        gmask = np.flatnonzero(below.ravel())
+        if len(gmask):
+            gv_r = np.arange(r0, height)
+            sg = fy * cam_h / (gv_r + 0.5 - cy)
+            dg = (sg[:, None] / cosf[None, :]).ravel()[gmask]
+            gu = gmask % width
+            gx = cam_xy[0] + dg * cos_a[gu]
+            gy = cam_xy[1] + dg * sin_a[gu]
+            col, kind = ground_color(city, gx, gy)
+            if look.rain:       # wet: darker, with a sheen of the sky
+                col = col * 0.7 + 0.12
+            if look.night:
+                col = col * (0.08 + 0.9 * _lamp_light(city, np.stack([gx, gy], 1)))[:, None] * LAMP_TINT
+            else:
+                col = col * np.float32(_sun(look, None))
+            f = np.exp(-dg / fog_d).astype(np.float32)[:, None]
+            out[r0 * width + gmask] = col * f + fogc * (1 - f)
+    # sky: above the horizon (rows 0..horizon_row), not covered by a wall
+    r1 = min(max(r0, 0), height)
+    if r1 > 0:
+        smask = np.flatnonzero((layer[:r1] < 0).ravel())
+        if len(smask):
+            sv, su = np.divmod(smask, width)
+            elev = ((cy - (np.arange(r1) + 0.5)) / fy)[sv] * cosf[su]
+            out[smask] = _sky(look, np.arctan(elev), _sky_columns(look, ang), su)
+
+    img = out.reshape(height, width, 3)
+    img *= look.exposure
+    if look.rain:
+        img = img * 0.8 + 0.08
+    np.clip(img, 0, 1, out=img)
+    img *= 255
+    img8 = img.astype(np.uint8)
+    if look.rain:
+        img8 = rain_effects(img8, look, frame_seed)
+    rng = np.random.default_rng(frame_seed)
+    amp = 4 if not look.night else 7
+    noise = rng.integers(-amp, amp + 1, size=(height, width, 1), dtype=np.int16)
+    return np.clip(img8.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+
+
+def _wall_layers(s, finite, ww: W.Walls, widx, cam_h: float, fy: float, cy: float, height: int) -> np.ndarray:
+    """[H, W] index of the nearest wall layer covering each pixel (-1: none), walls painted far to near."""
+    width = s.shape[0]
     zlo = ww.zlo[widx] if len(ww) else np.zeros_like(s)
     zhi = ww.zhi[widx] if len(ww) else np.zeros_like(s)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -370,80 +485,12 @@ def render_camera(city: W.City, walls: W.Walls, cyl: W.Cylinders, cam_xy, cam_h:
         bot = np.where(finite, cy + fy * (cam_h - zlo) / s, -np.inf).astype(np.float32)
     rows = (np.arange(height, dtype=np.float32) + 0.5)[:, None]
     layer = np.full((height, width), -1, np.int8)
-    for k in range(dist.shape[1] - 1, -1, -1):
+    for k in range(s.shape[1] - 1, -1, -1):
         if not finite[:, k].any():
             continue
         m = (rows >= top[None, :, k]) & (rows < bot[None, :, k])
         layer[m] = k
-    flat = layer.ravel()
-    out = np.empty((height * width, 3), np.float32)
-    fog_d = 45.0 if look.rain else (160.0 if not look.night else 90.0)
-    fogc = sky_color(look, np.zeros(1), np.zeros(1))[0]
-    horizon_row = int(np.floor(cy))
-
-    # walls
-    p = np.flatnonzero(flat >= 0)
-    if len(p):
-        vi, ui = p // width, p % width
-        kk = flat[p].astype(np.intp)
-        wi = widx[ui, kk]
-        sw = s[ui, kk]
-        h = np.float32(cam_h) - (vi.astype(np.float32) + np.float32(0.5 - cy)) * sw * np.float32(1 / fy)
-        mat = ww.mat[wi]
-        per = atlas["period"][mat]
-        u = along[ui, kk].astype(np.float32)
-        iu = ((u / per) % 1.0 * ATLAS_U).astype(np.intp) % ATLAS_U
-        ih = np.clip((h * (1 / ATLAS_DH)).astype(np.intp), 0, ATLAS_H - 1)
-        lin = (mat.astype(np.intp) * ATLAS_U + iu) * ATLAS_H + ih
-        col = atlas["albedo_flat"].take(lin, axis=0).astype(np.float32) * np.float32(1 / 255)
-        col *= np.where(h > ww.zhi[wi] - 0.5, 0.7, 1.0).astype(np.float32)[:, None]
-        e = ww.seg[wi, 2:] - ww.seg[wi, :2]
-        nrm = np.stack([e[:, 1], -e[:, 0]], 1) / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-9)
-        d = dist[ui, kk].astype(np.float32)
-        if look.night:
-            hitxy = cam_xy + d[:, None] * np.stack([np.cos(ang[ui]), np.sin(ang[ui])], 1)
-            col = col * (0.10 + 0.9 * _lamp_light(city, hitxy) * np.exp(-np.maximum(h - 6, 0) / 6))[:, None] * LAMP_TINT
-            col += atlas["emit_flat"].take(lin, axis=0).astype(np.float32) * np.float32(2 / 255)
-        else:
-            col = col * _sun(look, nrm)[:, None]
-        f = np.exp(d * np.float32(-1 / fog_d))[:, None]
-        out[p] = col * f + fogc * (1 - f)
-
-    # ground (below the horizon, not covered by a wall)
-    p = np.flatnonzero(flat < 0)
-    below = p >= (horizon_row + 1) * width
-    pg = p[below]
-    if len(pg):
-        gv, gu = pg // width, pg % width
-        sg = fy * cam_h / (gv + 0.5 - cy)
-        dg = sg / cosf[gu]
-        gx = cam_xy[0] + dg * np.cos(ang[gu])
-        gy = cam_xy[1] + dg * np.sin(ang[gu])
-        col, kind = ground_color(city, gx, gy)
-        if look.rain:       # wet: darker, with a sheen of the sky
-            col = col * 0.7 + 0.12
-        if look.night:
-            col = col * (0.08 + 0.9 * _lamp_light(city, np.stack([gx, gy], 1)))[:, None] * LAMP_TINT
-        else:
-            col = col * np.float32(_sun(look, None))
-        f = np.exp(-dg / fog_d).astype(np.float32)[:, None]
-        out[pg] = col * f + fogc * (1 - f)
-    ps = p[~below]
-    if len(ps):
-        sv, su = ps // width, ps % width
-        elev = np.arctan((cy - (sv + 0.5)) / fy * cosf[su])
-        out[ps] = sky_color(look, elev, ang[su])
-
-    img = out.reshape(height, width, 3) * look.exposure
-    if look.rain:
-        img = img * 0.8 + 0.08
-    img8 = (np.clip(img, 0, 1) * 255).astype(np.uint8)
-    if look.rain:
-        img8 = rain_effects(img8, look, frame_seed)
-    rng = np.random.default_rng(frame_seed)
-    amp = 4 if not look.night else 7
-    noise = rng.integers(-amp, amp + 1, size=(height, width, 1), dtype=np.int16)
-    return np.clip(img8.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+    return layer
 
 
 def _sun(look: Look, nrm):

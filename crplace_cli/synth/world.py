@@ -224,6 +224,8 @@ class City:
     # -- the ground --------------------------------------------------------------------------
     def ground_kind(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Ground class at global (x, y): road, lane marks, crosswalk, sidewalk, lot, grass, water."""
+        shape = np.shape(x)
+        x, y = np.ravel(x), np.ravel(y)
         c = self.cfg
         hw, sw = c.half_road, c.sidewalk
         ix = np.clip(np.searchsorted(self.xs, x), 1, len(self.xs) - 1)
@@ -239,26 +241,29 @@ class City:
         on_ns = ax < hw
         on_ew = ay < hw
         kind = np.full(x.shape, G_ROAD, np.int8)
-        bx = np.clip(ix - 1, 0, c.nx - 1)
-        by = np.clip(iy - 1, 0, c.ny - 1)
-        lot = self.block_lot[bx, by]
-        inside = ~on_ns & ~on_ew
-        kind = np.where(inside & ((ax < hw + sw) | (ay < hw + sw)), G_SIDEWALK, np.where(inside, lot, kind))
+        # Each rule is evaluated on the points it can apply to only (the same tests, fewer points).
+        i = np.flatnonzero(~on_ns & ~on_ew)
+        lot = self.block_lot[np.clip(ix[i] - 1, 0, c.nx - 1), np.clip(iy[i] - 1, 0, c.ny - 1)]
+        kind[i] = np.where((ax[i] < hw + sw) | (ay[i] < hw + sw), G_SIDEWALK, lot)
         lw = c.lane_width
-        # lane marks on N-S streets (outside intersections), then on E-W streets
+        # lane marks on N-S streets (outside intersections), then on E-W streets; later rules win
         for a_across, along, on, cross_on in ((ax, y, on_ns & ~on_ew, ay), (ay, x, on_ew & ~on_ns, ax)):
-            yellow = on & (a_across > 0.1) & (a_across < 0.3) & (cross_on > hw + 4.0)
-            dash = on & (np.abs(a_across - lw) < 0.09) & (np.mod(along, 9.0) < 3.0) & (cross_on > hw + 4.0)
-            park = on & (np.abs(a_across - 2 * lw) < 0.07) & (cross_on > hw + 4.0)
-            stop = on & (np.abs(cross_on - hw - 3.8) < 0.25) & (a_across < 2 * lw)
-            zebra = on & (cross_on > hw + 0.5) & (cross_on < hw + 3.3) & (np.mod(a_across, 1.2) < 0.6)
-            kind = np.where(yellow, G_MARK_YELLOW, kind)
-            kind = np.where(dash | park | stop, G_MARK_WHITE, kind)
-            kind = np.where(zebra, G_CROSSWALK, kind)
+            j = np.flatnonzero(on)
+            a, cr = a_across[j], cross_on[j]
+            far = cr > hw + 4.0
+            yellow = far & (a > 0.1) & (a < 0.3)
+            dash = far & (np.abs(a - lw) < 0.09) & (np.mod(along[j], 9.0) < 3.0)
+            park = far & (np.abs(a - 2 * lw) < 0.07)
+            stop = (np.abs(cr - hw - 3.8) < 0.25) & (a < 2 * lw)
+            zebra = (cr > hw + 0.5) & (cr < hw + 3.3) & (np.mod(a, 1.2) < 0.6)
+            k = np.where(yellow, G_MARK_YELLOW, kind[j])
+            k = np.where(dash | park | stop, G_MARK_WHITE, k)
+            kind[j] = np.where(zebra, G_CROSSWALK, k)
         # outside the grid: water to the west (a seaport), grass elsewhere
-        out = (x < self.xs[0] - hw - sw) | (x > self.xs[-1] + hw + sw) | (y < self.ys[0] - hw - sw) | (y > self.ys[-1] + hw + sw)
-        kind = np.where(out, np.where(x < self.xs[0] - hw - sw, G_WATER, G_GRASS), kind)
-        return kind
+        west = x < self.xs[0] - hw - sw
+        o = np.flatnonzero(west | (x > self.xs[-1] + hw + sw) | (y < self.ys[0] - hw - sw) | (y > self.ys[-1] + hw + sw))
+        kind[o] = np.where(west[o], G_WATER, G_GRASS)
+        return kind.reshape(shape)
 
 
 
