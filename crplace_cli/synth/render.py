@@ -48,7 +48,79 @@ def ray_walls(origin, angles, walls: W.Walls, k: int = 8, max_range: float = 200
 
     origin: (x, y); angles: [R] global headings. Returns (dist [R, k] sorted, inf where none;
     wall index [R, k]; along [R, k] metres from the wall start).
+
+    Each ray is tested only against the walls whose angular extent (seen from the origin, with a
+    margin) contains it, with the same arithmetic as testing every ray against every wall
+    (`ray_walls_dense`), so the crossings found are bit-identical. Where a ray has two crossings at
+    exactly the same distance among its k + 1 nearest, the order would depend on the dense
+    selection's internals, so the dense version answers instead. (Where a ray has fewer than k
+    crossings, the wall index of the padding is arbitrary; callers use only finite entries.)
     """
+    o = np.asarray(origin, np.float64)
+    d = np.stack([np.cos(angles), np.sin(angles)], 1)            # [R, 2]
+    R = len(angles)
+    if len(walls) == 0 or R == 0:
+        return np.full((R, k), np.inf), np.zeros((R, k), int), np.zeros((R, k))
+    a = walls.seg[:, :2] - o                                      # [S, 2]
+    e = walls.seg[:, 2:] - walls.seg[:, :2]
+    ri, wi = _candidate_pairs(d, a, walls.seg[:, 2:] - o)
+    den = d[ri, 0] * e[wi, 1] - d[ri, 1] * e[wi, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / den
+        t = (a[:, 0] * e[:, 1] - a[:, 1] * e[:, 0])[wi] * inv
+        u = (a[wi, 0] * d[ri, 1] - a[wi, 1] * d[ri, 0]) * inv
+    ok = np.flatnonzero((t > 0.05) & (u >= 0) & (u <= 1) & (np.abs(den) > 1e-12) & (t < max_range))
+    t, ri, wi, u = t[ok], ri[ok], wi[ok], u[ok]
+    order = np.lexsort((t, ri))                                   # by ray, then distance
+    t, ri, wi, u = t[order], ri[order], wi[order], u[order]
+    rank = np.arange(len(t)) - np.searchsorted(ri, np.arange(R))[ri]
+    if np.any((t[1:] == t[:-1]) & (ri[1:] == ri[:-1]) & (rank[1:] <= k)):
+        return ray_walls_dense(origin, angles, walls, k, max_range)
+    keep = rank < k
+    ri, rk, wi = ri[keep], rank[keep], wi[keep]
+    dist = np.full((R, k), np.inf)
+    widx = np.zeros((R, k), np.intp)
+    along = np.zeros((R, k))
+    dist[ri, rk] = t[keep]
+    widx[ri, rk] = wi
+    along[ri, rk] = u[keep] * np.linalg.norm(e, axis=1)[wi]
+    return dist, widx, along
+
+
+def _candidate_pairs(d: np.ndarray, a: np.ndarray, b: np.ndarray, margin: float = 1e-4):
+    """(ray index, wall index) of every ray whose direction lies within the angle a wall's end
+    points a, b (relative to the origin) subtend, widened by `margin` rad; walls nearly through
+    the origin or seen edge-on are paired with every ray."""
+    R = len(d)
+    theta = np.arctan2(d[:, 1], d[:, 0])
+    order = np.argsort(theta, kind="stable")
+    ts = theta[order]
+    pa, pb = np.arctan2(a[:, 1], a[:, 0]), np.arctan2(b[:, 1], b[:, 0])
+    diff = (pb - pa + np.pi) % (2 * np.pi) - np.pi
+    width = np.abs(diff)
+    lo = np.where(diff >= 0, pa, pb) - margin
+    lo = (lo + np.pi) % (2 * np.pi) - np.pi
+    hi = lo + width + 2 * margin
+    close = np.minimum(np.hypot(a[:, 0], a[:, 1]), np.hypot(b[:, 0], b[:, 1]))
+    everything = (width > np.pi - 1e-3) | (width < 1e-6) | (close < 1e-3)
+    # a sector [lo, hi] within [-pi, pi + 2 pi) -> up to two ranges of the sorted ray angles
+    s0 = np.searchsorted(ts, lo, side="left")
+    s1 = np.searchsorted(ts, np.minimum(hi, np.pi), side="right")
+    w0 = np.zeros_like(s0)
+    w1 = np.where(hi > np.pi, np.searchsorted(ts, hi - 2 * np.pi, side="right"), 0)
+    s0, s1 = np.where(everything, 0, s0), np.where(everything, R, s1)
+    w1 = np.where(everything, 0, w1)
+    starts = np.concatenate([s0, w0])
+    counts = np.maximum(np.concatenate([s1, w1]) - starts, 0)
+    walls = np.tile(np.arange(len(a)), 2)
+    total = int(counts.sum())
+    first = np.cumsum(counts) - counts
+    pos = np.arange(total) - np.repeat(first - starts, counts)
+    return order[pos], np.repeat(walls, counts)
+
+
+def ray_walls_dense(origin, angles, walls: W.Walls, k: int = 8, max_range: float = 200.0):
+    """`ray_walls` testing every ray against every wall (the reference, and the tie fallback)."""
     o = np.asarray(origin, np.float64)
     d = np.stack([np.cos(angles), np.sin(angles)], 1)            # [R, 2]
     R = len(angles)
