@@ -53,7 +53,7 @@ def ray_walls(origin, angles, walls: W.Walls, k: int = 8, max_range: float = 200
     margin) contains it, with the same arithmetic as testing every ray against every wall
     (`ray_walls_dense`), so the crossings found are bit-identical. Where a ray has two crossings at
     exactly the same distance among its k + 1 nearest, the order would depend on the dense
-    selection's internals, so the dense version answers instead. (Where a ray has fewer than k
+    selection's internals, so the dense version answers for that ray. (Where a ray has fewer than k
     crossings, the wall index of the padding is arbitrary; callers use only finite entries.)
     """
     o = np.asarray(origin, np.float64)
@@ -74,8 +74,7 @@ def ray_walls(origin, angles, walls: W.Walls, k: int = 8, max_range: float = 200
     order = np.lexsort((t, ri))                                   # by ray, then distance
     t, ri, wi, u = t[order], ri[order], wi[order], u[order]
     rank = np.arange(len(t)) - np.searchsorted(ri, np.arange(R))[ri]
-    if np.any((t[1:] == t[:-1]) & (ri[1:] == ri[:-1]) & (rank[1:] <= k)):
-        return ray_walls_dense(origin, angles, walls, k, max_range)
+    tied = ri[1:][(t[1:] == t[:-1]) & (ri[1:] == ri[:-1]) & (rank[1:] <= k)]
     keep = rank < k
     ri, rk, wi = ri[keep], rank[keep], wi[keep]
     dist = np.full((R, k), np.inf)
@@ -84,6 +83,9 @@ def ray_walls(origin, angles, walls: W.Walls, k: int = 8, max_range: float = 200
     dist[ri, rk] = t[keep]
     widx[ri, rk] = wi
     along[ri, rk] = u[keep] * np.linalg.norm(e, axis=1)[wi]
+    if len(tied):       # e.g. a tree's trunk and canopy billboards: the same line, the same distance
+        rows = np.unique(tied)
+        dist[rows], widx[rows], along[rows] = ray_walls_dense(o, np.asarray(angles)[rows], walls, k, max_range)
     return dist, widx, along
 
 
