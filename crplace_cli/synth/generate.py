@@ -124,14 +124,21 @@ def _ego_pose(state) -> tuple:
     return ((float(state["xy"][0]), float(state["xy"][1]), 0.0), tuple(float(v) for v in yaw_to_quat(state["yaw"])))
 
 
-def _objects_at(parked: W.Objects, traffic: W.Traffic, t: float, ego_xy, radius: float = 110.0) -> W.Objects:
-    """Parked cars and moving traffic near the ego at time t, without agents that would overlap the ego."""
+def _near_objects(parked: W.Objects, traffic: W.Traffic, t: float, ego_xy, radius: float = 110.0):
+    """(indices of the parked cars near the ego at time t, the moving traffic near it), without agents
+    that would overlap the ego."""
     mov = traffic.at(t)
     if len(mov):
         d = np.linalg.norm(mov.center - ego_xy, axis=1)
         mov = mov.take(np.flatnonzero((d > 7.0) & (d < radius)))
     d = np.linalg.norm(parked.center - ego_xy, axis=1) if len(parked) else np.zeros(0)
-    return W.Objects.concat(parked.take(np.flatnonzero(d < radius)), mov)
+    return np.flatnonzero(d < radius), mov
+
+
+def _objects_at(parked: W.Objects, traffic: W.Traffic, t: float, ego_xy, radius: float = 110.0) -> W.Objects:
+    """Parked cars and moving traffic near the ego at time t, without agents that would overlap the ego."""
+    idx, mov = _near_objects(parked, traffic, t, ego_xy, radius)
+    return W.Objects.concat(parked.take(idx), mov)
 
 
 def simulate_scene(job: SceneJob) -> list[SampleOut]:
@@ -179,6 +186,8 @@ def simulate_scene(job: SceneJob) -> list[SampleOut]:
     # radar sweeps (~13 Hz, each radar with its own phase); key frame = the sweep nearest the sample
     radar_counts = [dict() for _ in samples]
     end_us = int(key_t[-1])
+    parked_parts = S.ObjectParts.of(parked)     # the parked cars' reflectors and walls, once per scene
+    local = {}
     for r_i, ch in enumerate(S.RADARS):
         phase = int(rng.integers(0, S.RADAR_PERIOD_US))
         times = np.arange(phase - S.RADAR_PERIOD_US, end_us + S.RADAR_PERIOD_US, S.RADAR_PERIOD_US)
@@ -186,7 +195,6 @@ def simulate_scene(job: SceneJob) -> list[SampleOut]:
         times = times[(times >= 0) & (times <= end_us + S.RADAR_PERIOD_US // 2)]
         nearest = {int(np.argmin(np.abs(times - kt))): i for i, kt in enumerate(key_t)}
         c = cal[ch]
-        local = {}
         for j, tr in enumerate(times):
             if j in nearest:
                 si, is_key = nearest[j], True
@@ -202,11 +210,13 @@ def simulate_scene(job: SceneJob) -> list[SampleOut]:
                 local[si] = (city.walls.near(ref, S.RADAR_RANGE + 15),
                              city.reflectors[(d * d).sum(1) < (S.RADAR_RANGE + 15) ** 2])
             walls, refl = local[si]
-            objs = _objects_at(parked, traffic, tr / 1e6, st["xy"])
+            idx, mov = _near_objects(parked, traffic, tr / 1e6, st["xy"])
+            parts = S.ObjectParts.concat(parked_parts.take(idx), S.ObjectParts.of(mov))
             rxy, _, ryaw = S.sensor_pose(st["xy"], st["yaw"], c)
             lever = rxy - st["xy"]
             vel = st["vel"] + st["omega"] * np.array([-lever[1], lever[0]])
-            pts, pid = S.simulate_radar(city, walls, objs, rxy, ryaw, vel, rng, rain=plan.rain, reflectors=refl)
+            pts, pid = S.simulate_radar(city, walls, None, rxy, ryaw, vel, rng, rain=plan.rain, reflectors=refl,
+                                        parts=parts)
             samples[si].data.append((ch, job.start_us + int(tr), _ego_pose(st), is_key, pts))
             if is_key:
                 for oid in pid[pid >= 0]:

@@ -169,12 +169,68 @@ def object_reflectors(objects: W.Objects) -> tuple[np.ndarray, np.ndarray, np.nd
     return xy, rcs[keep], vel, ids
 
 
-def simulate_radar(city: W.City, walls: W.Walls, objects: W.Objects, radar_xy, radar_yaw: float,
-                   sensor_vel, rng: np.random.Generator, rain: bool = False, reflectors: np.ndarray | None = None):
+@dataclass
+class ObjectParts:
+    """What the radar derives from objects: their point reflectors (`object_reflectors`) and vehicle
+    walls (`Objects.geometry`), with each object's first row, so that the parts of a subset of the
+    objects are a cheap `take` (they are computed object by object, so equal to computing anew)."""
+
+    reflectors: tuple          # xy [N, 2], rcs [N], velocity [N, 2], object id [N]
+    walls: W.Walls
+    refl_start: np.ndarray     # [objects + 1]
+    wall_start: np.ndarray
+
+    @classmethod
+    def of(cls, objects: W.Objects) -> "ObjectParts":
+        ped = objects.is_ped()
+        start = lambda n: np.concatenate([[0], np.cumsum(n)]).astype(np.intp)
+        return cls(object_reflectors(objects), objects.geometry()[0], start(np.where(ped, 1, 8)), start(np.where(ped, 0, 4)))
+
+    def take(self, idx) -> "ObjectParts":
+        idx = np.asarray(idx, np.intp)
+        r, w = _rows(self.refl_start, idx), _rows(self.wall_start, idx)
+        return ObjectParts(tuple(a[r] for a in self.reflectors), self.walls.take(w),
+                           _starts(self.refl_start, idx), _starts(self.wall_start, idx))
+
+    @staticmethod
+    def concat(a: "ObjectParts", b: "ObjectParts") -> "ObjectParts":
+        return ObjectParts(tuple(np.concatenate([x, y]) for x, y in zip(a.reflectors, b.reflectors)),
+                           W.Walls.concat([a.walls, b.walls]),
+                           np.concatenate([a.refl_start, b.refl_start[1:] + a.refl_start[-1]]),
+                           np.concatenate([a.wall_start, b.wall_start[1:] + a.wall_start[-1]]))
+
+
+def _rows(start: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Rows start[i] .. start[i + 1] - 1 of every i in idx, in order."""
+    n = start[idx + 1] - start[idx]
+    return np.repeat(start[idx] - (np.cumsum(n) - n), n) + np.arange(int(n.sum()))
+
+
+def _starts(start: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0], np.cumsum(start[idx + 1] - start[idx])]).astype(np.intp)
+
+
+def _in_fan(walls: W.Walls, xy, yaw: float, half_angle: float) -> W.Walls:
+    """The walls not wholly outside the fan of directions yaw +- half_angle (< 90 deg) from xy:
+    the others cannot be crossed by a ray of the fan."""
+    p0, p1 = walls.seg[:, :2] - xy, walls.seg[:, 2:] - xy
+    keep = np.ones(len(walls), bool)
+    for side in (1.0, -1.0):            # the fan lies to the right of its left edge, left of its right edge
+        ex, ey = np.cos(yaw + side * half_angle), np.sin(yaw + side * half_angle)
+        c0 = side * (ex * p0[:, 1] - ey * p0[:, 0])
+        c1 = side * (ex * p1[:, 1] - ey * p1[:, 0])
+        keep &= (c0 < 1e-6) | (c1 < 1e-6)
+    return walls.take(np.flatnonzero(keep))
+
+
+def simulate_radar(city: W.City, walls: W.Walls, objects: W.Objects | None, radar_xy, radar_yaw: float,
+                   sensor_vel, rng: np.random.Generator, rain: bool = False, reflectors: np.ndarray | None = None,
+                   parts: ObjectParts | None = None):
     """One radar sweep: (points [N, 18] in the nuScenes PCD field order, radar frame; object id [N], -1
     for structure / clutter / ghosts).
 
     sensor_vel: global velocity of the radar (ego velocity plus yaw rate x lever arm).
+    parts: `ObjectParts.of(objects)` if already at hand (objects may then be None).
     """
     radar_xy = np.asarray(radar_xy, float)
     # candidate reflectors: static structure, then objects (parked and moving)
@@ -182,7 +238,8 @@ def simulate_radar(city: W.City, walls: W.Walls, objects: W.Objects, radar_xy, r
     d = st[:, :2] - radar_xy
     near = (d * d).sum(1) < RADAR_RANGE ** 2
     st = st[near]
-    oxy, orcs, ovel, oid = object_reflectors(objects)
+    parts = parts if parts is not None else ObjectParts.of(objects)
+    oxy, orcs, ovel, oid = parts.reflectors
     cxy = np.concatenate([st[:, :2], oxy])
     crcs = np.concatenate([st[:, 2], orcs])
     cvel = np.concatenate([np.zeros((len(st), 2)), ovel])
@@ -194,10 +251,9 @@ def simulate_radar(city: W.City, walls: W.Walls, objects: W.Objects, radar_xy, r
     inside = (np.abs(az) < RADAR_FOV) & (rng_ > 0.8) & (rng_ < RADAR_RANGE)
     cxy, crcs, cvel, cid, rng_, az = cxy[inside], crcs[inside], cvel[inside], cid[inside], rng_[inside], az[inside]
     # occlusion: a 1-D depth buffer over azimuth from the walls (structure and vehicles)
-    ow, _ = objects.geometry()
-    occ = W.Walls.concat([walls, ow]).near(radar_xy, RADAR_RANGE)
     nb = 121
     bins = np.linspace(-RADAR_FOV, RADAR_FOV, nb)
+    occ = _in_fan(W.Walls.concat([walls, parts.walls]), radar_xy, radar_yaw, RADAR_FOV + 1e-3).near(radar_xy, RADAR_RANGE)
     dist, _, _ = ray_walls(radar_xy, radar_yaw + bins, occ, k=1, max_range=RADAR_RANGE + 10)
     depth = dist[:, 0]
     b = np.clip(np.rint((az + RADAR_FOV) / (2 * RADAR_FOV) * (nb - 1)).astype(int), 0, nb - 1)
