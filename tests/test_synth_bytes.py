@@ -1,0 +1,78 @@
+"""`crplace synth` writes exactly the bytes it wrote before it was made faster (issue 14).
+
+tests/data/synth_tiny_64x36_sha256.json holds, per folder of `synth --preset tiny --image-size 64x36
+--seed 0`, the number of files and one sha256 over their names and contents. It was written by the
+generator as it was before the speed-up (commit eff84f9), so the vectorised ray casting, shading
+and radar must reproduce those files bit for bit.
+
+The images and point clouds go through numpy's sin, cos, exp, ... whose last bit may differ between
+CPUs (SIMD implementations); the fixture records a fingerprint of those functions on the machine
+that wrote it, and where the fingerprint differs the comparison cannot be made and the test says so.
+The faster ray casting is also compared against its dense reference on any machine (below).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from crplace_cli.synth import generate as G
+from crplace_cli.synth import render as R
+from crplace_cli.synth import world as W
+
+FIXTURE = Path(__file__).parent / "data" / "synth_tiny_64x36_sha256.json"
+
+
+def numpy_fingerprint() -> str:
+    """sha256 of numpy's transcendental functions on fixed inputs (differs where their SIMD code does)."""
+    x = np.linspace(-40, 40, 4099)
+    a = np.abs(x) + 1e-3
+    parts = [f(x).tobytes() for f in (np.sin, np.cos, np.tan, np.arctan, np.exp)]
+    parts += [np.sqrt(a).tobytes(), np.log10(a).tobytes(), np.arctan2(x, x[::-1]).tobytes(),
+              np.exp(x.astype(np.float32)).tobytes(), (np.stack([x, 2 * x], 1) @ np.array([0.3, 0.7])).tobytes()]
+    return hashlib.sha256(b"".join(parts)).hexdigest()
+
+
+def folder_digests(root: Path) -> dict:
+    """{folder: [number of files, sha256 over 'name sha256(content)' lines]} of a dataset."""
+    lines = defaultdict(list)
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            rel = p.relative_to(root)
+            lines[str(rel.parent)].append(f"{rel.name} {hashlib.sha256(p.read_bytes()).hexdigest()}\n")
+    return {k: [len(v), hashlib.sha256("".join(v).encode()).hexdigest()] for k, v in sorted(lines.items())}
+
+
+def test_tiny_dataset_is_byte_identical_to_the_frozen_manifest(tmp_path):
+    ref = json.loads(FIXTURE.read_text())
+    if numpy_fingerprint() != ref["numpy_fingerprint"]:
+        pytest.skip("numpy's sin/cos/exp give other last bits on this CPU than where the manifest was written")
+    G.generate(tmp_path / "city", G.SynthOptions(preset="tiny", seed=0, image_size=(64, 36), workers=2))
+    got = folder_digests(tmp_path / "city")
+    assert got == ref["folders"]
+
+
+def test_sparse_ray_casting_equals_the_dense_reference():
+    """Every crossing, wall and texture coordinate, for camera-, LiDAR- and radar-like ray fans among
+    buildings, poles and trees (trunk and canopy billboards meet rays at exactly the same distance)."""
+    city = W.build_city(W.CityConfig(nx=3, ny=2, landmarks=1, seed=4))
+    rng = np.random.default_rng(1)
+    ties = 0
+    for trial in range(30):
+        xy = np.array([rng.uniform(city.xs[0], city.xs[-1]), rng.uniform(city.ys[0], city.ys[-1])])
+        ww = W.Walls.concat([city.walls.near(xy, 120), city.cylinders.near(xy, 70).billboards(xy)])
+        yaw = rng.uniform(-7, 7)
+        ang, k = [(yaw - np.arctan((np.arange(160) + 0.5 - 80) / 120.0), 6),
+                  (yaw + (np.arange(180) + 0.5) / 180 * 2 * np.pi - np.pi, 6),
+                  (yaw + np.linspace(-np.pi / 3, np.pi / 3, 121), 1)][trial % 3]
+        a = R.ray_walls_dense(xy, ang, ww, k, 110.0)
+        b = R.ray_walls(xy, ang, ww, k, 110.0)
+        fin = np.isfinite(a[0])
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[2], b[2])
+        assert np.array_equal(a[1][fin], b[1][fin])
+        ties += int(np.any(fin[:, 1:] & (a[0][:, 1:] == a[0][:, :-1])))
+    assert ties > 0          # the tie path was exercised
