@@ -95,12 +95,14 @@ A rerun of an interrupted build resumes it (OUT.partial).""")
     @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
     @click.option("--shard", default=None, help="Encode only the K-th of N disjoint parts, e.g. 2/4; join with merge-db.")
     @click.option("--threads", type=int, default=None, help="CPU threads for torch and FAISS.")
+    @click.option("--loader-workers", type=click.IntRange(0), default=None,
+                  help="Processes that read and decode samples ahead of the model (not --threads); 0 = in this process [default: one per two CPU cores, at most 8].")
     @click.option("--from-npz", "npz", type=click.Path(dir_okay=False), default=None,
                   help="Bring descriptors computed elsewhere: arrays descriptors, poses (N x 7/3/2), sample_tokens, optional timestamps, conditions, scene_names.")
     @click.option("--model", "model_name", default=None, help="Model name recorded with --from-npz (default 'external').")
     @click.option("--json", "as_json", is_flag=True, help="Print the file summary as JSON.")
     def build_db(input_path, out, checkpoint, set_name, version, scenes, index_kind, batch_size, device, shard,
-                 threads, npz, model_name, as_json):
+                 threads, loader_workers, npz, model_name, as_json):
         from db.store import describe
 
         sh = parse_shard(shard)
@@ -119,7 +121,7 @@ A rerun of an interrupted build resumes it (OUT.partial).""")
 
             path = encode.encode_input(input_path, out, checkpoint, set_name=set_name or "database", version=version,
                                        scenes=scenes, device=device, batch_size=batch_size, shard=sh,
-                                       threads=threads, index=index_kind)
+                                       threads=threads, index=index_kind, loader_workers=loader_workers)
         d = describe(path, verify=False)
         if as_json:
             emit_json(d)

@@ -13,6 +13,8 @@ Examples:
   crplace train cache -o run --mining inbatch --epochs 3      # cheap CPU budget
   crplace train cache -o run --resume                         # continue where it stopped
   torchrun --nproc_per_node 4 -m crplace_cli.cli train cache -o run --preset paper
+  crplace train cache -o run --preset paper --set backbone_weights=imagenet --chunk 12 --checkpointing backbone
+  crplace train cache -o run --val-every 2 --val-database 500 --loader-workers 2 --in-memory
 """
 
 
@@ -67,10 +69,21 @@ def register_train(group) -> None:
     @click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda"]))
     @click.option("--no-amp", is_flag=True, help="Disable mixed precision on CUDA.")
     @click.option("--workers", default=0, show_default=True, type=click.IntRange(0), help="torch intra-op threads (0: torch default).")
+    @click.option("--loader-workers", default=None, type=click.IntRange(0),
+                  help="Processes that read and decode samples ahead of the model (not --workers); 0 = in this process. Only what the model uses is read (no JPEGs for bevfusion-r, no radar for bevfusion-c). [default: one per two CPU cores, at most 8]")
+    @click.option("--in-memory", is_flag=True, help="Keep decoded samples in memory after their first use (caches that fit: 1,000 samples at 64x192 take about 220 MB); decoding then runs in this process.")
+    @click.option("--chunk", default=None, type=click.IntRange(1),
+                  help="GradCache: encode a step's samples (tuples x (2 + k)) without a graph, take the triplet loss's gradient with respect to the descriptors, then re-encode CHUNK samples at a time with a graph; memory is one chunk's. Gradients equal the unchunked step's, except that BatchNorm in training mode normalises by each chunk's statistics (its running statistics move once per chunk). [default: --preset paper: 12 on CPU and on an 80 GB GPU, scaled down with the GPU's memory; small/tiny: the whole step, no chunking]")
+    @click.option("--checkpointing", default=None, type=click.Choice(["backbone", "all"]),
+                  help="Activation checkpointing: recompute the image backbone's activations (all: also the FPN and the BSF blocks) in the backward instead of keeping them. Same gradients, less memory, about one more forward of those layers.")
+    @click.option("--val-every", default=1, show_default=True, type=click.IntRange(1), help="Validate every N epochs (and after the last); best.pt is chosen among validated epochs. Paper: 1.")
+    @click.option("--val-database", default=None, type=click.IntRange(1),
+                  help="Validate against a fixed subset of this many database samples (every database positive of a validation query, then a fixed random draw) instead of the whole database (the paper's); recall on a subset reads higher, it is a cheap proxy for picking best.pt.")
     @click.option("--seed", default=0, show_default=True, type=int)
     @click.option("--resume", is_flag=True, help="Continue from RUN/last.pt.")
     @click.option("--json", "as_json", is_flag=True, help="Print the training summary as JSON.")
-    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, mining, negatives, anchors, cross_scene_positives, max_queries, no_depth_loss, device, no_amp, workers, seed, resume, as_json):
+    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, mining, negatives, anchors, cross_scene_positives, max_queries, no_depth_loss, device, no_amp, workers,
+                  loader_workers, in_memory, chunk, checkpointing, val_every, val_database, seed, resume, as_json):
         from . import train as T
 
         if workers:
@@ -82,7 +95,8 @@ def register_train(group) -> None:
             overrides["aggregator"] = aggregator
         cfg = T.TrainConfig(model=model, preset=preset, overrides=overrides, epochs=epochs, batch_size=batch_size, lr=lr,
                             mining=mining, negatives=negatives, anchors=anchors, cross_scene_positives=cross_scene_positives, max_queries=max_queries, depth_loss=not no_depth_loss,
-                            seed=seed, device=device, amp=not no_amp)
+                            seed=seed, device=device, amp=not no_amp, loader_workers=loader_workers, in_memory=in_memory,
+                            chunk=chunk, checkpointing=checkpointing, val_every=val_every, val_database=val_database)
         summary = T.train(cache, run_dir, cfg, resume=resume, progress=progress, log=info)
         if as_json:
             emit_json(summary)

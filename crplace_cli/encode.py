@@ -9,6 +9,7 @@ preprocesses a nuScenes dataroot into a temporary cache with the model's image s
 from __future__ import annotations
 
 import hashlib
+import itertools
 import os
 import tempfile
 
@@ -83,10 +84,16 @@ def _partial_layout(out: str, sha: str):
 
 
 def encode_tokens_to_file(model, sha: str, checkpoint: str, cache, tokens: list, out: str, *, dataset: str,
-                          device, batch_size: int = 8, shard=None, index: str = "flat", threads=None) -> str:
-    """Encode `tokens` of `cache` into the descriptor file `out` (resuming `<out>.partial`)."""
-    from db.index import index_for_build
+                          device, batch_size: int = 8, shard=None, index: str = "flat", threads=None,
+                          loader_workers: int = 0) -> str:
+    """Encode `tokens` of `cache` into the descriptor file `out` (resuming `<out>.partial`).
+    The batches come from `loader.iter_batches` (`loader_workers` decoding processes, overlapped
+    with the model), reading only what the model uses."""
+    from db.index import check_factory, index_for_build
     from db.store import DescriptorWriter
+
+    from .cache import Needs
+    from .loader import iter_batches
 
     if not tokens:
         raise CRPlaceError(f"{cache.path}: no samples to encode (empty set)")
@@ -99,36 +106,34 @@ def encode_tokens_to_file(model, sha: str, checkpoint: str, cache, tokens: list,
         attrs["shard"] = f"{shard[0]}/{shard[1]}"
     meta = cache.meta(tokens)
     row = {t: i for i, t in enumerate(tokens)}
-    layout = _partial_layout(out, sha)
-    pending = None
-    if layout is None:
-        # the first batch tells the descriptor dim and the yaw-signature shape
-        first = tokens[:batch_size]
-        pending = (first, *encode_batch(model, cache.batch(first), device))
-        layout = (pending[1].shape[1], None if pending[2] is None else tuple(pending[2].shape[1:]))
-    from db.index import check_factory
 
+    def encoded(todo):
+        groups = [todo[s:s + batch_size] for s in range(0, len(todo), batch_size)]
+        batches = iter_batches(cache, groups, Needs.of(model), workers=loader_workers, device=device)
+        for toks, b in zip(groups, batches):
+            yield (toks, *encode_batch(model, b, device))
+
+    layout = _partial_layout(out, sha)
+    stream = None
+    if layout is None:  # a fresh file: the first batch tells the descriptor dim and yaw-signature shape
+        stream = encoded(tokens)
+        first = next(stream)
+        layout = (first[1].shape[1], None if first[2] is None else tuple(first[2].shape[1:]))
+        stream = itertools.chain([first], stream)
     check_factory(index, len(tokens), layout[0])
     with DescriptorWriter(out, layout[0], attrs, yaw_shape=layout[1]) as w:
         if w.resumed:
             info(f"resuming {w.partial}: {w.resumed} of {len(tokens)} samples already encoded")
         todo = [t for t in tokens if t not in w.written]
-
-        def put(toks, d, y):
-            r = np.array([row[t] for t in toks])
-            if d.shape[1] != w.dim:
-                raise CRPlaceError(f"{checkpoint}: model gives {d.shape[1]}-d descriptors, {w.partial} holds {w.dim}-d")
-            w.append(d, toks, meta["poses"][r], meta["timestamps"][r], [meta["scene_names"][i] for i in r],
-                     meta["conditions"][r], y if "yaw_signatures" in w._f else None)
-
+        if stream is None or w.resumed:
+            stream = encoded(todo)
         with progress(len(todo), f"encode {os.path.basename(out)}") as bar:
-            if pending is not None:  # a fresh file: the first batch is already encoded
-                put(*pending)
-                bar.advance(len(pending[0]))
-                todo = [t for t in todo if t not in w.written]
-            for s in range(0, len(todo), batch_size):
-                toks = todo[s:s + batch_size]
-                put(toks, *encode_batch(model, cache.batch(toks), device))
+            for toks, d, y in stream:
+                r = np.array([row[t] for t in toks])
+                if d.shape[1] != w.dim:
+                    raise CRPlaceError(f"{checkpoint}: model gives {d.shape[1]}-d descriptors, {w.partial} holds {w.dim}-d")
+                w.append(d, toks, meta["poses"][r], meta["timestamps"][r], [meta["scene_names"][i] for i in r],
+                         meta["conditions"][r], y if "yaw_signatures" in w._f else None)
                 bar.advance(len(toks))
         return w.finish(before_rename=index_for_build(index, threads))
 
@@ -145,12 +150,15 @@ def _set_threads(threads):
 
 def encode_cache(cache_path: str, out: str, checkpoint: str, set_name: str = "database", *, device="auto",
                  batch_size: int = 8, shard=None, threads=None, index: str = "flat", scenes=(),
-                 dataset: str | None = None) -> str:
+                 dataset: str | None = None, loader_workers: int | None = None) -> str:
     """Encode one split set (or, with `scenes`, those scenes' samples of every set) of a cache."""
     from .cache import SampleCache
     from .dbfiles import shard_rows
+    from .loader import default_workers
 
     _set_threads(threads)
+    if loader_workers is None:
+        loader_workers = default_workers()
     dev = resolve_device(device)
     model, sha = load_model(checkpoint, dev)
     debug(f"encoding on {dev} with {model.config.variant} from {checkpoint}")
@@ -169,7 +177,8 @@ def encode_cache(cache_path: str, out: str, checkpoint: str, set_name: str = "da
             label = f"{os.path.abspath(cache_path)} set={set_name}"
         tokens = tokens[shard_rows(len(tokens), shard)]
         return encode_tokens_to_file(model, sha, checkpoint, cache, tokens, out, dataset=dataset or label, device=dev,
-                                     batch_size=batch_size, shard=shard, index=index, threads=threads)
+                                     batch_size=batch_size, shard=shard, index=index, threads=threads,
+                                     loader_workers=loader_workers)
 
 
 def _versions_of(dataroot: str, version: str | None) -> list[str]:
@@ -204,13 +213,14 @@ def encode_dataroot(dataroot: str, out: str, checkpoint: str, version: str | Non
 
 
 def encode_input(input_path: str, out: str, checkpoint: str, *, set_name: str | None = None, version=None,
-                 scenes=(), device="auto", batch_size: int = 8, shard=None, threads=None, index: str = "flat") -> str:
+                 scenes=(), device="auto", batch_size: int = 8, shard=None, threads=None, index: str = "flat",
+                 loader_workers: int | None = None) -> str:
     """A cache directory or a nuScenes dataroot -> descriptor file `out`."""
     if not os.path.exists(input_path):
         raise FileNotFoundError(2, "no such file or directory", input_path)
     if not os.path.isdir(input_path):
         raise CRPlaceError(f"{input_path}: not a descriptor file, sample cache or nuScenes dataroot")
-    kw = dict(device=device, batch_size=batch_size, shard=shard, threads=threads, index=index)
+    kw = dict(device=device, batch_size=batch_size, shard=shard, threads=threads, index=index, loader_workers=loader_workers)
     if is_cache(input_path):
         if version:
             warn("--version is ignored for a sample cache")

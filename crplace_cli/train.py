@@ -66,6 +66,13 @@ class TrainConfig:
     device: str = "auto"
     amp: bool = True               # mixed precision (CUDA only)
     eval_batch_size: int = 16
+    # loading, memory and validation cost (issue 10 / 14); the defaults are the paper's recipe
+    loader_workers: int | None = None  # sample-decoding processes (None: loader.default_workers())
+    in_memory: bool = False        # keep decoded samples in memory (caches that fit)
+    chunk: int | None = None       # GradCache chunk in samples (None: gradcache.default_chunk)
+    checkpointing: str | None = None   # activation checkpointing: None | "backbone" | "all"
+    val_every: int = 1             # validate every N epochs (and after the last)
+    val_database: int | None = None    # validate against a fixed subset of the database (None: all)
 
 
 # --------------------------------------------------------------------------- geometry of tuples
@@ -186,27 +193,50 @@ def inbatch_triplet_loss(q, p, q_xy, p_xy, k: int, margin: float, neg_radius: fl
 # --------------------------------------------------------------------------- encoding and validation
 
 
-def encode_tokens(model, cache, tokens, device, batch_size: int = 16, amp: bool = False) -> np.ndarray:
-    """Descriptors [N, D] float32 of `tokens`, model in eval mode, no gradients."""
+def encode_tokens(model, cache, tokens, device, batch_size: int = 16, amp: bool = False, workers: int = 0) -> np.ndarray:
+    """Descriptors [N, D] float32 of `tokens`, model in eval mode, no gradients; the batches come
+    from the loader (`workers` decoding processes), reading only what the model uses."""
+    from .cache import Needs
     from .encode import encode_batch
+    from .loader import iter_batches
 
     was_training = model.training
     model.eval()
     out = []
+    groups = [tokens[s:s + batch_size] for s in range(0, len(tokens), batch_size)]
     with _autocast(device, amp):
-        for s in range(0, len(tokens), batch_size):
-            out.append(encode_batch(model, cache.batch(tokens[s:s + batch_size]), device)[0])
+        for b in iter_batches(cache, groups, Needs.of(model), workers=workers, device=device):
+            out.append(encode_batch(model, b, device)[0])
     model.train(was_training)
     return np.concatenate(out, 0) if out else np.zeros((0, 0), np.float32)
 
 
-def validate(model, cache, device, cfg: TrainConfig) -> dict:
-    """Recall@1/5/10 (within `pos_radius`) of the validation queries against the database."""
+def validation_database(cache, cfg: TrainConfig) -> list:
+    """The database samples validation ranks against: all (paper), or with `val_database = N` a
+    fixed subset of N: every database positive (within pos_radius) of a validation query, then
+    database samples drawn with a fixed seed up to N. Recall on a subset is higher than on the
+    whole database (fewer distractors); it is a cheap proxy for picking best.pt."""
+    db_tok = cache.tokens("database")
+    if not cfg.val_database or cfg.val_database >= len(db_tok):
+        return db_tok
+    db_xy, val_xy = cache.meta(db_tok)["xy"], cache.meta(cache.tokens("val"))["xy"]
+    keep = np.zeros(len(db_tok), bool)
+    for p in pairwise_within(val_xy, db_xy, cfg.pos_radius):
+        keep[p] = True
+    rest = np.flatnonzero(~keep)
+    extra = max(0, cfg.val_database - int(keep.sum()))
+    keep[np.random.default_rng([cfg.seed, 7]).permutation(rest)[:extra]] = True
+    return [t for t, k in zip(db_tok, keep) if k]
+
+
+def validate(model, cache, device, cfg: TrainConfig, workers: int = 0) -> dict:
+    """Recall@1/5/10 (within `pos_radius`) of the validation queries against the database (or
+    the fixed subset `validation_database` picks)."""
     from db.metrics import planar_distances, recall_at
 
-    db_tok, val_tok = cache.tokens("database"), cache.tokens("val")
-    db_desc = encode_tokens(model, cache, db_tok, device, cfg.eval_batch_size, cfg.amp)
-    val_desc = encode_tokens(model, cache, val_tok, device, cfg.eval_batch_size, cfg.amp)
+    db_tok, val_tok = validation_database(cache, cfg), cache.tokens("val")
+    db_desc = encode_tokens(model, cache, db_tok, device, cfg.eval_batch_size, cfg.amp, workers)
+    val_desc = encode_tokens(model, cache, val_tok, device, cfg.eval_batch_size, cfg.amp, workers)
     d2 = ((val_desc[:, None, :] - db_desc[None, :, :]) ** 2).sum(-1)
     ranked = np.argsort(d2, axis=1, kind="stable")[:, :10]
     hits = planar_distances(cache.meta(val_tok)["xy"], cache.meta(db_tok)["xy"], ranked) <= cfg.pos_radius
@@ -260,10 +290,10 @@ def _gather_rows(arr: np.ndarray, ws: int) -> np.ndarray:
     return np.concatenate(parts, 0)
 
 
-def _encode_sharded(model, cache, tokens, device, cfg, ws, rank):
+def _encode_sharded(model, cache, tokens, device, cfg, ws, rank, workers: int = 0):
     n = len(tokens)
     lo, hi = rank * n // ws, (rank + 1) * n // ws
-    return _gather_rows(encode_tokens(model, cache, tokens[lo:hi], device, cfg.eval_batch_size, cfg.amp), ws)
+    return _gather_rows(encode_tokens(model, cache, tokens[lo:hi], device, cfg.eval_batch_size, cfg.amp, workers), ws)
 
 
 def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=None, log=print) -> dict:
@@ -275,12 +305,17 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
 
     import models
     from models.checkpoint import read_checkpoint
-    from models.depth import depth_loss
+    from models.depth import depth_loss, depth_targets
 
     from .cache import SampleCache, check_training_cache
 
-    cache = SampleCache(cache_path)
+    from .cache import Needs
+    from .gradcache import default_chunk, enable_checkpointing, grad_cache_step
+    from .loader import default_workers, iter_batches
+
+    cache = SampleCache(cache_path, keep_decoded=cfg.in_memory)
     check_training_cache(cache)
+    workers = default_workers() if cfg.loader_workers is None else cfg.loader_workers
     if cfg.mining not in ("cached", "inbatch"):
         raise CRPlaceError(f"unknown mining mode {cfg.mining!r}; choose cached or inbatch")
     run = Path(run_dir)
@@ -309,6 +344,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     if tuple(mcfg.image_size) != tuple(cache.image_size):
         raise CRPlaceError(f"{cache_path}: cache images are {cache.image_size[0]}x{cache.image_size[1]} but the model expects {mcfg.image_size[0]}x{mcfg.image_size[1]}; preprocess with --image-size or --set image_size=HxW")
     model.to(device)
+    enable_checkpointing(model, cfg.checkpointing)
     net = model
     if ws > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
@@ -320,6 +356,12 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
 
     idx = TupleIndex.build(cache, cfg)
     use_depth = cfg.depth_loss and cache.has_depth and getattr(model, "has_camera", True)
+    train_needs = Needs.of(model, depth=use_depth)
+    step_samples = cfg.batch_size * (2 + (cfg.negatives if cfg.mining == "cached" else 0))
+    chunk = cfg.chunk or default_chunk(cfg.preset, device, step_samples)
+
+    def depth_term(out, sub):  # (mean depth loss of these samples, their pixels with depth)
+        return depth_loss(out["depth"].float(), sub.depth, mcfg), int((depth_targets(sub.depth, mcfg).amax(-1) > 0).sum())
     if is_main:
         run.mkdir(parents=True, exist_ok=True)
         (run / "config.json").write_text(json.dumps({"train": dataclasses.asdict(cfg), "model": mcfg.to_dict(), "cache": str(cache_path)}, indent=2, default=str))
@@ -333,8 +375,8 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         if cfg.max_queries:
             order = order[: cfg.max_queries]
         if cfg.mining == "cached":
-            db_desc = _encode_sharded(model, cache, idx.database, device, cfg, ws, rank)
-            q_desc = _encode_sharded(model, cache, [idx.queries[i] for i in order], device, cfg, ws, rank)
+            db_desc = _encode_sharded(model, cache, idx.database, device, cfg, ws, rank, workers)
+            q_desc = _encode_sharded(model, cache, [idx.queries[i] for i in order], device, cfg, ws, rank, workers)
             pos_i, neg_i = mine_cached(q_desc, db_desc, [idx.positives[i] for i in order], [idx.near[i] for i in order], cfg.negatives, cfg.negative_pool, rng)
         else:
             pos_i = np.array([rng.choice(idx.positives[i]) for i in order], np.int64)
@@ -347,48 +389,52 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         net.train()
         losses = []
         ctx = progress(n_my, f"epoch {epoch + 1}/{cfg.epochs}") if (progress and is_main) else contextlib.nullcontext()
+
+        def step_tokens(s):
+            sl = slice(s * cfg.batch_size, (s + 1) * cfg.batch_size)
+            toks = [idx.queries[i] for i in order[sl]] + [idx.database[i] for i in pos_i[sl]]
+            return toks + ([idx.database[i] for i in neg_i[sl].reshape(-1)] if neg_i is not None else [])
+
         with ctx as bar:
-            for s in my_steps:
+            for s, batch in zip(my_steps, iter_batches(cache, [step_tokens(s) for s in my_steps], train_needs,
+                                                       workers=workers, device=device)):
                 sl = slice(s * cfg.batch_size, (s + 1) * cfg.batch_size)
                 qs, ps = order[sl], pos_i[sl]
-                toks = [idx.queries[i] for i in qs] + [idx.database[i] for i in ps]
-                if neg_i is not None:
-                    toks += [idx.database[i] for i in neg_i[sl].reshape(-1)]
-                batch = cache.batch(toks, with_depth=use_depth).to(device)
-                with _autocast(device, cfg.amp):
-                    out = net(batch)
-                d = out["descriptor"].float()
                 b = len(qs)
-                q, p = d[:b], d[b:2 * b]
-                if neg_i is not None:
-                    loss = triplet_loss(q, p, d[2 * b:].reshape(b, cfg.negatives, -1), cfg.margin)
-                else:
+
+                def tuple_loss(d):
+                    q, p = d[:b], d[b:2 * b]
+                    if neg_i is not None:
+                        return triplet_loss(q, p, d[2 * b:].reshape(b, cfg.negatives, -1), cfg.margin)
                     qxy = torch.as_tensor(idx.query_xy[qs], dtype=torch.float32, device=device)
                     pxy = torch.as_tensor(idx.database_xy[ps], dtype=torch.float32, device=device)
-                    loss = inbatch_triplet_loss(q, p, qxy, pxy, cfg.negatives, cfg.margin, cfg.neg_radius)
-                if use_depth and out.get("depth") is not None:
-                    loss = loss + depth_loss(out["depth"].float(), batch.depth, mcfg)
+                    return inbatch_triplet_loss(q, p, qxy, pxy, cfg.negatives, cfg.margin, cfg.neg_radius)
+
                 opt.zero_grad(set_to_none=True)
-                loss.backward()
+                loss = grad_cache_step(net, batch, tuple_loss, chunk, device, depth_term if use_depth else None,
+                                       autocast=lambda: _autocast(device, cfg.amp), no_sync=getattr(net, "no_sync", None))
                 opt.step()
-                losses.append(float(loss.detach()))
+                losses.append(loss)
                 if bar is not None:
                     bar.advance(1)
                     bar.update(description=f"epoch {epoch + 1}/{cfg.epochs} loss {np.mean(losses):.4f}")
         sched.step()
         loss_mean = float(np.mean(_gather_rows(np.array(losses, np.float64), ws))) if losses else float("nan")
-        val = None
-        if is_main:
-            val = validate(model, cache, device, cfg)
+        val, t_val = None, time.time()
+        validating = (epoch + 1) % max(1, cfg.val_every) == 0 or epoch + 1 == cfg.epochs
+        if is_main and validating:
+            val = validate(model, cache, device, cfg, workers)
+        t_val = time.time() - t_val
         if ws > 1:
             import torch.distributed as dist
 
             box = [val]
             dist.broadcast_object_list(box, src=0)
             val = box[0]
-        row = {"epoch": epoch + 1, "loss": loss_mean, "lr": opt.param_groups[0]["lr"], **val, "seconds": round(time.time() - t0, 2)}
+        row = {"epoch": epoch + 1, "loss": loss_mean, "lr": opt.param_groups[0]["lr"], **(val or {}),
+               "seconds": round(time.time() - t0, 2), "val_seconds": round(t_val, 2)}
         history.append(row)
-        improved = val["val_r1"] > best["val_r1"]
+        improved = val is not None and val["val_r1"] > best["val_r1"]
         if improved:
             best = {"epoch": epoch + 1, **val}
         if is_main:
@@ -397,7 +443,8 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
             if improved:
                 models.save_checkpoint(run / "best.pt", model, epoch=epoch, val=val, train_config=dataclasses.asdict(cfg))
             _write_metrics(run / "metrics.csv", history)
-            log(f"epoch {epoch + 1}: loss {loss_mean:.4f}  val R@1 {val['val_r1']:.3f}  R@5 {val['val_r5']:.3f}  R@10 {val['val_r10']:.3f}  ({row['seconds']} s)")
+            shown = f"val R@1 {val['val_r1']:.3f}  R@5 {val['val_r5']:.3f}  R@10 {val['val_r10']:.3f}" if val else "no validation"
+            log(f"epoch {epoch + 1}: loss {loss_mean:.4f}  {shown}  ({row['seconds']} s, validation {row['val_seconds']} s)")
     if ws > 1:
         import torch.distributed as dist
 
@@ -406,7 +453,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
 
 
 def _write_metrics(path: Path, history: list[dict]) -> None:
-    cols = ["epoch", "loss", "lr", "val_r1", "val_r5", "val_r10", "seconds"]
+    cols = ["epoch", "loss", "lr", "val_r1", "val_r5", "val_r10", "seconds", "val_seconds"]
     tmp = path.with_suffix(".csv.partial")
     with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)

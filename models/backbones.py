@@ -1,11 +1,19 @@
 """Image backbones of the camera stream, built from torchvision (`weights=None`).
 
+Pretrained weights: `backbone_weights="imagenet"` takes torchvision's ImageNet weights of the
+backbone (`IMAGENET_WEIGHTS`) through torchvision's weights API, cached as torchvision caches
+them (`$TORCH_HOME/hub/checkpoints/<file of the URL>`, TORCH_HOME default ~/.cache/torch); they
+are downloaded once when missing. Offline without the file: a one-line error naming the file and
+the URL to fetch it from. Any other value is a path to a torchvision state-dict file.
+
 Each backbone returns the feature maps at strides 8, 16 and 32 (NCHW) that the FPN fuses:
 ResNet layers 2-4, Swin-T stages 2-4 (the stride-32 stage through torchvision's final norm).
 The modules keep torchvision's attribute names, so a torchvision state dict of the same
 architecture loads as is (its classification head is ignored): `load_backbone_weights`.
 """
 from __future__ import annotations
+
+import os
 
 import torch
 import torchvision
@@ -15,6 +23,9 @@ from .errors import ModelError
 
 # Output channels at strides 8 / 16 / 32.
 CHANNELS = {"resnet18": (128, 256, 512), "resnet50": (512, 1024, 2048), "swin_t": (192, 384, 768)}
+# torchvision's ImageNet weights for `backbone_weights="imagenet"` (torchvision.models.get_weight names).
+IMAGENET_WEIGHTS = {"resnet18": "ResNet18_Weights.IMAGENET1K_V1", "resnet50": "ResNet50_Weights.IMAGENET1K_V1",
+                    "swin_t": "Swin_T_Weights.IMAGENET1K_V1"}
 # torchvision keys we do not use (the classifier).
 _IGNORED_PREFIXES = ("fc.", "head.")
 
@@ -66,8 +77,28 @@ def build_backbone(name: str, weights: str | None = None) -> nn.Module:
     else:
         raise ModelError(f"unknown backbone {name!r}; choose one of {', '.join(CHANNELS)}")
     if weights:
-        load_backbone_weights(net, weights, name)
+        load_backbone_weights(net, imagenet_weights_file(name) if weights == "imagenet" else weights, name)
     return net
+
+
+def imagenet_weights_path(name: str) -> tuple[str, str]:
+    """(cache file, URL) of torchvision's ImageNet weights for backbone `name`."""
+    url = torchvision.models.get_weight(IMAGENET_WEIGHTS[name]).url
+    return os.path.join(torch.hub.get_dir(), "checkpoints", os.path.basename(url)), url
+
+
+def imagenet_weights_file(name: str) -> str:
+    """The cached ImageNet weights file of `name`, fetched through torchvision's weights API
+    (`Weights.get_state_dict`, into the TORCH_HOME cache) when missing."""
+    path, url = imagenet_weights_path(name)
+    if not os.path.exists(path):
+        try:
+            torchvision.models.get_weight(IMAGENET_WEIGHTS[name]).get_state_dict(progress=False)
+        except Exception as e:  # offline, proxy, HTTP error, disk full
+            reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+            raise ModelError(f"{path}: ImageNet weights for {name} are not cached and could not be downloaded "
+                             f"({reason}); fetch {url} to that path (or set TORCH_HOME)") from None
+    return path
 
 
 def load_backbone_weights(net: nn.Module, path: str, name: str = "backbone") -> None:

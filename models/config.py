@@ -26,7 +26,7 @@ class ModelConfig:
     image_size: tuple = (256, 704)          # model input H, W
     cameras: int = 6
     backbone: str = "swin_t"
-    backbone_weights: str | None = None     # path to a torchvision state-dict file the user has
+    backbone_weights: str | None = None     # "imagenet" (torchvision's, TORCH_HOME cache) or a state-dict path
     fpn_channels: int = 256
     feature_stride: int = 8                 # FPN output stride
     dbound: tuple = (1.0, 60.0, 0.5)        # depth bins [lo, hi) step -> D = 118

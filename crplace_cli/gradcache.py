@@ -1,0 +1,191 @@
+"""Bounded training memory: gradient caching for the triplet loss, activation checkpointing.
+
+GradCache (Gao et al., 2021), for a loss that couples the samples of a step (a query, its positive
+and its k negatives): one step of the paper's recipe is 4 x (1 + 1 + 10) = 48 samples, far more
+activations than a GPU holds at once. `grad_cache_step` instead
+  1. encodes every sample of the step in chunks without a graph (descriptors only),
+  2. takes the loss and its gradient with respect to those descriptors,
+  3. re-encodes chunk by chunk with a graph and backpropagates the cached descriptor gradients
+     (plus any per-sample loss, such as the depth loss, of that chunk),
+so activation memory is that of one chunk. The parameter gradients equal the unchunked step's
+exactly when no layer mixes samples: BatchNorm in training mode normalises each chunk by the
+chunk's own statistics (as with a smaller batch), so a chunked step then differs slightly from an
+unchunked one; BatchNorm running statistics are updated once per chunk (phase 1 does not move
+them). Randomness in the forward (none in these models) would have to be replayed per chunk.
+
+Activation checkpointing (`enable_checkpointing`): the image backbone (and with "all" the FPN neck
+and every BSF block) keeps only its inputs and recomputes its activations in the backward
+(torch.utils.checkpoint); the recomputation does not update BatchNorm running statistics a
+second time. Gradients are unchanged.
+"""
+from __future__ import annotations
+
+import contextlib
+import functools
+
+import torch
+from torch.utils.checkpoint import checkpoint
+
+CHECKPOINTING = ("backbone", "all")
+
+
+def default_chunk(preset: str, device, samples_per_step: int) -> int:
+    """`--chunk` when not given. The paper preset: 12 samples on a device with >= 80 GB, scaled
+    down with the device's memory (CUDA), 12 on CPU; the small and tiny presets: the whole step."""
+    if preset != "paper":
+        return samples_per_step
+    if torch.device(device).type == "cuda":
+        gb = torch.cuda.get_device_properties(torch.device(device)).total_memory / 2**30
+        return max(1, min(samples_per_step, int(12 * gb / 80)))
+    return min(samples_per_step, 12)
+
+
+def take(batch, lo: int, hi: int):
+    """Samples lo..hi-1 of a `models.batch.Batch` (radar and dynamic points re-indexed from 0)."""
+    from models.batch import Batch
+
+    def points(pts, idx):
+        keep = (idx >= lo) & (idx < hi)
+        return pts[keep], idx[keep] - lo
+
+    rp, rb = points(batch.radar_points, batch.radar_batch)
+    dp, db = points(batch.dynamic_points, batch.dynamic_batch)
+    return Batch(images=batch.images[lo:hi], intrinsics=batch.intrinsics[lo:hi], cam2lidar=batch.cam2lidar[lo:hi],
+                 img_aug=batch.img_aug[lo:hi], radar_points=rp, radar_batch=rb, dynamic_points=dp, dynamic_batch=db,
+                 depth=None if batch.depth is None else batch.depth[lo:hi])
+
+
+def _bn_buffers(net):
+    return [(m, m.running_mean.clone(), m.running_var.clone(), m.num_batches_tracked.clone())
+            for m in net.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and m.track_running_stats
+            and m.running_mean is not None]
+
+
+def _restore(saved) -> None:
+    for m, mean, var, n in saved:
+        m.running_mean.copy_(mean)
+        m.running_var.copy_(var)
+        m.num_batches_tracked.copy_(n)
+
+
+def grad_cache_step(net, batch, loss_fn, chunk: int, device, sample_loss=None, autocast=contextlib.nullcontext,
+                    no_sync=None) -> float:
+    """One step's backward with memory bounded by `chunk` samples; returns the loss value.
+
+    `batch` holds every sample of the step (on any device; chunks are moved to `device`).
+    `loss_fn(descriptors [N, D] float32) -> scalar` is the loss coupling the samples.
+    `sample_loss(out, sub_batch) -> (mean, weight)` is an optional per-sample loss averaged with
+    weights (the depth loss: its mean over the chunk's pixels with depth, and their count); the
+    step's value is sum(mean * weight) / sum(weight), as one unchunked call would give.
+    `no_sync` (DDP's `net.no_sync`) defers the gradient all-reduce to the last chunk.
+    With `chunk >= N` this is one ordinary forward and backward."""
+    n = batch.batch_size
+    if chunk >= n:
+        b = batch.to(device)
+        with autocast():
+            out = net(b)
+        loss = loss_fn(out["descriptor"].float())
+        if sample_loss is not None:
+            loss = loss + sample_loss(out, b)[0]
+        loss.backward()
+        return float(loss.detach())
+    bounds = [(lo, min(lo + chunk, n)) for lo in range(0, n, chunk)]
+    saved = _bn_buffers(net)
+    descs, weights, extra = [], [], 0.0
+    with torch.no_grad():  # phase 1: descriptors of every sample, no graph
+        for lo, hi in bounds:
+            sub = take(batch, lo, hi).to(device)
+            with autocast():
+                out = net(sub)
+            descs.append(out["descriptor"].float())
+            if sample_loss is not None:
+                m, w = sample_loss(out, sub)
+                weights.append(float(w))
+                extra += float(m) * float(w)
+    _restore(saved)  # only phase 3 moves the BatchNorm running statistics
+    d = torch.cat(descs).requires_grad_(True)  # phase 2: loss and d loss / d descriptors
+    loss = loss_fn(d)
+    loss.backward()
+    grad = d.grad
+    total_w = max(sum(weights), 1e-12) if weights else 1.0
+    for i, (lo, hi) in enumerate(bounds):  # phase 3: re-encode with a graph, push the cached gradients
+        ctx = no_sync() if (no_sync is not None and i < len(bounds) - 1) else contextlib.nullcontext()
+        with ctx:
+            sub = take(batch, lo, hi).to(device)
+            with autocast():
+                out = net(sub)
+            surrogate = (out["descriptor"].float() * grad[lo:hi]).sum()
+            if sample_loss is not None:
+                m, w = sample_loss(out, sub)
+                surrogate = surrogate + m * (float(w) / total_w)
+            surrogate.backward()
+    return float(loss.detach()) + (extra / total_w if weights else 0.0)
+
+
+# ------------------------------------------------------------------------------------------ checkpointing
+
+
+@contextlib.contextmanager
+def _frozen_bn(module):
+    """BatchNorm of `module` keeps its running statistics (momentum 0) inside the block."""
+    bns = [m for m in module.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    saved = [m.momentum for m in bns]
+    counts = [None if m.num_batches_tracked is None else m.num_batches_tracked.clone() for m in bns]
+    for m in bns:
+        m.momentum = 0.0
+    try:
+        yield
+    finally:
+        for m, mom, c in zip(bns, saved, counts):
+            m.momentum = mom
+            if c is not None:
+                m.num_batches_tracked.copy_(c)
+
+
+def _checkpointed(module, forward, *args):
+    if not (torch.is_grad_enabled() and module.training):
+        return forward(*args)
+    calls = [0]
+
+    def run(*a):
+        calls[0] += 1
+        if calls[0] == 1:
+            return forward(*a)
+        with _frozen_bn(module):  # the recomputation in the backward
+            return forward(*a)
+
+    return checkpoint(run, *args, use_reentrant=False)
+
+
+def _wrap(module) -> None:
+    if getattr(module, "_crplace_checkpointed", False):
+        return
+    module.forward = functools.partial(_checkpointed, module, module.forward)
+    module._crplace_checkpointed = True
+
+
+def enable_checkpointing(model, which: str | None) -> list[str]:
+    """Recompute activations in the backward for the image backbone ("backbone") or the
+    backbone, FPN neck and BSF blocks ("all"); returns the wrapped modules' names. The state
+    dict and the forward's results are unchanged."""
+    if not which:
+        return []
+    if which not in CHECKPOINTING:
+        raise ValueError(f"checkpointing {which!r}: choose {' or '.join(CHECKPOINTING)}")
+    targets = {}
+    cam, front, bsf = getattr(model, "camera", None), getattr(model, "front", None), getattr(model, "bsf", None)
+    if cam is not None:
+        targets["camera.backbone"] = cam.backbone
+        if which == "all":
+            targets["camera.fpn"] = cam.fpn
+    if front is not None:
+        targets["front.backbone"] = front.backbone
+    if which == "all" and bsf is not None:
+        for i, blk in enumerate(bsf.blocks):
+            targets[f"bsf.blocks.{i}"] = blk
+    names = []
+    for name, mod in targets.items():
+        if mod is not None:
+            _wrap(mod)
+            names.append(name)
+    return names

@@ -1,0 +1,121 @@
+"""GradCache and activation checkpointing (crplace_cli/gradcache.py): same gradients as the plain
+step, BatchNorm running statistics moved once."""
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+import models
+from crplace_cli.gradcache import default_chunk, enable_checkpointing, grad_cache_step, take
+from crplace_cli.train import triplet_loss
+from models.depth import depth_loss, depth_targets
+
+B = 1  # tuples: 1 query, 1 positive, 2 negatives = 4 samples
+K = 2
+
+
+def _net(variant="crplace", seed=0):
+    torch.manual_seed(seed)
+    return models.build_model(variant, preset="tiny")
+
+
+def _loss(d):
+    return triplet_loss(d[:B], d[B:2 * B], d[2 * B:].reshape(B, K, -1), margin=2.0)  # every term active
+
+
+def _depth_term(cfg):
+    def term(out, sub):
+        return depth_loss(out["depth"].float(), sub.depth, cfg), int((depth_targets(sub.depth, cfg).amax(-1) > 0).sum())
+    return term
+
+
+def _grads(net):
+    return {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}
+
+
+def assert_grads_close(g, g_ref, rel=2e-5):
+    """Equal up to float32 summation order: max |diff| <= rel x max |reference| per tensor."""
+    assert set(g) == set(g_ref)
+    for n in g_ref:
+        err, scale = float((g[n] - g_ref[n]).abs().max()), float(g_ref[n].abs().max())
+        assert err <= rel * scale + 1e-9, f"{n}: max diff {err:.3g} vs max {scale:.3g}"
+
+
+def _bn_state(net):
+    return {n: b.clone() for n, b in net.named_buffers() if "running" in n or "num_batches" in n}
+
+
+def _freeze_bn(net):
+    """BatchNorm on running statistics; the radar stream's pillar BatchNorm follows its module's mode."""
+    for m in net.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.eval()
+    net.radar.eval()
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return models.example_batch("tiny", batch_size=B * (2 + K), seed=1)
+
+
+@pytest.mark.parametrize("chunk", [1, 3])
+def test_chunked_gradients_equal_unchunked_with_frozen_bn(batch, chunk):
+    ref = _net().train()
+    _freeze_bn(ref)
+    net = copy.deepcopy(ref)
+    term = _depth_term(ref.config)
+    loss_ref = grad_cache_step(ref, batch, _loss, batch.batch_size, "cpu", term)
+    loss = grad_cache_step(net, batch, _loss, chunk, "cpu", term)
+    g_ref, g = _grads(ref), _grads(net)
+    assert set(g) == set(g_ref) and len(g) > 20
+    assert sum(float(v.abs().sum()) for v in g_ref.values()) > 0
+    assert loss == pytest.approx(loss_ref, rel=1e-5)
+    assert_grads_close(g, g_ref)
+
+
+def test_chunked_step_moves_bn_statistics_once_per_chunk(batch):
+    """Phase 1 (no graph) must not move BatchNorm statistics: after a chunked step they equal
+    those of one plain training forward per chunk."""
+    net = _net().train()
+    ref = copy.deepcopy(net)
+    grad_cache_step(net, batch, _loss, 2, "cpu")
+    with torch.no_grad():
+        for lo in (0, 2):
+            ref(take(batch, lo, lo + 2))
+    got, want = _bn_state(net), _bn_state(ref)
+    assert got.keys() == want.keys() and got
+    for n in want:
+        torch.testing.assert_close(got[n], want[n], rtol=0, atol=0, msg=n)
+
+
+def test_take_gives_the_samples_of_the_full_batch(batch):
+    net = _net().eval()
+    with torch.no_grad():
+        full = net(batch)["descriptor"]
+        part = net(take(batch, 1, 3))["descriptor"]
+    torch.testing.assert_close(part, full[1:3], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("which", ["backbone", "all"])
+def test_checkpointing_gives_the_same_gradients_and_bn_statistics(batch, which):
+    ref = _net().train()
+    net = copy.deepcopy(ref)
+    names = enable_checkpointing(net, which)
+    assert "camera.backbone" in names and (which == "backbone") == ("bsf.blocks.0" not in names)
+    term = _depth_term(ref.config)
+    for m in (ref, net):
+        grad_cache_step(m, batch, _loss, batch.batch_size, "cpu", term)
+    g_ref, g = _grads(ref), _grads(net)
+    assert_grads_close(g, g_ref)
+    s_ref, s = _bn_state(ref), _bn_state(net)
+    for n in s_ref:  # the recomputation in the backward does not update the statistics again
+        torch.testing.assert_close(s[n], s_ref[n], rtol=0, atol=0, msg=n)
+    assert ref.state_dict().keys() == net.state_dict().keys()
+
+
+def test_default_chunk():
+    assert default_chunk("paper", "cpu", 48) == 12
+    assert default_chunk("paper", "cpu", 8) == 8
+    assert default_chunk("small", "cpu", 48) == 48
