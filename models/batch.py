@@ -30,6 +30,11 @@ class Batch:
     dynamic_points: [Q, 2] x, y of the dynamic radar points (they feed BAMG only).
     dynamic_batch:  [Q] long.
     depth:          optional [B, N, H, W] sparse LiDAR depth (metres) at model resolution, 0 = none.
+    history_points: optional [S, 8] static radar points of the `history_steps` previous key frames
+                    of each sample (each in its own frame's LiDAR coordinates), for sequence models
+                    (AutoPlace's LSTM; filled by crplace_cli/sequence.py).
+    history_index:  [S] long, b * history_steps + j: sample b's j-th previous frame, oldest first.
+    history_steps:  previous frames per sample (0 = no history).
     """
 
     images: torch.Tensor
@@ -41,6 +46,9 @@ class Batch:
     dynamic_points: torch.Tensor
     dynamic_batch: torch.Tensor
     depth: torch.Tensor | None = None
+    history_points: torch.Tensor | None = None
+    history_index: torch.Tensor | None = None
+    history_steps: int = 0
 
     @property
     def batch_size(self) -> int:

@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 from .errors import ModelError
 from .grid import BEVGrid
 
-VARIANTS = ("crplace", "crplace-no-bamg", "bamg-convfuser", "bevfusion-cr", "bevfusion-c", "bevfusion-r", "netvlad-front")
+VARIANTS = ("crplace", "crplace-no-bamg", "bamg-convfuser", "bevfusion-cr", "bevfusion-c", "bevfusion-r", "netvlad-front",
+            "autoplace", "vdisco")
 AGGREGATORS = ("dft", "gem", "netvlad")
 BACKBONES = ("swin_t", "resnet18", "resnet50")
 
@@ -52,6 +53,18 @@ class ModelConfig:
     dft_crop: int = 16                      # 16 x 16 -> 256-d
     gem_p: float = 3.0
     netvlad_clusters: int = 64
+    # --- AutoPlace (variant autoplace, models/autoplace.py) ---
+    radar_image_range: float = 100.0        # radar BEV image covers +-100 m ...
+    radar_image_cell: float = 1.0           # ... at 1 m/pixel (200 x 200)
+    radar_image_value: str = "rcs"          # "rcs" (normalised to [0, 1]) or "occupancy"
+    vgg_channels: tuple = (64, 128, 256, 256)
+    sequence_length: int = 3                # frames the LSTM sees (1 = no temporal encoder)
+    lstm_hidden: int = 9216                 # = descriptor size with the LSTM
+    # --- vDiSCO (variant vdisco, models/bev_former.py) ---
+    former_layers: int = 6
+    former_heights: tuple = (-4.5, -2.17, 0.17, 2.5)  # pillar anchor heights (m, LiDAR z; BEVFormer's)
+    former_points: int = 2                  # sampling points per anchor, head and camera
+    former_ffn: int = 1024
     extra: dict = field(default_factory=dict)
 
     @property
@@ -83,6 +96,9 @@ class ModelConfig:
             raise ModelError("half_range / camera_bev_cell must give a whole grid divisible by bev_downsample")
         if self.bev_channels % self.attn_heads:
             raise ModelError(f"bev_channels {self.bev_channels} must be divisible by attn_heads {self.attn_heads}")
+        from .autoplace import validate_autoplace
+
+        validate_autoplace(self)
         return self
 
     def to_dict(self) -> dict:
@@ -98,7 +114,7 @@ class ModelConfig:
         if unknown:
             raise ModelError(f"unknown config keys: {', '.join(sorted(unknown))}")
         d = dict(d)
-        for k in ("image_size", "dbound"):
+        for k in ("image_size", "dbound", "vgg_channels", "former_heights"):
             if k in d:
                 d[k] = tuple(d[k])
         return cls(**d)
@@ -115,6 +131,7 @@ PRESETS: dict[str, ModelConfig] = {
         context_channels=32, camera_bev_cell=0.8, bev_downsample=2, bev_channels=32,
         pillar_channels=32, bsf_blocks=2, attn_heads=4, attn_points=4, polar_rings=24, polar_sectors=60,
         dft_crop=16, netvlad_clusters=16,
+        vgg_channels=(16, 32, 64, 64), lstm_hidden=256, former_layers=2, former_ffn=128,
     ),
     # Unit tests: 16x16 fused grid, 8 channels, one block.
     "tiny": ModelConfig(
@@ -122,6 +139,8 @@ PRESETS: dict[str, ModelConfig] = {
         context_channels=8, camera_bev_cell=3.2, bev_downsample=2, bev_channels=8,
         pillar_channels=8, bsf_blocks=1, attn_heads=2, attn_points=2, polar_rings=8, polar_sectors=24,
         dft_crop=8, netvlad_clusters=4,
+        radar_image_cell=2.0, vgg_channels=(4, 8, 8, 8), sequence_length=2, lstm_hidden=16,
+        former_layers=1, former_heights=(-1.0, 1.0), former_ffn=16,
     ),
 }
 

@@ -9,11 +9,14 @@
 | bevfusion-c      | yes    | no    | no   | camera BEV                     |
 | bevfusion-r      | no     | yes   | no   | radar BEV                      |
 | netvlad-front    | front camera backbone features + NetVLAD, no BEV               |
+| autoplace        | no     | radar image + VGG + LSTM (models/autoplace.py), no BEV |
+| vdisco           | BEVFormer spatial cross-attention (models/bev_former.py), no radar; DFT head |
 
 `forward(batch)` returns a dict: `descriptor` [B, D] (L2-normalised), `yaw_signature`
-[B, rings, S] (None for netvlad-front, which has no BEV), `depth` (depth logits [B*N, D, h, w],
-None without a camera BEV stream), `mask` ([B, 1, G, G] background mask, None without BAMG) and
-`bev` (the fused BEV [B, C, G, G], None for netvlad-front).
+[B, rings, S] (None for netvlad-front and autoplace, which have no BEV of the grid), `depth`
+(depth logits [B*N, D, h, w], None without an LSS camera stream), `mask` ([B, 1, G, G]
+background mask, None without BAMG) and `bev` (the fused BEV [B, C, G, G], None for
+netvlad-front and autoplace).
 """
 from __future__ import annotations
 
@@ -59,6 +62,16 @@ class CRPlaceNet(nn.Module):
         v = cfg.variant
         self.has_camera = v in USES_CAMERA          # camera BEV stream (depth logits, depth loss)
         self.front = FrontCameraNetVLAD(cfg) if v == "netvlad-front" else None
+        self.autoplace = None
+        if v == "autoplace":
+            from .autoplace import AutoPlace
+
+            self.autoplace = AutoPlace(cfg)
+        self.former = None
+        if v == "vdisco":
+            from .bev_former import BEVFormerStream
+
+            self.former = BEVFormerStream(cfg)
         if self.has_camera:
             from .camera import CameraStream
 
@@ -69,10 +82,12 @@ class CRPlaceNet(nn.Module):
         self.bamg = BAMG(cfg) if v in USES_BAMG else None
         self.bsf = BSF(cfg) if v in USES_BSF else None
         self.fuser = ConvFuser(2 * cfg.bev_channels, cfg.bev_channels) if v in USES_CONVFUSER else None
-        self.head = build_head(cfg) if self.front is None else None
+        self.head = build_head(cfg) if self.front is None and self.autoplace is None else None
 
     @property
     def descriptor_dim(self) -> int:
+        if self.autoplace is not None:
+            return self.autoplace.dim
         return self.front.head.dim if self.front is not None else self.head.dim
 
     # -- stages (kept separate for benchmarks) -----------------------------------------------
@@ -94,7 +109,11 @@ class CRPlaceNet(nn.Module):
     def forward(self, batch: Batch) -> dict:
         if self.front is not None:
             return {"descriptor": self.front(batch.images), "yaw_signature": None, "depth": None, "mask": None, "bev": None}
+        if self.autoplace is not None:
+            return {"descriptor": self.autoplace(batch), "yaw_signature": None, "depth": None, "mask": None, "bev": None}
         cam = depth = radar = mask = None
+        if self.former is not None:
+            cam = self.former(batch)
         if self.camera is not None:
             out = self.camera(batch)
             cam, depth = out["bev"], out["depth"]
