@@ -18,6 +18,26 @@ from .evaluate import evaluate_files, query_files
 INDEX_HELP = "Index: flat (exact L2, default), hnsw, ivfpq, or any FAISS factory string (e.g. 'IVF1024,Flat')."
 
 
+def rerank_options(f):
+    """--rerank / --rerank-k / --rerank-alpha of query and eval (db/rerank.py)."""
+    f = click.option("--rerank-alpha", type=float, default=0.5, show_default=True,
+                     help="RCSHR weight: score = A * KL(RCS histograms) + (1 - A) * descriptor distance.")(f)
+    f = click.option("--rerank-k", type=int, default=20, show_default=True, help="Candidates per query the re-ranker re-sorts.")(f)
+    return click.option("--rerank", type=click.Choice(["none", "rcshr"]), default="none", show_default=True,
+                        help="Query-time re-ranking: rcshr = AutoPlace's RCS-histogram re-ranking (files need RCS histograms).")(f)
+
+
+def parse_rerank(name: str, k: int, alpha: float):
+    """(name, K, alpha) for evaluate.py, or None; bad K / alpha are one-line errors."""
+    if name == "none":
+        return None
+    if k < 1:
+        raise CRPlaceError(f"--rerank-k must be >= 1, got {k}")
+    if not 0.0 <= alpha <= 1.0:
+        raise CRPlaceError(f"--rerank-alpha must be in [0, 1], got {alpha}")
+    return name, k, alpha
+
+
 
 
 
@@ -132,7 +152,8 @@ A rerun of an interrupted build resumes it (OUT.partial).""")
 Examples:
   crplace query map.h5 queries.h5 --top-k 5
   crplace query map.h5 cache --set test --json | jq -c '.matches[0]'
-  crplace query map.h5 queries.h5 -o results.jsonl     # or results.csv""")
+  crplace query map.h5 queries.h5 -o results.jsonl     # or results.csv
+  crplace query map.h5 queries.h5 --rerank rcshr --rerank-k 20 --rerank-alpha 0.5""")
     @click.argument("map_path", metavar="MAP.h5", type=click.Path(dir_okay=False))
     @click.argument("input_path", metavar="INPUT")
     @click.option("--set", "set_name", default="test", show_default=True, help="Split set when INPUT is a cache or dataroot.")
@@ -146,14 +167,15 @@ Examples:
     @click.option("--batch-size", type=int, default=8, show_default=True)
     @click.option("--threads", type=int, default=None, help="CPU threads for torch and FAISS.")
     @click.option("--allow-mismatch", is_flag=True, help="Query even if map and queries come from different models.")
+    @rerank_options
     def query(map_path, input_path, set_name, top_k, as_json, out, checkpoint, version, scenes, device, batch_size,
-              threads, allow_mismatch):
+              threads, allow_mismatch, rerank, rerank_k, rerank_alpha):
         check_counts(batch_size=batch_size, threads=threads)
         if out:
             check_writable(out, "results")
         recs = query_files(map_path, input_path, top_k, set_name=set_name, checkpoint=checkpoint, version=version,
                            scenes=scenes, device=device, batch_size=batch_size, threads=threads,
-                           allow_mismatch=allow_mismatch)
+                           allow_mismatch=allow_mismatch, rerank=parse_rerank(rerank, rerank_k, rerank_alpha))
         if out:
             _write_results(out, recs)
             info(f"wrote {out}: {len(recs)} queries x top-{len(recs[0]['matches']) if recs else 0}")
@@ -168,7 +190,8 @@ Examples:
 Examples:
   crplace eval map.h5 queries.h5
   crplace eval map.h5 queries.h5 --by-condition --pr-curve pr.png --pr-csv pr.csv
-  crplace eval map.h5 queries.h5 --json | jq '.recall["1"]'""")
+  crplace eval map.h5 queries.h5 --json | jq '.recall["1"]'
+  crplace eval map.h5 queries.h5 --rerank rcshr --rerank-k 20 --rerank-alpha 0.5""")
     @click.argument("map_path", metavar="MAP.h5", type=click.Path(dir_okay=False))
     @click.argument("queries_path", metavar="QUERIES")
     @click.option("--radius", type=float, default=9.0, show_default=True, help="A match is correct within this many metres (<=).")
@@ -182,16 +205,18 @@ Examples:
     @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
     @click.option("--threads", type=int, default=None, help="CPU threads for torch and FAISS.")
     @click.option("--allow-mismatch", is_flag=True, help="Evaluate even if map and queries come from different models.")
+    @rerank_options
     def eval_cmd(map_path, queries_path, radius, recall_at, by_condition, pr_png, pr_csv, as_json, set_name,
-                 checkpoint, device, threads, allow_mismatch):
+                 checkpoint, device, threads, allow_mismatch, rerank, rerank_k, rerank_alpha):
         ns = parse_recall_at(recall_at)
+        rr = parse_rerank(rerank, rerank_k, rerank_alpha)
         check_counts(threads=threads)
         for p, what in ((pr_png, "PR plot"), (pr_csv, "PR points")):
             if p:
                 check_writable(p, what)
         out = evaluate_files(map_path, queries_path, radius, ns, by_condition=by_condition, pr_png=pr_png, pr_csv=pr_csv,
                              set_name=set_name, checkpoint=checkpoint, device=device, threads=threads,
-                             allow_mismatch=allow_mismatch)
+                             allow_mismatch=allow_mismatch, rerank=rr)
         model = out.pop("model")
         if as_json:
             emit_json(out)

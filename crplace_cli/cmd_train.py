@@ -51,7 +51,7 @@ def register_train(group) -> None:
              epilog=TRAIN_EPILOG)
     @click.argument("cache", type=click.Path())
     @click.option("-o", "--output", "run_dir", required=True, type=click.Path(file_okay=False), help="Run directory.")
-    @click.option("--model", default="crplace", show_default=True, help="Variant: crplace, crplace-no-bamg, bamg-convfuser, bevfusion-cr, bevfusion-c, bevfusion-r, netvlad-front.")
+    @click.option("--model", default="crplace", show_default=True, help="Variant: crplace, crplace-no-bamg, bamg-convfuser, bevfusion-cr, bevfusion-c, bevfusion-r, netvlad-front, autoplace (radar, AutoPlace), vdisco (camera, vDiSCO).")
     @click.option("--preset", default="small", show_default=True, type=click.Choice(["paper", "small", "tiny"]), help="Model size preset.")
     @click.option("--aggregator", default=None, type=click.Choice(["dft", "gem", "netvlad"]), help="Descriptor head (default: the variant's).")
     @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Override a model config field (repeatable), e.g. --set bsf_blocks=1.")

@@ -64,6 +64,23 @@ def encode_batch(model, batch, device):
     return d, (None if y is None else y.float().cpu().numpy())
 
 
+def rcs_histograms(batch) -> np.ndarray:
+    """[B, RCS_BINS] histogram of each sample's static-point RCS (db/rerank.py), for RCSHR re-ranking."""
+    from db.rerank import rcs_histogram
+    from models.autoplace import RCS_COLUMN
+
+    rcs, owner = batch.radar_points[:, RCS_COLUMN].numpy(), batch.radar_batch.numpy()
+    return np.stack([rcs_histogram(rcs[owner == b]) for b in range(batch.batch_size)])
+
+
+def _encode(model, cache, tokens, device):
+    """(descriptors, yaw signatures or None, RCS histograms) of `tokens`."""
+    from .sequence import model_batch
+
+    batch = model_batch(cache, tokens, model.config)
+    return (*encode_batch(model, batch, device), rcs_histograms(batch))
+
+
 def _partial_layout(out: str, sha: str):
     """(dim, yaw shape) of an existing `<out>.partial` of the same checkpoint, or None."""
     from db.store import partial_path
@@ -104,22 +121,24 @@ def encode_tokens_to_file(model, sha: str, checkpoint: str, cache, tokens: list,
     if layout is None:
         # the first batch tells the descriptor dim and the yaw-signature shape
         first = tokens[:batch_size]
-        pending = (first, *encode_batch(model, cache.batch(first), device))
+        pending = (first, *_encode(model, cache, first, device))
         layout = (pending[1].shape[1], None if pending[2] is None else tuple(pending[2].shape[1:]))
     from db.index import check_factory
 
     check_factory(index, len(tokens), layout[0])
-    with DescriptorWriter(out, layout[0], attrs, yaw_shape=layout[1]) as w:
+    from db.rerank import RCS_BINS
+
+    with DescriptorWriter(out, layout[0], attrs, yaw_shape=layout[1], rcs_bins=RCS_BINS) as w:
         if w.resumed:
             info(f"resuming {w.partial}: {w.resumed} of {len(tokens)} samples already encoded")
         todo = [t for t in tokens if t not in w.written]
 
-        def put(toks, d, y):
+        def put(toks, d, y, rcs):
             r = np.array([row[t] for t in toks])
             if d.shape[1] != w.dim:
                 raise CRPlaceError(f"{checkpoint}: model gives {d.shape[1]}-d descriptors, {w.partial} holds {w.dim}-d")
             w.append(d, toks, meta["poses"][r], meta["timestamps"][r], [meta["scene_names"][i] for i in r],
-                     meta["conditions"][r], y if "yaw_signatures" in w._f else None)
+                     meta["conditions"][r], y if "yaw_signatures" in w._f else None, rcs)
 
         with progress(len(todo), f"encode {os.path.basename(out)}") as bar:
             if pending is not None:  # a fresh file: the first batch is already encoded
@@ -128,7 +147,7 @@ def encode_tokens_to_file(model, sha: str, checkpoint: str, cache, tokens: list,
                 todo = [t for t in todo if t not in w.written]
             for s in range(0, len(todo), batch_size):
                 toks = todo[s:s + batch_size]
-                put(toks, *encode_batch(model, cache.batch(toks), device))
+                put(toks, *_encode(model, cache, toks, device))
                 bar.advance(len(toks))
         return w.finish(before_rename=index_for_build(index, threads))
 

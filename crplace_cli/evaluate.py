@@ -103,6 +103,26 @@ def _clamp_k(k: int, n: int, map_path: str) -> int:
     return k
 
 
+def _search_k(k: int, rerank, n: int) -> int:
+    """Candidates to search: enough for the re-ranker's top-K too (at most the map's n)."""
+    return k if rerank is None or rerank[0] == "none" else min(n, max(k, int(rerank[1])))
+
+
+def _reranker(rerank, m_path: str, q, f, k_out: int):
+    """The `retrieve(rerank=...)` callable of `rerank` = (name, K, alpha) or None, reading map rows
+    from `f`; it keeps the first `k_out` ranks."""
+    if rerank is None or rerank[0] == "none":
+        return None
+    from db.rerank import rerank_rcshr
+
+    name, k, alpha = rerank
+    if "rcs_histograms" not in f:
+        raise CRPlaceError(f"{m_path}: has no RCS histograms (rcs_histograms); rebuild it with build-db to re-rank with {name}")
+    if q.rcs_histograms is None:
+        raise CRPlaceError(f"{q.path}: has no RCS histograms (rcs_histograms); rebuild it with build-db to re-rank with {name}")
+    return lambda dist, idx: tuple(a[:, :k_out] for a in rerank_rcshr(q.rcs_histograms, f["rcs_histograms"], dist, idx, k, alpha))
+
+
 def _load_queries(input_path, set_name, checkpoint, map_attrs, *, yaw: bool, **encode_kw):
     from db.store import load
 
@@ -116,7 +136,7 @@ def _load_queries(input_path, set_name, checkpoint, map_attrs, *, yaw: bool, **e
 
 def query_files(map_path: str, input_path: str, top_k: int = 10, *, set_name: str = "test", checkpoint=None,
                 version=None, scenes=(), device: str = "auto", batch_size: int = 8, threads=None,
-                allow_mismatch: bool = False) -> list[dict]:
+                allow_mismatch: bool = False, rerank=None) -> list[dict]:
     """Top-k matches of every query as records (see `db.retrieval.matches_to_records`)."""
     from db.retrieval import is_approximate, matches_to_records, retrieve
 
@@ -127,19 +147,20 @@ def query_files(map_path: str, input_path: str, top_k: int = 10, *, set_name: st
     k = _clamp_k(top_k, len(m), map_path)
     qyaw = q.yaw_signatures
     approx = is_approximate(iinfo.get("factory", ""))
-    with _map_rows(map_path, approx or qyaw is not None) as f:
+    with _map_rows(map_path, approx or qyaw is not None or rerank is not None) as f:
         myaw = f["yaw_signatures"] if f is not None and "yaw_signatures" in f else None
         if myaw is not None and qyaw is not None and myaw.shape[1:] != qyaw.shape[1:]:
             warn(f"yaw signatures of {input_path} and {map_path} differ in shape; no headings")
             myaw = None
-        res = retrieve(index, m.xy, q.descriptors, k, query_xy=q.xy, map_yaw=myaw, query_yaw=qyaw,
-                       params=iinfo["search"], exact_rows=f["descriptors"] if approx else None)
+        res = retrieve(index, m.xy, q.descriptors, _search_k(k, rerank, len(m)), query_xy=q.xy, map_yaw=myaw,
+                       query_yaw=qyaw, params=iinfo["search"], exact_rows=f["descriptors"] if approx else None,
+                       rerank=_reranker(rerank, map_path, q, f, k))
     return matches_to_records(res, q.sample_tokens, m.sample_tokens, m.xy, q.xy)
 
 
 def evaluate_files(map_path: str, queries_path: str, radius: float = 9.0, recall_ns=(1, 5, 10), *,
                    by_condition: bool = False, pr_png=None, pr_csv=None, set_name: str = "test", checkpoint=None,
-                   device: str = "auto", threads=None, allow_mismatch: bool = False) -> dict:
+                   device: str = "auto", threads=None, allow_mismatch: bool = False, rerank=None) -> dict:
     """The `crplace eval --json` dict: queries, no_positive, recall {N: fraction}, max_f1, ap, conditions
     (plus `model`); writes the PR curve to `pr_png` / `pr_csv` when given."""
     from db.metrics import evaluate
@@ -160,8 +181,9 @@ def evaluate_files(map_path: str, queries_path: str, radius: float = 9.0, recall
         warn(f"Recall@{k} asked but the map {map_path} has {len(m)} entries; using top-{len(m)}")
         k = len(m)
     approx = is_approximate(iinfo.get("factory", ""))
-    with _map_rows(map_path, approx) as f:
-        res = retrieve(index, m.xy, q.descriptors, k, params=iinfo["search"], exact_rows=f["descriptors"] if approx else None)
+    with _map_rows(map_path, approx or rerank is not None) as f:
+        res = retrieve(index, m.xy, q.descriptors, _search_k(k, rerank, len(m)), params=iinfo["search"],
+                       exact_rows=f["descriptors"] if approx else None, rerank=_reranker(rerank, map_path, q, f, k))
     res = evaluate(q.xy, m.xy, res.indices, res.distances, radius, ns, q.conditions, by_condition)
     curve = res.pop("curve")
     model = m.attrs.get("model") or "model"

@@ -189,13 +189,14 @@ def inbatch_triplet_loss(q, p, q_xy, p_xy, k: int, margin: float, neg_radius: fl
 def encode_tokens(model, cache, tokens, device, batch_size: int = 16, amp: bool = False) -> np.ndarray:
     """Descriptors [N, D] float32 of `tokens`, model in eval mode, no gradients."""
     from .encode import encode_batch
+    from .sequence import model_batch
 
     was_training = model.training
     model.eval()
     out = []
     with _autocast(device, amp):
         for s in range(0, len(tokens), batch_size):
-            out.append(encode_batch(model, cache.batch(tokens[s:s + batch_size]), device)[0])
+            out.append(encode_batch(model, model_batch(cache, tokens[s:s + batch_size], model.config), device)[0])
     model.train(was_training)
     return np.concatenate(out, 0) if out else np.zeros((0, 0), np.float32)
 
@@ -278,6 +279,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     from models.depth import depth_loss
 
     from .cache import SampleCache, check_training_cache
+    from .sequence import model_batch
 
     cache = SampleCache(cache_path)
     check_training_cache(cache)
@@ -354,7 +356,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
                 toks = [idx.queries[i] for i in qs] + [idx.database[i] for i in ps]
                 if neg_i is not None:
                     toks += [idx.database[i] for i in neg_i[sl].reshape(-1)]
-                batch = cache.batch(toks, with_depth=use_depth).to(device)
+                batch = model_batch(cache, toks, mcfg, with_depth=use_depth).to(device)
                 with _autocast(device, cfg.amp):
                     out = net(batch)
                 d = out["descriptor"].float()

@@ -96,15 +96,18 @@ def relative_heading(sig_q: np.ndarray, sig_m: np.ndarray) -> np.ndarray:
 
 def retrieve(index, map_xy: np.ndarray, query_descriptors: np.ndarray, k: int, query_xy: np.ndarray | None = None,
              map_yaw: np.ndarray | None = None, query_yaw: np.ndarray | None = None, yaw_fn=None,
-             params: dict | None = None, exact_rows=None) -> Matches:
+             params: dict | None = None, exact_rows=None, rerank=None) -> Matches:
     """Search `index` and attach metric distances (query poses known) and headings (signatures).
 
     `exact_rows`: the map's descriptors (array or h5py dataset) to replace approximate index
-    distances with exact L2 (see `rerank_exact`).
+    distances with exact L2 (see `rerank_exact`). `rerank(dist, idx) -> (dist, idx)`: a query-time
+    re-ranking applied last (e.g. RCSHR, db/rerank.py).
     """
     dist, idx = search(index, query_descriptors, k, params)
     if exact_rows is not None:
         dist, idx = rerank_exact(exact_rows, query_descriptors, dist, idx)
+    if rerank is not None:
+        dist, idx = rerank(dist, idx)
     q = len(idx)
     metric = np.full(idx.shape, np.nan)
     if query_xy is not None:

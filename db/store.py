@@ -10,6 +10,7 @@ stays flat in N):
     scene_names     str     [N]
     conditions      uint8   [N]      bit flags: 1 rain, 2 night
     yaw_signatures  [N, ...]         optional, as the model gives them
+    rcs_histograms  float32 [N, bins] optional, RCS histogram per sample for RCSHR (db/rerank.py)
 
 Attributes: kind="descriptors", format_version, dim, metric, model, config (JSON),
 checkpoint_sha256, checkpoint, dataset, created, crplace_version, count, complete,
@@ -68,6 +69,7 @@ class DescriptorSet:
     conditions: np.ndarray           # [N] uint8
     descriptors: np.ndarray | None = None   # [N, D] float32
     yaw_signatures: np.ndarray | None = None
+    rcs_histograms: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.sample_tokens)
@@ -173,7 +175,8 @@ class DescriptorWriter:
     """
 
     def __init__(self, path, dim: int, attrs: dict | None = None, *, yaw_shape: tuple | None = None,
-                 yaw_dtype="float32", chunk_rows: int | None = None, resume: bool = True, overwrite: bool = True):
+                 yaw_dtype="float32", chunk_rows: int | None = None, resume: bool = True, overwrite: bool = True,
+                 rcs_bins: int | None = None):
         self.path = os.fspath(path)
         self.partial = partial_path(self.path)
         self.dim = int(dim)
@@ -188,6 +191,7 @@ class DescriptorWriter:
         self.written = TokenSet()
         self.resumed = 0
         self._f = None
+        self.rcs_bins = rcs_bins
         if resume and os.path.exists(self.partial):
             self._f = self._try_resume(attrs, yaw_shape)
         if self._f is None:
@@ -212,6 +216,9 @@ class DescriptorWriter:
             rows = max(1, min(c, (1 << 20) // max(1, 4 * int(np.prod(yaw_shape)))))
             f.create_dataset("yaw_signatures", (0, *yaw_shape), maxshape=(None, *yaw_shape), dtype=yaw_dtype,
                              chunks=(rows, *yaw_shape))
+        if self.rcs_bins:
+            f.create_dataset("rcs_histograms", (0, self.rcs_bins), maxshape=(None, self.rcs_bins), dtype="float32",
+                             chunks=(c, self.rcs_bins))
         base = {
             "kind": KIND, "format_version": FORMAT_VERSION, "dim": self.dim, "metric": "l2", "model": "",
             "config": "{}", "checkpoint_sha256": "", "checkpoint": "", "dataset": "",
@@ -238,7 +245,9 @@ class DescriptorWriter:
         same = old.get("kind") == KIND and int(old.get("dim", -1)) == self.dim and all(
             str(old.get(k, "")) == str(attrs.get(k, {"metric": "l2", "config": "{}"}.get(k, ""))) for k in ("model", "config", "checkpoint_sha256", "metric", "dataset", "shard"))
         has_yaw = "yaw_signatures" in f
-        if not same or has_yaw != (yaw_shape is not None) or (has_yaw and tuple(f["yaw_signatures"].shape[1:]) != tuple(yaw_shape)):
+        rcs = f["rcs_histograms"].shape[1] if "rcs_histograms" in f else None
+        if not same or has_yaw != (yaw_shape is not None) or (has_yaw and tuple(f["yaw_signatures"].shape[1:]) != tuple(yaw_shape)) \
+                or rcs != (self.rcs_bins or None):
             f.close()
             return None
         n = int(old.get("count", 0))
@@ -252,7 +261,7 @@ class DescriptorWriter:
 
     # -- appending
     def append(self, descriptors, sample_tokens, poses=None, timestamps=None, scene_names=None, conditions=None,
-               yaw_signatures=None) -> int:
+               yaw_signatures=None, rcs_histograms=None) -> int:
         """Append one batch; returns the number of rows written (tokens already present are skipped)."""
         d = np.ascontiguousarray(descriptors, dtype=np.float32)
         if d.ndim != 2 or d.shape[1] != self.dim:
@@ -287,6 +296,12 @@ class DescriptorWriter:
                 raise DBError(f"{self.path}: yaw signatures of shape {tuple(y.shape)} do not match "
                               f"{tuple(f['yaw_signatures'].shape[1:])}")
             rows["yaw_signatures"] = y[sel].astype(f["yaw_signatures"].dtype)
+        if "rcs_histograms" in f:
+            hist = np.asarray(rcs_histograms, np.float32) if rcs_histograms is not None else None
+            if hist is None or hist.shape != (n, f["rcs_histograms"].shape[1]):
+                raise DBError(f"{self.path}: RCS histograms of shape {None if hist is None else hist.shape} do not match "
+                              f"{(n, f['rcs_histograms'].shape[1])}")
+            rows["rcs_histograms"] = hist[sel]
         for name, arr in rows.items():
             ds = f[name]
             ds.resize(m + k, axis=0)
@@ -371,6 +386,7 @@ def descriptors_sha256(ds, chunk: int | None = None) -> str:
 # Reading
 
 REQUIRED = ("descriptors", "poses", "timestamps", "sample_tokens", "scene_names", "conditions")
+OPTIONAL = ("yaw_signatures", "rcs_histograms")
 
 
 def open_descriptors(path, mode: str = "r", allow_partial: bool = False) -> h5py.File:
@@ -412,7 +428,7 @@ def _check_structure(f: h5py.File, path: str, allow_partial: bool) -> None:
     if missing:
         raise DBError(f"{path}: missing dataset(s) {', '.join(missing)}")
     n = int(attrs.get("count", -1))
-    for k in REQUIRED + (("yaw_signatures",) if "yaw_signatures" in f else ()):
+    for k in REQUIRED + tuple(o for o in OPTIONAL if o in f):
         if f[k].shape[0] != n and not (allow_partial and f[k].shape[0] >= n):
             raise DBError(f"{path}: dataset {k} has {f[k].shape[0]} rows, expected {n} (file truncated or corrupted)")
     d = f["descriptors"]
@@ -478,7 +494,8 @@ def load(path, descriptors: bool = True, yaw: bool = True) -> DescriptorSet:
         return DescriptorSet(
             path=path, attrs=attrs, sample_tokens=tokens, poses=_read(f, "poses", path),
             timestamps=_read(f, "timestamps", path), scene_names=_read(f, "scene_names", path),
-            conditions=_read(f, "conditions", path), descriptors=d, yaw_signatures=ys)
+            conditions=_read(f, "conditions", path), descriptors=d, yaw_signatures=ys,
+            rcs_histograms=_read(f, "rcs_histograms", path) if "rcs_histograms" in f else None)
 
 
 def is_descriptor_file(path) -> bool:
@@ -543,6 +560,7 @@ def describe(path, verify: bool = True) -> dict:
             "poses_known": poses_known,
             "time_range_us": [t_lo, t_hi] if t_lo is not None else None,
             "yaw_signatures": list(f["yaw_signatures"].shape[1:]) if "yaw_signatures" in f else None,
+            "rcs_histogram_bins": int(f["rcs_histograms"].shape[1]) if "rcs_histograms" in f else None,
             "index": index,
         }
         for k in ("shard", "source"):
@@ -576,4 +594,5 @@ def iter_rows(path, chunk: int | None = None):
             yield dict(descriptors=block, sample_tokens=_read(f, "sample_tokens", path, sl),
                        poses=_read(f, "poses", path, sl), timestamps=_read(f, "timestamps", path, sl),
                        scene_names=_read(f, "scene_names", path, sl), conditions=_read(f, "conditions", path, sl),
-                       yaw_signatures=_read(f, "yaw_signatures", path, sl) if has_yaw else None)
+                       yaw_signatures=_read(f, "yaw_signatures", path, sl) if has_yaw else None,
+                       rcs_histograms=_read(f, "rcs_histograms", path, sl) if "rcs_histograms" in f else None)

@@ -57,6 +57,11 @@ def validate_autoplace(cfg) -> None:
         raise ModelError(f"radar image of {radar_image_grid(cfg).size} pixels is too small for five 2x2 max-pools")
 
 
+def history_steps(cfg) -> int:
+    """Previous frames per sample the model wants in its Batch (0: none)."""
+    return int(cfg.sequence_length) - 1 if cfg.variant == "autoplace" else 0
+
+
 def spatial_size(cfg) -> int:
     """Side of the spatial feature map: the image side halved five times (floor, as MaxPool2d)."""
     s = radar_image_grid(cfg).size

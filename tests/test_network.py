@@ -7,8 +7,8 @@ from models.depth import depth_loss
 
 # tiny, cut further for speed (the backbone dominates): 2 cameras of 32 x 96.
 TINY = models.PRESETS["tiny"].replace(cameras=2, image_size=(32, 96))
-# Every variant with the paper's DFT head, and every aggregator on a camera+radar and a radar-only model.
-COMBOS = [(v, "dft") for v in models.VARIANTS if v != "netvlad-front"] + [("netvlad-front", "netvlad")] + \
+# Every variant with the paper's DFT head (autoplace has its own head: tests/test_autoplace.py), and every aggregator on a camera+radar and a radar-only model.
+COMBOS = [(v, "dft") for v in models.VARIANTS if v not in ("netvlad-front", "autoplace")] + [("netvlad-front", "netvlad")] + \
     [(v, a) for v in ("crplace", "bevfusion-r") for a in ("gem", "netvlad")]
 
 
