@@ -60,7 +60,11 @@ VARIANTS = {
     "netvlad-front": ("netvlad-front", {}),
     "crplace-gem": ("crplace", {"aggregator": "gem"}),
     "crplace-netvlad": ("crplace", {"aggregator": "netvlad"}),
+    "autoplace": ("autoplace", {}),
+    "autoplace-rcshr": ("autoplace", {}),
+    "vdisco": ("vdisco", {}),
 }
+RERANK = {"autoplace-rcshr": ("rcshr", 20, 0.5)}  # query-time re-ranking of a row (crplace eval --rerank)
 CAMERA_ONLY = ("bevfusion-c", "netvlad-front")
 RADAR_ONLY = ("bevfusion-r",)
 FUSION = ("bevfusion-cr", "crplace")
@@ -88,9 +92,10 @@ PAPER_T3 = {"NetVLAD": (87.4, 0.95, 0.96), "GeM": (89.7, 0.96, 0.96), "DFT": (91
 # Table I / IV rows: paper method, modality, our counterpart (None: none), note
 TABLE1_ROWS = [
     ("NetVLAD", "C", "netvlad-front", ""),
-    ("vDiSCO", "C", None, "no own variant; bevfusion-c already uses vDiSCO's DFT head"),
+    ("vDiSCO", "C", "vdisco", ""),
     ("BEVFusion", "C", "bevfusion-c", ""),
-    ("AutoPlace", "R", None, "not implemented"),
+    ("AutoPlace", "R", "autoplace", ""),
+    ("AutoPlace", "R", "autoplace-rcshr", ""),
     ("BEVFusion", "R", "bevfusion-r", ""),
     ("BEVFusion", "C+R", "bevfusion-cr", ""),
     ("CRPlace", "C+R", "crplace", ""),
@@ -260,7 +265,8 @@ def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, dev
     encode_cache(str(cache), str(q_h5), str(ckpt), "test", device=device, threads=threads)
     t_enc = time.time() - t0
     t0 = time.time()
-    ev = evaluate_files(str(map_h5), str(q_h5), by_condition=True, pr_csv=str(run / "pr.csv"), threads=threads)
+    ev = evaluate_files(str(map_h5), str(q_h5), by_condition=True, pr_csv=str(run / "pr.csv"), threads=threads,
+                        rerank=RERANK.get(name))
     sub = subset_metrics(str(map_h5), str(q_h5))
     t_eval = time.time() - t0
     curve = sub["all"].pop("curve")
