@@ -122,6 +122,13 @@ def test_inbatch_mode_trains(cache, tmp_path):
     assert np.isfinite(res["history"][0]["loss"])
 
 
+@pytest.mark.parametrize("model", ["autoplace", "vdisco"])
+def test_baseline_variants_train(cache, tmp_path, model):
+    """AutoPlace (its sequences from the real cache index) and vDiSCO train and validate."""
+    res = train(cache, tmp_path / model, _cfg(model=model, epochs=1))
+    assert np.isfinite(res["history"][0]["loss"]) and 0 <= res["history"][0]["val_r1"] <= 1
+
+
 def test_cli_train_errors_are_one_line(cache, tmp_path):
     r = CliRunner().invoke(cli, ["train", str(cache), "-o", str(tmp_path / "r"), "--resume", "--preset", "tiny"])
     assert r.exit_code == 1 and "nothing to resume" in r.output and "Traceback" not in r.output
