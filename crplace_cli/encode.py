@@ -67,6 +67,15 @@ def encode_batch(model, batch, device):
     return d, (None if y is None else y.float().cpu().numpy())
 
 
+def rcs_histograms(batch) -> np.ndarray:
+    """[B, RCS_BINS] histogram of each sample's static-point RCS (db/rerank.py), for RCSHR re-ranking."""
+    from db.rerank import rcs_histogram
+    from models.autoplace import RCS_COLUMN
+
+    rcs, owner = batch.radar_points[:, RCS_COLUMN].numpy(), batch.radar_batch.numpy()
+    return np.stack([rcs_histogram(rcs[owner == b]) for b in range(batch.batch_size)])
+
+
 def _partial_layout(out: str, sha: str):
     """(dim, yaw shape) of an existing `<out>.partial` of the same checkpoint, or None."""
     from db.store import partial_path
@@ -96,6 +105,7 @@ def encode_tokens_to_file(model, sha: str, checkpoint: str, cache, tokens: list,
 
     from .cache import Needs
     from .loader import iter_batches
+    from .sequence import add_history
 
     if not tokens:
         raise CRPlaceError(f"{cache.path}: no samples to encode (empty set)")
@@ -110,11 +120,14 @@ def encode_tokens_to_file(model, sha: str, checkpoint: str, cache, tokens: list,
     meta = cache.meta(tokens)
     row = {t: i for i, t in enumerate(tokens)}
 
+    # only what the model reads; files of models that read radar get RCS histograms (RCSHR re-ranking)
+    needs = Needs.of(model)
+
     def encoded(todo):
         groups = [todo[s:s + batch_size] for s in range(0, len(todo), batch_size)]
-        batches = iter_batches(cache, groups, Needs.of(model), workers=loader_workers, device=device)
-        for toks, b in zip(groups, batches):
-            yield (toks, *encode_batch(model, b, device))
+        for toks, b in zip(groups, iter_batches(cache, groups, needs, workers=loader_workers)):
+            b = add_history(cache, b, toks, model.config)
+            yield (toks, *encode_batch(model, b, device), rcs_histograms(b) if needs.radar else None)
 
     layout = _partial_layout(out, sha)
     stream = None
@@ -124,18 +137,20 @@ def encode_tokens_to_file(model, sha: str, checkpoint: str, cache, tokens: list,
         layout = (first[1].shape[1], None if first[2] is None else tuple(first[2].shape[1:]))
         stream = itertools.chain([first], stream)
     check_factory(index, len(tokens), layout[0])
-    with DescriptorWriter(out, layout[0], attrs, yaw_shape=layout[1]) as w:
+    from db.rerank import RCS_BINS
+
+    with DescriptorWriter(out, layout[0], attrs, yaw_shape=layout[1], rcs_bins=RCS_BINS if needs.radar else None) as w:
         report_resume(w, f"of {len(tokens)} samples already encoded")
         todo = [t for t in tokens if t not in w.written]
         if stream is None or w.resumed:
             stream = encoded(todo)
         with progress(len(todo), f"encode {os.path.basename(out)}") as bar:
-            for toks, d, y in stream:
+            for toks, d, y, rcs in stream:
                 r = np.array([row[t] for t in toks])
                 if d.shape[1] != w.dim:
                     raise CRPlaceError(f"{checkpoint}: model gives {d.shape[1]}-d descriptors, {w.partial} holds {w.dim}-d")
                 w.append(d, toks, meta["poses"][r], meta["timestamps"][r], [meta["scene_names"][i] for i in r],
-                         meta["conditions"][r], y if "yaw_signatures" in w._f else None)
+                         meta["conditions"][r], y if "yaw_signatures" in w._f else None, rcs)
                 bar.advance(len(toks))
         return w.finish(before_rename=index_for_build(index, threads))
 

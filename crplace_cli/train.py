@@ -203,14 +203,15 @@ def encode_tokens(model, cache, tokens, device, batch_size: int = 16, amp: bool 
     from .cache import Needs
     from .encode import encode_batch
     from .loader import iter_batches
+    from .sequence import add_history
 
     was_training = model.training
     model.eval()
     out = []
     groups = [tokens[s:s + batch_size] for s in range(0, len(tokens), batch_size)]
     with _autocast(device, amp):
-        for b in iter_batches(cache, groups, Needs.of(model), workers=workers, device=device):
-            out.append(encode_batch(model, b, device)[0])
+        for toks, b in zip(groups, iter_batches(cache, groups, Needs.of(model), workers=workers, device=device)):
+            out.append(encode_batch(model, add_history(cache, b, toks, model.config), device)[0])
     model.train(was_training)
     return np.concatenate(out, 0) if out else np.zeros((0, 0), np.float32)
 
@@ -346,6 +347,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     from models.depth import depth_loss, depth_targets
 
     from .cache import SampleCache, check_training_cache
+    from .sequence import add_history
 
     from .cache import Needs
     from .gradcache import default_chunk, enable_checkpointing, grad_cache_step
@@ -439,11 +441,12 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
 
         with ctx as bar:
             for s, batch in zip(my_steps, iter_batches(cache, [step_tokens(s) for s in my_steps], train_needs,
-                                                       workers=workers, device=None if aug.active else device)):
+                                                       workers=workers)):
                 sl = slice(s * cfg.batch_size, (s + 1) * cfg.batch_size)
                 qs, ps = order[sl], pos_i[sl]
                 if aug.active:  # on the CPU batch, then to the device
-                    batch = augment_batch(batch, aug, gen, has_camera=has_cam, has_radar=has_radar).to(device)
+                    batch = augment_batch(batch, aug, gen, has_camera=has_cam, has_radar=has_radar)
+                batch = add_history(cache, batch, step_tokens(s), mcfg).to(device)
                 b = len(qs)
 
                 def tuple_loss(d):

@@ -32,6 +32,8 @@ def assert_batches_equal(a, b):
         x, y = getattr(a, f.name), getattr(b, f.name)
         if x is None or y is None:
             assert x is None and y is None, f.name
+        elif not isinstance(x, torch.Tensor):
+            assert x == y, f.name
         else:
             assert x.dtype == y.dtype and x.shape == y.shape and torch.equal(x, y), f.name
 
