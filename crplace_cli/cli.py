@@ -34,9 +34,9 @@ def cli():
 
 
 def _register_all() -> None:
-    from . import cmd_data, cmd_db, cmd_synth, cmd_train
+    from . import cmd_data, cmd_db, cmd_show, cmd_synth, cmd_train
 
-    for mod in (cmd_synth, cmd_data, cmd_train, cmd_db):
+    for mod in (cmd_synth, cmd_data, cmd_train, cmd_db, cmd_show):
         mod.register(cli)
 
 

@@ -80,3 +80,95 @@ def plot_learning_curves(runs: dict, path) -> str:
     ax_l.set_title("training loss")
     ax_r.set_title("validation Recall@1")
     return save_figure(fig, path)
+
+
+# --------------------------------------------------------------------------- one sample (`crplace show`)
+
+# nuScenes camera order (models.batch.CAMERAS) -> the usual 2 x 3 layout, front row first
+CAMERA_LAYOUT = ((2, "CAM_FRONT_LEFT"), (0, "CAM_FRONT"), (1, "CAM_FRONT_RIGHT"),
+                 (4, "CAM_BACK_LEFT"), (3, "CAM_BACK"), (5, "CAM_BACK_RIGHT"))
+
+
+def draw_radar(ax, static_xy: np.ndarray, dynamic_xy: np.ndarray, half_range: float, legend: bool = True) -> None:
+    """Radar points in the LIDAR_TOP frame (x right, y up on the page): static blue, dynamic red."""
+    ax.scatter(static_xy[:, 0], static_xy[:, 1], s=4, c="tab:blue", label=f"static ({len(static_xy)})", linewidths=0)
+    ax.scatter(dynamic_xy[:, 0], dynamic_xy[:, 1], s=10, c="tab:red", marker="x", label=f"dynamic ({len(dynamic_xy)})",
+               linewidths=1)
+    ax.plot([0], [0], "k^", markersize=6)
+    ax.set_xlim(-half_range, half_range)
+    ax.set_ylim(-half_range, half_range)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m] (LiDAR)")
+    ax.set_ylabel("y [m]")
+    ax.grid(True, alpha=0.25)
+    if legend:
+        ax.legend(loc="upper right", fontsize=7, markerscale=1.5)
+
+
+def _bev_image(ax, grid: np.ndarray, half_range: float, **kw):
+    """Show a [NX, NY] BEV map with x to the right and y up (element [ix, iy] at x_ix, y_iy)."""
+    return ax.imshow(np.asarray(grid).T, origin="lower", extent=(-half_range, half_range, -half_range, half_range), **kw)
+
+
+def draw_network_views(axes, views: dict, dynamic_xy: np.ndarray, half_range: float) -> None:
+    """Four panels from a forward pass: the BAMG mask over the BEV, the fused BEV's channel norm,
+    the 1-channel polar map and its DFT magnitude (`views`: see cmd_show.network_views)."""
+    ax_m, ax_b, ax_p, ax_f = axes
+    norm = views["bev_norm"]
+    _bev_image(ax_m, norm, half_range, cmap="gray")
+    if views.get("mask") is not None:
+        masked = np.where(np.asarray(views["mask"]) < 0.5, 1.0, np.nan)
+        _bev_image(ax_m, masked, half_range, cmap="autumn", alpha=0.6, vmin=0, vmax=1)
+        frac = float((np.asarray(views["mask"]) < 0.5).mean())
+        ax_m.set_title(f"BAMG mask over BEV ({100 * frac:.1f}% masked)", fontsize=9)
+    else:
+        ax_m.set_title("BEV (this model has no BAMG)", fontsize=9)
+    ax_m.scatter(dynamic_xy[:, 0], dynamic_xy[:, 1], s=6, c="cyan", marker="x", linewidths=0.8)
+    ax_m.set_xlim(-half_range, half_range)
+    ax_m.set_ylim(-half_range, half_range)
+    im = _bev_image(ax_b, norm, half_range, cmap="viridis")
+    ax_b.figure.colorbar(im, ax=ax_b, fraction=0.046, pad=0.02)
+    ax_b.set_title("fused BEV, channel norm", fontsize=9)
+    for ax in (ax_m, ax_b):
+        ax.set_xlabel("x [m]")
+    pm = np.asarray(views["polar"])
+    rings, sectors = pm.shape
+    im = ax_p.imshow(pm, origin="lower", aspect="auto", extent=(0, 360, 0, rings), cmap="magma")
+    ax_p.figure.colorbar(im, ax=ax_p, fraction=0.046, pad=0.02)
+    ax_p.set_xlabel("sector angle [deg]")
+    ax_p.set_ylabel("ring")
+    ax_p.set_title(f"polar map ({rings} x {sectors})", fontsize=9)
+    spec = np.log1p(np.abs(np.fft.fftshift(np.fft.fft2(pm.astype(np.float64), norm="ortho"))))
+    im = ax_f.imshow(spec, origin="lower", aspect="auto", cmap="magma")
+    ax_f.figure.colorbar(im, ax=ax_f, fraction=0.046, pad=0.02)
+    crop = views.get("crop")
+    if crop:
+        from matplotlib.patches import Rectangle
+
+        top, left = rings // 2 - crop // 2, sectors // 2 - crop // 2
+        ax_f.add_patch(Rectangle((left - 0.5, top - 0.5), crop, crop, fill=False, ec="cyan", lw=1))
+    ax_f.set_xlabel("sector frequency")
+    ax_f.set_ylabel("ring frequency")
+    ax_f.set_title("log(1 + |DFT|)" + (f", descriptor crop {crop}x{crop}" if crop else ""), fontsize=9)
+
+
+def plot_sample(path, images: np.ndarray, static_xy: np.ndarray, dynamic_xy: np.ndarray, title: str,
+                half_range: float = 51.2, views: dict | None = None) -> str:
+    """`crplace show`: the six cameras (2 x 3), the radar points (static vs dynamic), and with
+    `views` the network's BAMG mask, fused BEV, polar map and DFT magnitude (paper Figs. 1-3)."""
+    plt = pyplot()
+    n_low = 1 + (4 if views is not None else 0)
+    fig = plt.figure(figsize=(max(12, 3.6 * n_low), 9.5 if views is None else 8.5), dpi=100, layout="constrained")
+    top, bottom = fig.subfigures(2, 1, height_ratios=(1.0, 1.25 if views is None else 0.9))
+    cams = top.subplots(2, 3)
+    for ax, (i, name) in zip(cams.ravel(), CAMERA_LAYOUT):
+        ax.imshow(images[i])
+        ax.set_title(name, fontsize=8)
+        ax.axis("off")
+    low = np.atleast_1d(bottom.subplots(1, n_low))
+    draw_radar(low[0], static_xy, dynamic_xy, half_range)
+    low[0].set_title("radar points, LiDAR frame", fontsize=9)
+    if views is not None:
+        draw_network_views(low[1:], views, dynamic_xy, half_range)
+    fig.suptitle(title, fontsize=10)
+    return save_figure(fig, path)

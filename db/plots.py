@@ -82,7 +82,8 @@ def save_figure(fig, path) -> str:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     ext = os.path.splitext(path)[1].lstrip(".").lower() or "png"
     try:
-        fig.tight_layout()
+        if fig.get_layout_engine() is None:  # a figure with its own layout (constrained) keeps it
+            fig.tight_layout()
         with _atomic(path) as tmp:
             fig.savefig(tmp, format=ext if ext in ("png", "pdf", "svg") else "png")
     finally:
