@@ -168,7 +168,8 @@ Examples:
 Examples:
   crplace eval map.h5 queries.h5
   crplace eval map.h5 queries.h5 --by-condition --pr-curve pr.png --pr-csv pr.csv
-  crplace eval map.h5 queries.h5 --json | jq '.recall["1"]'""")
+  crplace eval map.h5 queries.h5 --json | jq '.recall["1"]'
+  crplace eval map.h5 queries.h5 --report report --images cache   # then open report/index.html""")
     @click.argument("map_path", metavar="MAP.h5", type=click.Path(dir_okay=False))
     @click.argument("queries_path", metavar="QUERIES")
     @click.option("--radius", type=float, default=9.0, show_default=True, help="A match is correct within this many metres (<=).")
@@ -182,16 +183,24 @@ Examples:
     @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
     @click.option("--threads", type=int, default=None, help="CPU threads for torch and FAISS.")
     @click.option("--allow-mismatch", is_flag=True, help="Evaluate even if map and queries come from different models.")
+    @click.option("--report", "report", type=click.Path(file_okay=False), default=None,
+                  help="Write an HTML report to this folder (DIR/index.html: metrics with the rain/night rows, PR and Recall@N curves, trajectory map, gallery of the worst failures); adds `failures` to --json.")
+    @click.option("--images", "images", metavar="CACHE|DATAROOT", default=None,
+                  help="Where the report's gallery finds the cameras and radar points (a sample cache or nuScenes dataroot).")
     def eval_cmd(map_path, queries_path, radius, recall_at, by_condition, pr_png, pr_csv, as_json, set_name,
-                 checkpoint, device, threads, allow_mismatch):
+                 checkpoint, device, threads, allow_mismatch, report, images):
         ns = parse_recall_at(recall_at)
         check_counts(threads=threads)
-        for p, what in ((pr_png, "PR plot"), (pr_csv, "PR points")):
+        if images and not report:
+            raise CRPlaceError("--images is for the gallery of --report DIR; give --report too")
+        if images and not os.path.exists(images):
+            raise FileNotFoundError(2, "no such sample cache or dataroot (--images)", images)
+        for p, what in ((pr_png, "PR plot"), (pr_csv, "PR points"), (report and os.path.join(report, "index.html"), "report")):
             if p:
                 check_writable(p, what)
         out = evaluate_files(map_path, queries_path, radius, ns, by_condition=by_condition, pr_png=pr_png, pr_csv=pr_csv,
                              set_name=set_name, checkpoint=checkpoint, device=device, threads=threads,
-                             allow_mismatch=allow_mismatch)
+                             allow_mismatch=allow_mismatch, report=report, images=images)
         model = out.pop("model")
         if as_json:
             emit_json(out)

@@ -114,6 +114,15 @@ def _load_queries(input_path, set_name, checkpoint, map_attrs, *, yaw: bool, **e
     return q
 
 
+def _map_yaw(f, qyaw, input_path: str, map_path: str):
+    """The map's yaw-signature dataset when it and the queries' signatures are comparable, else None."""
+    myaw = f["yaw_signatures"] if f is not None and "yaw_signatures" in f else None
+    if myaw is not None and qyaw is not None and myaw.shape[1:] != qyaw.shape[1:]:
+        warn(f"yaw signatures of {input_path} and {map_path} differ in shape; no headings")
+        return None
+    return myaw
+
+
 def query_files(map_path: str, input_path: str, top_k: int = 10, *, set_name: str = "test", checkpoint=None,
                 version=None, scenes=(), device: str = "auto", batch_size: int = 8, threads=None,
                 allow_mismatch: bool = False) -> list[dict]:
@@ -128,10 +137,7 @@ def query_files(map_path: str, input_path: str, top_k: int = 10, *, set_name: st
     qyaw = q.yaw_signatures
     approx = is_approximate(iinfo.get("factory", ""))
     with _map_rows(map_path, approx or qyaw is not None) as f:
-        myaw = f["yaw_signatures"] if f is not None and "yaw_signatures" in f else None
-        if myaw is not None and qyaw is not None and myaw.shape[1:] != qyaw.shape[1:]:
-            warn(f"yaw signatures of {input_path} and {map_path} differ in shape; no headings")
-            myaw = None
+        myaw = _map_yaw(f, qyaw, input_path, map_path)
         res = retrieve(index, m.xy, q.descriptors, k, query_xy=q.xy, map_yaw=myaw, query_yaw=qyaw,
                        params=iinfo["search"], exact_rows=f["descriptors"] if approx else None)
     return matches_to_records(res, q.sample_tokens, m.sample_tokens, m.xy, q.xy)
@@ -139,9 +145,11 @@ def query_files(map_path: str, input_path: str, top_k: int = 10, *, set_name: st
 
 def evaluate_files(map_path: str, queries_path: str, radius: float = 9.0, recall_ns=(1, 5, 10), *,
                    by_condition: bool = False, pr_png=None, pr_csv=None, set_name: str = "test", checkpoint=None,
-                   device: str = "auto", threads=None, allow_mismatch: bool = False) -> dict:
+                   device: str = "auto", threads=None, allow_mismatch: bool = False, report=None, images=None) -> dict:
     """The `crplace eval --json` dict: queries, no_positive, recall {N: fraction}, max_f1, ap, conditions
-    (plus `model`); writes the PR curve to `pr_png` / `pr_csv` when given."""
+    (plus `model`); writes the PR curve to `pr_png` / `pr_csv` when given. With `report` (a folder)
+    also writes the HTML report there (pictures from `images`, a cache or dataroot; see
+    crplace_cli/report.py), implies `by_condition`, and adds `failures` (worst first)."""
     from db.metrics import evaluate
     from db.retrieval import is_approximate, retrieve
 
@@ -149,7 +157,7 @@ def evaluate_files(map_path: str, queries_path: str, radius: float = 9.0, recall
     if not (0 < radius < float("inf")):  # also refuses nan (every comparison false: all queries "no positive")
         raise CRPlaceError(f"--radius must be a positive number of metres, got {radius}")
     m, index, iinfo = _open_map(map_path, threads)
-    q = _load_queries(queries_path, set_name, checkpoint, m.attrs, yaw=False, device=device, threads=threads)
+    q = _load_queries(queries_path, set_name, checkpoint, m.attrs, yaw=report is not None, device=device, threads=threads)
     check_compatible(m.attrs, q.attrs, map_path, queries_path, allow_mismatch)
     if not m.has_poses().all():
         raise CRPlaceError(f"{map_path}: {int((~m.has_poses()).sum())} map entries have no pose; cannot evaluate")
@@ -159,10 +167,16 @@ def evaluate_files(map_path: str, queries_path: str, radius: float = 9.0, recall
     if k > len(m):
         warn(f"Recall@{k} asked but the map {map_path} has {len(m)} entries; using top-{len(m)}")
         k = len(m)
+    if report is not None:
+        from .report import ReportConfig
+
+        k, by_condition = min(max(k, ReportConfig.recall_curve_n), len(m)), True
     approx = is_approximate(iinfo.get("factory", ""))
-    with _map_rows(map_path, approx) as f:
-        res = retrieve(index, m.xy, q.descriptors, k, params=iinfo["search"], exact_rows=f["descriptors"] if approx else None)
-    res = evaluate(q.xy, m.xy, res.indices, res.distances, radius, ns, q.conditions, by_condition)
+    with _map_rows(map_path, approx or report is not None) as f:
+        found = retrieve(index, m.xy, q.descriptors, k, params=iinfo["search"], exact_rows=f["descriptors"] if approx else None,
+                         **({} if report is None else dict(query_xy=q.xy, query_yaw=q.yaw_signatures,
+                                                           map_yaw=_map_yaw(f, q.yaw_signatures, queries_path, map_path))))
+    res = evaluate(q.xy, m.xy, found.indices, found.distances, radius, ns, q.conditions, by_condition)
     curve = res.pop("curve")
     model = m.attrs.get("model") or "model"
     if pr_csv:
@@ -178,5 +192,17 @@ def evaluate_files(map_path: str, queries_path: str, radius: float = 9.0, recall
     if res["no_positive"]:
         warn(f"{res['no_positive']} of {res['queries']} queries have no map entry within {radius:g} m "
              "(they count as misses)")
-    return {"queries": res["queries"], "no_positive": res["no_positive"], "recall": res["recall"],
-            "max_f1": res["max_f1"], "ap": res["ap"], "conditions": res["conditions"], "model": model}
+    out = {"queries": res["queries"], "no_positive": res["no_positive"], "recall": res["recall"],
+           "max_f1": res["max_f1"], "ap": res["ap"], "conditions": res["conditions"]}
+    if report is not None:
+        from db.metrics import has_positive
+
+        from .report import write_report
+
+        sources = {"map": map_path, "queries": queries_path, "model": model, "checkpoint": m.attrs.get("checkpoint") or "–",
+                   "images": images or "– (no --images)"}
+        done = write_report(os.fspath(report), out, curve, found, q, m, radius, ns, has_positive(q.xy, m.xy, radius),
+                            title=f"crplace eval: {model}, d <= {radius:g} m", sources=sources, images=images)
+        out["failures"] = done["failures"]
+        info(f"wrote {done['index']}")
+    return dict(out, model=model)

@@ -172,3 +172,66 @@ def plot_sample(path, images: np.ndarray, static_xy: np.ndarray, dynamic_xy: np.
         draw_network_views(low[1:], views, dynamic_xy, half_range)
     fig.suptitle(title, fontsize=10)
     return save_figure(fig, path)
+
+
+# --------------------------------------------------------------------------- the eval report
+
+
+def plot_recall_curve(path, recall: dict, radius: float) -> str:
+    """Recall@N against N (`recall`: {N: fraction}), in per cent."""
+    plt = pyplot()
+    ns = sorted(int(n) for n in recall)
+    fig, ax = plt.subplots(figsize=(5, 4.5), dpi=120)
+    ax.plot(ns, [100 * recall[n] for n in ns], "o-", markersize=3)
+    for n in (1, 5, 10):
+        if n in recall:
+            ax.annotate(f"{100 * recall[n]:.1f}", (n, 100 * recall[n]), textcoords="offset points", xytext=(4, -12), fontsize=8)
+    ax.set_xlabel("N (top-N retrieved)")
+    ax.set_ylabel("Recall@N [%]")
+    ax.set_xlim(0.5, max(ns, default=1) + 0.5)
+    ax.set_ylim(0, 102)
+    ax.grid(True, alpha=0.3)
+    ax.set_title(f"Recall@N (d <= {radius:g} m)")
+    return save_figure(fig, path)
+
+
+def plot_trajectory(path, map_xy, query_xy, match_xy, correct, has_positive) -> str:
+    """Map poses grey; queries green (top-1 within the radius) or red (a line to the retrieved
+    frame), orange when no map frame lies within the radius."""
+    from matplotlib.collections import LineCollection
+
+    plt = pyplot()
+    map_xy, query_xy, match_xy = (np.asarray(a, np.float64) for a in (map_xy, query_xy, match_xy))
+    correct, has_positive = np.asarray(correct, bool), np.asarray(has_positive, bool)
+    fig, ax = plt.subplots(figsize=(9, 7), dpi=110)
+    ax.scatter(map_xy[:, 0], map_xy[:, 1], s=3, c="0.75", label=f"map ({len(map_xy)})", linewidths=0)
+    wrong = ~correct
+    ax.add_collection(LineCollection(np.stack([query_xy[wrong], match_xy[wrong]], 1), colors="tab:red", linewidths=0.6,
+                                     alpha=0.6))
+    for sel, colour, label in ((correct, "tab:green", "top-1 correct"), (wrong & has_positive, "tab:red", "top-1 wrong"),
+                               (wrong & ~has_positive, "tab:orange", "no map frame near")):
+        ax.scatter(query_xy[sel, 0], query_xy[sel, 1], s=9, c=colour, label=f"{label} ({int(sel.sum())})", linewidths=0)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m] (global)")
+    ax.set_ylabel("y [m]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8, markerscale=2)
+    ax.set_title("queries and their top-1")
+    return save_figure(fig, path)
+
+
+def plot_pair(path, query: tuple, match: tuple, titles: tuple, half_range: float = 51.2) -> str:
+    """One gallery row: (front image, static xy, dynamic xy) of the query and of its top-1, as
+    front camera + radar points side by side."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 4, figsize=(12, 2.8), dpi=90, gridspec_kw={"width_ratios": (1.6, 1, 1.6, 1)})
+    for (img, st, dy), title, (ax_c, ax_r) in zip((query, match), titles, (axes[:2], axes[2:])):
+        ax_c.imshow(img)
+        ax_c.set_title(f"{title}: CAM_FRONT", fontsize=8)
+        ax_c.axis("off")
+        draw_radar(ax_r, st, dy, half_range, legend=False)
+        ax_r.set_title(f"radar: {len(st)} static, {len(dy)} dynamic", fontsize=8)
+        ax_r.tick_params(labelsize=6)
+        ax_r.xaxis.label.set_size(7)
+        ax_r.yaxis.label.set_size(7)
+    return save_figure(fig, path)

@@ -17,7 +17,7 @@ def _tmp(path: str) -> str:
 
 
 @contextlib.contextmanager
-def _atomic(path: str):
+def atomic_path(path: str):
     """Yield a temporary name beside `path`; rename it to `path` on success, remove it on any
     failure (Ctrl-C, full disk), so neither a half-written file nor litter is left."""
     tmp = _tmp(path)
@@ -34,7 +34,7 @@ def write_pr_csv(path, curve: dict) -> str:
     """Columns threshold, precision, recall, f1 (one row per curve point)."""
     path = os.fspath(path)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with _atomic(path) as tmp, open(tmp, "w", newline="") as fh:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["threshold", "precision", "recall", "f1"])
         for row in zip(curve["threshold"], curve["precision"], curve["recall"], curve["f1"]):
@@ -84,7 +84,7 @@ def save_figure(fig, path) -> str:
     try:
         if fig.get_layout_engine() is None:  # a figure with its own layout (constrained) keeps it
             fig.tight_layout()
-        with _atomic(path) as tmp:
+        with atomic_path(path) as tmp:
             fig.savefig(tmp, format=ext if ext in ("png", "pdf", "svg") else "png")
     finally:
         plt.close(fig)

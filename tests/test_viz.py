@@ -92,3 +92,86 @@ def test_train_keeps_curves_png_each_epoch(tmp_path, monkeypatch):
     rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
     assert [float(r["loss"]) for r in rows] == pytest.approx([h["loss"] for h in calls[-1]], rel=1e-6)
     _png(tmp_path / "run" / "curves.png")
+
+
+# --------------------------------------------------------------------------- crplace show
+
+from test_cmd_db import encoded, run  # noqa: E402,F401  (fixture: tiny dataroot, its cache, a tiny checkpoint)
+
+
+def _bottom_scatter(monkeypatch):
+    """Capture the radar panel's point sets (static, dynamic) of the next plot_sample."""
+    seen = {}
+    real = viz.save_figure
+
+    def grab(fig, path):
+        for ax in fig.axes:
+            if ax.get_title().startswith("radar points"):
+                seen["static"], seen["dynamic"] = (np.asarray(c.get_offsets(), float) for c in ax.collections[:2])
+            if ax.get_title().startswith("BAMG mask"):
+                seen["mask_title"] = ax.get_title()
+        return real(fig, path)
+
+    monkeypatch.setattr(viz, "save_figure", grab)
+    return seen
+
+
+def test_show_from_cache_draws_cameras_and_radar_split(encoded, tmp_path, monkeypatch):
+    from crplace_cli.cache import SampleCache
+
+    _, cache, _ = encoded
+    with SampleCache(cache) as c:
+        tok = c.tokens("database")[0]
+        radar = c.sample(tok)["radar"]
+        f = list(c.radar_fields)
+    seen = _bottom_scatter(monkeypatch)
+    r = run("show", cache, tok, "-o", tmp_path / "s.png")
+    assert r.exit_code == 0, r.output
+    w, h = _png(tmp_path / "s.png")
+    assert w >= 1000 and h >= 800
+    dyn = radar[:, f.index("dynamic")] > 0.5
+    xy = radar[:, [f.index("x"), f.index("y")]]
+    np.testing.assert_allclose(seen["static"], xy[~dyn], atol=1e-5)
+    np.testing.assert_allclose(seen["dynamic"], xy[dyn], atol=1e-5)
+    assert len(seen["static"]) and len(seen["dynamic"])
+    # a token that is not there, and a source that is not there: one line, no picture
+    r = run("show", cache, "nope", "-o", tmp_path / "x.png")
+    assert r.exit_code == 1 and "nope" in r.stderr and not (tmp_path / "x.png").exists()
+    r = run("show", tmp_path / "missing", tok, "-o", tmp_path / "x.png")
+    assert r.exit_code == 1 and "missing" in r.stderr
+
+
+def test_show_from_dataroot_with_checkpoint_matches_the_cache(encoded, tmp_path, monkeypatch):
+    """A dataroot sample is what the cache holds; with a checkpoint the views are the network's:
+    the polar map is the one the descriptor is computed from."""
+    import torch
+
+    import models
+    from crplace_cli.cache import SampleCache
+    from crplace_cli.cmd_show import network_views
+    from crplace_cli.samples import DatarootSamples
+
+    root, cache, ckpt = encoded
+    with SampleCache(cache) as c:
+        tok = c.tokens("test")[0]
+        ref = c.sample(tok)
+        ref_batch = c.batch([tok])
+    net = models.load_checkpoint(ckpt).eval()
+    ds = DatarootSamples(root, net.config.image_size)
+    got = ds.sample(tok)
+    np.testing.assert_array_equal(got["images"], ref["images"])
+    np.testing.assert_allclose(got["radar"], ref["radar"], atol=1e-6)
+    views = network_views(net, ds.batch([tok]), torch.device("cpu"))
+    with torch.inference_mode():
+        out = net(ref_batch)
+        desc = net.head.from_polar_map(torch.as_tensor(views["polar"])[None])
+    np.testing.assert_allclose(desc.numpy(), out["descriptor"].numpy(), atol=1e-5)
+    np.testing.assert_allclose(views["bev_norm"], torch.linalg.vector_norm(out["bev"][0], dim=0).numpy(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(views["mask"], out["mask"][0, 0].numpy())
+    assert views["crop"] == net.config.dft_crop
+
+    seen = _bottom_scatter(monkeypatch)
+    r = run("show", root, tok, "-o", tmp_path / "d.png", "--checkpoint", ckpt)
+    assert r.exit_code == 0, r.output
+    _png(tmp_path / "d.png")
+    assert f"{100 * float((views['mask'] < 0.5).mean()):.1f}% masked" in seen["mask_title"]
