@@ -108,4 +108,5 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
         json.dump(res, f, indent=2)
     os.replace(tmp, p["eval"])
     times["query+eval"] = round(time.time() - t0, 1)
+    evaluate_files(str(p["map"]), str(p["queries"]), report=str(Path(cfg.workdir) / "report"), images=str(p["cache"]))
     return {"paths": {k: str(v) for k, v in p.items()}, "model": model_name, "eval": res, "queries": recs[: cfg.show_queries], "seconds": times}
