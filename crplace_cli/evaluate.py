@@ -173,9 +173,11 @@ def evaluate_files(map_path: str, queries_path: str, radius: float = 9.0, recall
         k, by_condition = min(max(k, ReportConfig.recall_curve_n), len(m)), True
     approx = is_approximate(iinfo.get("factory", ""))
     with _map_rows(map_path, approx or report is not None) as f:
-        found = retrieve(index, m.xy, q.descriptors, k, params=iinfo["search"], exact_rows=f["descriptors"] if approx else None,
-                         **({} if report is None else dict(query_xy=q.xy, query_yaw=q.yaw_signatures,
-                                                           map_yaw=_map_yaw(f, q.yaw_signatures, queries_path, map_path))))
+        # the report also wants metric distances and headings (yaw signatures of the matched rows)
+        extra = {} if report is None else {"query_xy": q.xy, "query_yaw": q.yaw_signatures,
+                                           "map_yaw": _map_yaw(f, q.yaw_signatures, queries_path, map_path)}
+        found = retrieve(index, m.xy, q.descriptors, k, params=iinfo["search"],
+                         exact_rows=f["descriptors"] if approx else None, **extra)
     res = evaluate(q.xy, m.xy, found.indices, found.distances, radius, ns, q.conditions, by_condition)
     curve = res.pop("curve")
     model = m.attrs.get("model") or "model"

@@ -168,8 +168,9 @@ def write_report(out_dir: str, res: dict, curve: dict, matches, q, m, radius: fl
     os.makedirs(out_dir, exist_ok=True)
     rows = query_rows(q, m, matches, radius, has_pos)
     failures = failures_of(rows)
-    shown = failures[:cfg.failures] + successes_of(rows, cfg.successes)
-    kinds = ["failure"] * min(len(failures), cfg.failures) + ["success"] * (len(shown) - min(len(failures), cfg.failures))
+    n_fail = min(len(failures), cfg.failures)
+    shown = failures[:n_fail] + successes_of(rows, cfg.successes)
+    kinds = ["failure"] * n_fail + ["success"] * (len(shown) - n_fail)
 
     hits = planar_distances(q.xy, m.xy, matches.indices[:, :cfg.recall_curve_n]) <= radius
     curve_n = list(range(1, hits.shape[1] + 1))
@@ -201,10 +202,10 @@ def write_report(out_dir: str, res: dict, curve: dict, matches, q, m, radius: fl
 <h2>Trajectories</h2>
 <p>Map frames grey; queries green when their top-1 lies within {radius:g} m, red when not (a line
 to the retrieved frame), orange when no map frame lies within {radius:g} m.</p>
-<img src="trajectory.png" alt="trajectory map" style="max-width:100%">
+<img src="trajectory.png" alt="trajectory map" style="max-width:820px;width:100%">
 <h2>Gallery</h2>
-<p>The {min(len(failures), cfg.failures)} worst of {len(failures)} failures (most confident first: smallest
-descriptor distance), then {len(shown) - min(len(failures), cfg.failures)} successes spread from most to least
+<p>The {n_fail} worst of {len(failures)} failures (most confident first: smallest
+descriptor distance), then {len(shown) - n_fail} successes spread from most to least
 confident. Heading: the query's yaw relative to the retrieved frame, from the yaw signatures.</p>
 {f'<p class="note" id="gallery-note">{html.escape(note)}</p>' if note else ''}
 {gallery_table(shown, kinds, pics)}
