@@ -193,8 +193,10 @@ Examples:
         check_counts(threads=threads)
         if images and not report:
             raise CRPlaceError("--images is for the gallery of --report DIR; give --report too")
-        if images and not os.path.exists(images):
-            raise FileNotFoundError(2, "no such sample cache or dataroot (--images)", images)
+        if images:
+            from .samples import check_source
+
+            check_source(images)
         for p, what in ((pr_png, "PR plot"), (pr_csv, "PR points"), (report and os.path.join(report, "index.html"), "report")):
             if p:
                 check_writable(p, what)

@@ -71,24 +71,34 @@ def describe(src, token: str) -> dict:
             "conditions": int(m["conditions"][0])}
 
 
+def check_source(path) -> None:
+    """Raise (one line) unless PATH is a sample cache or a nuScenes dataroot (a version folder
+    with scene.json); cheap: no table is read."""
+    from .encode import is_cache
+
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(2, "no such sample cache or dataroot", path)
+    is_root = os.path.isdir(path) and any(os.path.isfile(os.path.join(path, v, "scene.json")) for v in os.listdir(path))
+    if not (is_cache(path) or is_root):
+        raise CRPlaceError(f"{path}: not a sample cache (split.json + samples.h5) or nuScenes dataroot "
+                           "(a version folder with scene.json)")
+
+
 def open_samples(path, image_size=None):
     """A `SampleCache` or a `DatarootSamples` for PATH. `image_size` (H, W): the size a model
     needs (a cache must match it; a dataroot is resized to it; default the preprocess size)."""
     from .encode import is_cache
 
-    path = os.fspath(path)
-    if not os.path.exists(path):
-        raise FileNotFoundError(2, "no such file or directory", path)
-    if is_cache(path) or (os.path.isfile(path) and path.endswith(".h5") and is_cache(os.path.dirname(os.path.abspath(path)))):
-        src = SampleCache(path)
-        if image_size is not None and tuple(src.image_size) != tuple(image_size):
-            src.close()
-            raise CRPlaceError(f"{path}: cache images are {src.image_size[0]}x{src.image_size[1]} but the model expects "
-                               f"{image_size[0]}x{image_size[1]}")
-        return src
-    if not os.path.isdir(path):
-        raise CRPlaceError(f"{path}: not a sample cache or nuScenes dataroot")
-    return DatarootSamples(path, image_size or PreprocessConfig().image_size)
+    check_source(path)
+    if not is_cache(path):
+        return DatarootSamples(path, image_size or PreprocessConfig().image_size)
+    src = SampleCache(path)
+    if image_size is not None and tuple(src.image_size) != tuple(image_size):
+        src.close()
+        raise CRPlaceError(f"{path}: cache images are {src.image_size[0]}x{src.image_size[1]} but the model expects "
+                           f"{image_size[0]}x{image_size[1]}")
+    return src
 
 
 def radar_xy(src, sample: dict) -> tuple[np.ndarray, np.ndarray]:

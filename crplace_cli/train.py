@@ -397,7 +397,8 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
             if improved:
                 models.save_checkpoint(run / "best.pt", model, epoch=epoch, val=val, train_config=dataclasses.asdict(cfg))
             _write_metrics(run / "metrics.csv", history)
-            from .viz import plot_training_curves; plot_training_curves(history, run / "curves.png")  # noqa: E702
+            from .viz import plot_training_curves
+            plot_training_curves(history, run / "curves.png")
             log(f"epoch {epoch + 1}: loss {loss_mean:.4f}  val R@1 {val['val_r1']:.3f}  R@5 {val['val_r5']:.3f}  R@10 {val['val_r10']:.3f}  ({row['seconds']} s)")
     if ws > 1:
         import torch.distributed as dist

@@ -111,6 +111,8 @@ def test_missing_images_source_is_one_line_and_writes_nothing(mapq):
     r = run("eval", tmp / "map.h5", tmp / "q.h5", "--report", tmp / "rep", "--images", tmp / "nope")
     assert r.exit_code == 1 and "nope" in r.stderr and "Traceback" not in r.output
     assert len(r.stderr.strip().splitlines()) == 1 and not (tmp / "rep").exists()
+    r = run("eval", tmp / "map.h5", tmp / "q.h5", "--report", tmp / "rep", "--images", tmp)  # neither cache nor dataroot
+    assert r.exit_code == 1 and "not a sample cache" in r.stderr and not (tmp / "rep").exists()
     r = run("eval", tmp / "map.h5", tmp / "q.h5", "--images", tmp)
     assert r.exit_code == 1 and "--report" in r.stderr
 
