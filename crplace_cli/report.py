@@ -114,7 +114,7 @@ def _gallery_pictures(out_dir: str, shown: list[dict], images) -> tuple[list, st
 
 CSS = """body{font-family:sans-serif;margin:1.5em;max-width:1150px;color:#222}
 table{border-collapse:collapse;margin:0.5em 0 1em}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
-th{background:#f0f0f0}td.l,th.l{text-align:left}tr.fail td.kind{color:#b00}tr.ok td.kind{color:#070}
+th{background:#f0f0f0}tr.pics td{border-top:none;padding-bottom:10px}td.l,th.l{text-align:left}tr.fail td.kind{color:#b00}tr.ok td.kind{color:#070}
 .figs img{max-width:49%;vertical-align:top}img.pair{max-width:100%}code{font-size:90%}.note{color:#a60}"""
 
 
@@ -139,17 +139,18 @@ def metric_table(res: dict, ns) -> str:
 
 def gallery_table(shown: list[dict], kinds: list[str], pics: list) -> str:
     out = ["<table id='gallery'><tr><th>#</th><th class='l'>kind</th><th class='l'>query / top-1</th>"
-           "<th>metric dist. [m]</th><th>desc. dist.</th><th>heading [°]</th><th class='l'>query (left) vs top-1 (right)</th></tr>"]
+           "<th>metric dist. [m]</th><th>desc. dist.</th><th>heading [°]</th></tr>"]
     for n, (r, kind, pic) in enumerate(zip(shown, kinds, pics)):
         cls = "fail" if kind == "failure" else "ok"
         cond = f" ({', '.join(r['conditions'])})" if r["conditions"] else ""
         note = "" if r["has_positive"] else "<br><span class='note'>no map frame within the radius</span>"
-        img = f"<img class='pair' src='{html.escape(pic)}' alt='query and top-1'>" if pic else "–"
+        img = (f"<tr class='pics'><td></td><td colspan='5' class='l'><img class='pair' src='{html.escape(pic)}' "
+               "alt='query (left) and top-1 (right): front camera and radar points'></td></tr>") if pic else ""
         out.append(f"<tr class='{cls}' data-query='{html.escape(r['query'])}' data-match='{html.escape(str(r['match']))}'>"
                    f"<td>{n + 1}</td><td class='l kind'>{kind}</td>"
                    f"<td class='l'><code>{html.escape(r['query'])}</code>{html.escape(cond)}<br><code>{html.escape(str(r['match']))}</code>{note}</td>"
                    f"<td>{_f(r['metric_distance'], '.1f')}</td><td>{_f(r['descriptor_distance'], '.4f')}</td>"
-                   f"<td>{_f(r['heading_deg'], '.1f')}</td><td class='l'>{img}</td></tr>")
+                   f"<td>{_f(r['heading_deg'], '.1f')}</td></tr>{img}")
     out.append("</table>")
     return "\n".join(out)
 

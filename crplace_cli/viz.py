@@ -204,13 +204,13 @@ def plot_trajectory(path, map_xy, query_xy, match_xy, correct, has_positive) -> 
     map_xy, query_xy, match_xy = (np.asarray(a, np.float64) for a in (map_xy, query_xy, match_xy))
     correct, has_positive = np.asarray(correct, bool), np.asarray(has_positive, bool)
     fig, ax = plt.subplots(figsize=(9, 7), dpi=110)
-    ax.scatter(map_xy[:, 0], map_xy[:, 1], s=3, c="0.75", label=f"map ({len(map_xy)})", linewidths=0)
+    ax.scatter(map_xy[:, 0], map_xy[:, 1], s=8, c="0.6", label=f"map ({len(map_xy)})", linewidths=0)
     wrong = ~correct
     ax.add_collection(LineCollection(np.stack([query_xy[wrong], match_xy[wrong]], 1), colors="tab:red", linewidths=0.6,
                                      alpha=0.6))
     for sel, colour, label in ((correct, "tab:green", "top-1 correct"), (wrong & has_positive, "tab:red", "top-1 wrong"),
                                (wrong & ~has_positive, "tab:orange", "no map frame near")):
-        ax.scatter(query_xy[sel, 0], query_xy[sel, 1], s=9, c=colour, label=f"{label} ({int(sel.sum())})", linewidths=0)
+        ax.scatter(query_xy[sel, 0], query_xy[sel, 1], s=12, c=colour, label=f"{label} ({int(sel.sum())})", linewidths=0)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m] (global)")
     ax.set_ylabel("y [m]")
