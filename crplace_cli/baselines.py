@@ -15,9 +15,9 @@ import numpy as np
 
 from .nuscenes.geometry import apply
 from .nuscenes.pcd import COL, read_radar_pcd
+from .preprocess import CAMERAS
+from .radar import RADARS
 
-CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
-RADARS = ("RADAR_FRONT", "RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT")
 THUMB = (32, 18)
 BASELINES = {"camera": "non-learned camera (thumbnail NN)", "radar": "non-learned radar (occupancy NN)"}
 

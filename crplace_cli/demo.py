@@ -117,6 +117,7 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
     times["query+eval"] = round(time.time() - t0, 1)
     step("baseline", lambda: p["baseline"].exists(), lambda: _write_json(p["baseline"], score_cache(p["city"], version, p["cache"], "test", ("camera",))))
     baseline = json.loads(p["baseline"].read_text())
+    evaluate_files(str(p["map"]), str(p["queries"]), report=str(Path(cfg.workdir) / "report"), images=str(p["cache"]))
     return {"paths": {k: str(v) for k, v in p.items()}, "model": model_name, "eval": res, "baseline": baseline,
             "queries": recs[: cfg.show_queries], "seconds": times}
 
