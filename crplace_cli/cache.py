@@ -167,21 +167,10 @@ class SampleCache:
     def sample(self, token: str, with_depth: bool = False) -> dict:
         """Raw arrays of one sample: images uint8 [6,H,W,3], intrinsics, cam2lidar, img_aug,
         radar [P, F] (columns `radar_fields`), and depth [6,H,W] float32 when asked."""
-        from PIL import Image
-
         g = self._group(token)
         H, W = self.image_size
-        imgs = []
-        for i, b in enumerate(g["images"][()]):
-            try:
-                im = np.asarray(Image.open(io.BytesIO(b.tobytes())).convert("RGB"))
-            except OSError as e:
-                raise CRPlaceError(f"{self.h5_path}: sample {token} camera {i}: bad JPEG ({e})") from None
-            if im.shape[:2] != (H, W):
-                raise CRPlaceError(f"{self.h5_path}: sample {token} camera {i}: image {im.shape[1]}x{im.shape[0]}, expected {W}x{H}")
-            imgs.append(im)
         out = {
-            "images": np.stack(imgs),
+            "images": decode_images(g["images"][()], (H, W), f"{self.h5_path}: sample {token}"),
             "intrinsics": g["intrinsics"][()],
             "cam2lidar": g["cam2lidar"][()],
             "img_aug": g["img_aug"][()],
@@ -194,46 +183,11 @@ class SampleCache:
         return out
 
     def batch(self, tokens, with_depth: bool = False):
-        """A `models.batch.Batch` of these samples: images in [0, 1]; radar split into static points
-        (columns RADAR_FEATURES) and dynamic x, y by the dynamic flag; depth [B,6,H,W] when asked."""
-        import torch
-
-        from models.batch import RADAR_FEATURES, Batch
-
+        """A `models.batch.Batch` of these samples (see `collate`)."""
         tokens = list(tokens)
         if not tokens:
             raise CRPlaceError("batch: no tokens given")
-        cols = [self.radar_fields.index(c) for c in RADAR_FEATURES]
-        xy_cols = [self.radar_fields.index("x"), self.radar_fields.index("y")]
-        dyn_col = self.radar_fields.index("dynamic")
-        imgs, K, c2l, aug, depth = [], [], [], [], []
-        rp, rb, dp, db = [], [], [], []
-        for b, t in enumerate(tokens):
-            s = self.sample(t, with_depth)
-            imgs.append(s["images"])
-            K.append(s["intrinsics"])
-            c2l.append(s["cam2lidar"])
-            aug.append(s["img_aug"])
-            r = s["radar"]
-            dyn = r[:, dyn_col] > 0.5
-            rp.append(r[~dyn][:, cols])
-            rb.append(np.full(int((~dyn).sum()), b, np.int64))
-            dp.append(r[dyn][:, xy_cols])
-            db.append(np.full(int(dyn.sum()), b, np.int64))
-            if with_depth:
-                depth.append(s["depth"])
-        images = torch.from_numpy(np.stack(imgs)).permute(0, 1, 4, 2, 3).float().div_(255.0)
-        return Batch(
-            images=images,
-            intrinsics=torch.from_numpy(np.stack(K)).float(),
-            cam2lidar=torch.from_numpy(np.stack(c2l)).float(),
-            img_aug=torch.from_numpy(np.stack(aug)).float(),
-            radar_points=torch.from_numpy(np.concatenate(rp).astype(np.float32)).reshape(-1, len(RADAR_FEATURES)),
-            radar_batch=torch.from_numpy(np.concatenate(rb)),
-            dynamic_points=torch.from_numpy(np.concatenate(dp).astype(np.float32)).reshape(-1, 2),
-            dynamic_batch=torch.from_numpy(np.concatenate(db)),
-            depth=torch.from_numpy(np.stack(depth)) if with_depth else None,
-        )
+        return collate([self.sample(t, with_depth) for t in tokens], self.radar_fields, with_depth)
 
     # ---------------------------------------------------------------- summary
     def summary(self) -> dict:
@@ -261,6 +215,57 @@ class SampleCache:
             "params": self.params,
             "size_mb": round(os.path.getsize(self.h5_path) / 2**20, 2),
         }
+
+
+def decode_images(jpegs, hw, where: str) -> np.ndarray:
+    """The cache's JPEG bytes (one per camera) -> uint8 [N_cam, H, W, 3]; `where` names the sample in errors."""
+    from PIL import Image
+
+    imgs = []
+    for i, b in enumerate(jpegs):
+        raw = b.tobytes() if hasattr(b, "tobytes") else bytes(b)
+        try:
+            im = np.asarray(Image.open(io.BytesIO(raw)).convert("RGB"))
+        except OSError as e:
+            raise CRPlaceError(f"{where} camera {i}: bad JPEG ({e})") from None
+        if im.shape[:2] != tuple(hw):
+            raise CRPlaceError(f"{where} camera {i}: image {im.shape[1]}x{im.shape[0]}, expected {hw[1]}x{hw[0]}")
+        imgs.append(im)
+    return np.stack(imgs)
+
+
+def collate(samples: list, radar_fields, with_depth: bool = False):
+    """A `models.batch.Batch` of `SampleCache.sample` dicts: images in [0, 1]; radar split into static
+    points (columns RADAR_FEATURES) and dynamic x, y by the dynamic flag; depth [B,6,H,W] when asked.
+    The one batching step of cached and of streamed (dataroot) samples, so both encode alike."""
+    import torch
+
+    from models.batch import RADAR_FEATURES, Batch
+
+    radar_fields = tuple(radar_fields)
+    cols = [radar_fields.index(c) for c in RADAR_FEATURES]
+    xy_cols = [radar_fields.index("x"), radar_fields.index("y")]
+    dyn_col = radar_fields.index("dynamic")
+    rp, rb, dp, db = [], [], [], []
+    for b, s in enumerate(samples):
+        r = s["radar"]
+        dyn = r[:, dyn_col] > 0.5
+        rp.append(r[~dyn][:, cols])
+        rb.append(np.full(int((~dyn).sum()), b, np.int64))
+        dp.append(r[dyn][:, xy_cols])
+        db.append(np.full(int(dyn.sum()), b, np.int64))
+    images = torch.from_numpy(np.stack([s["images"] for s in samples])).permute(0, 1, 4, 2, 3).float().div_(255.0)
+    return Batch(
+        images=images,
+        intrinsics=torch.from_numpy(np.stack([s["intrinsics"] for s in samples])).float(),
+        cam2lidar=torch.from_numpy(np.stack([s["cam2lidar"] for s in samples])).float(),
+        img_aug=torch.from_numpy(np.stack([s["img_aug"] for s in samples])).float(),
+        radar_points=torch.from_numpy(np.concatenate(rp).astype(np.float32)).reshape(-1, len(RADAR_FEATURES)),
+        radar_batch=torch.from_numpy(np.concatenate(rb)),
+        dynamic_points=torch.from_numpy(np.concatenate(dp).astype(np.float32)).reshape(-1, 2),
+        dynamic_batch=torch.from_numpy(np.concatenate(db)),
+        depth=torch.from_numpy(np.stack([s["depth"] for s in samples])) if with_depth else None,
+    )
 
 
 def rasterise_depth(depth: np.ndarray, offsets: np.ndarray, hw) -> np.ndarray:

@@ -11,11 +11,15 @@ import os
 import click
 
 from .common import check_writable, command, emit_json, info
+from .dataroot import selection_args
 from .dbfiles import build_from_npz, merge_files, parse_shard
 from .errors import CRPlaceError
 from .evaluate import evaluate_files, query_files
 
 INDEX_HELP = "Index: flat (exact L2, default), hnsw, ivfpq, or any FAISS factory string (e.g. 'IVF1024,Flat')."
+SCENE_HELP = ("Only the samples of this scene (repeatable): read and preprocessed from a dataroot batch by batch, "
+              "no split, any location.")
+SAMPLE_HELP = "Only this sample token (repeatable; '-' reads tokens from stdin, one a line). As --scene."
 
 
 
@@ -81,15 +85,17 @@ Examples:
   crplace build-db cache --set database --checkpoint run/best.pt -o map.h5
   crplace build-db cache --set test --checkpoint run/best.pt -o queries.h5
   crplace build-db /data/nuscenes --version v1.0-trainval --scene scene-0061 --checkpoint best.pt -o map.h5
+  crplace build-db DATAROOT --sample - --checkpoint best.pt -o new.h5 < tokens.txt
   crplace build-db cache --set database --checkpoint best.pt --shard 2/4 -o map.2.h5
   crplace build-db --from-npz mine.npz -o mine.h5 --index hnsw
 A rerun of an interrupted build resumes it (OUT.partial).""")
     @click.argument("input_path", metavar="INPUT", required=False)
     @click.option("-o", "--output", "out", required=True, type=click.Path(dir_okay=False), help="Descriptor file to write.")
     @click.option("--checkpoint", type=click.Path(dir_okay=False), help="Trained model checkpoint (.pt).")
-    @click.option("--set", "set_name", default=None, help="Split set of a cache/dataroot: database, train, val, test (default database).")
+    @click.option("--set", "set_name", default=None, help="Split set of a cache or of a whole dataroot: database, train, val, test (default database). Not used with --scene/--sample.")
     @click.option("--version", "version", default=None, help="nuScenes version(s) of a dataroot, e.g. v1.0-trainval (comma-separated).")
-    @click.option("--scene", "scenes", multiple=True, help="Scene name(s) of a dataroot to encode (repeatable).")
+    @click.option("--scene", "scenes", multiple=True, help=SCENE_HELP)
+    @click.option("--sample", "sample_args", multiple=True, metavar="TOKEN", help=SAMPLE_HELP)
     @click.option("--index", "index_kind", default="flat", show_default=True, help=INDEX_HELP)
     @click.option("--batch-size", type=int, default=8, show_default=True, help="Samples per forward pass.")
     @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
@@ -99,8 +105,8 @@ A rerun of an interrupted build resumes it (OUT.partial).""")
                   help="Bring descriptors computed elsewhere: arrays descriptors, poses (N x 7/3/2), sample_tokens, optional timestamps, conditions, scene_names.")
     @click.option("--model", "model_name", default=None, help="Model name recorded with --from-npz (default 'external').")
     @click.option("--json", "as_json", is_flag=True, help="Print the file summary as JSON.")
-    def build_db(input_path, out, checkpoint, set_name, version, scenes, index_kind, batch_size, device, shard,
-                 threads, npz, model_name, as_json):
+    def build_db(input_path, out, checkpoint, set_name, version, scenes, sample_args, index_kind, batch_size, device,
+                 shard, threads, npz, model_name, as_json):
         from db.store import describe
 
         sh = parse_shard(shard)
@@ -117,8 +123,10 @@ A rerun of an interrupted build resumes it (OUT.partial).""")
                 raise CRPlaceError("--checkpoint is required to encode INPUT (or use --from-npz)")
             from . import encode
 
-            path = encode.encode_input(input_path, out, checkpoint, set_name=set_name or "database", version=version,
-                                       scenes=scenes, device=device, batch_size=batch_size, shard=sh,
+            set_name, scenes, samples = selection_args(set_name, scenes, sample_args, click.get_text_stream("stdin"),
+                                                       "database")
+            path = encode.encode_input(input_path, out, checkpoint, set_name=set_name, version=version,
+                                       scenes=scenes, samples=samples, device=device, batch_size=batch_size, shard=sh,
                                        threads=threads, index=index_kind)
         d = describe(path, verify=False)
         if as_json:
@@ -132,27 +140,31 @@ A rerun of an interrupted build resumes it (OUT.partial).""")
 Examples:
   crplace query map.h5 queries.h5 --top-k 5
   crplace query map.h5 cache --set test --json | jq -c '.matches[0]'
+  crplace query map.h5 DATAROOT --scene scene-0103 --json | jq -c '{q: .query, best: .matches[0].token}'
+  crplace query map.h5 DATAROOT --sample - --json < tokens.txt
   crplace query map.h5 queries.h5 -o results.jsonl     # or results.csv""")
     @click.argument("map_path", metavar="MAP.h5", type=click.Path(dir_okay=False))
     @click.argument("input_path", metavar="INPUT")
-    @click.option("--set", "set_name", default="test", show_default=True, help="Split set when INPUT is a cache or dataroot.")
+    @click.option("--set", "set_name", default=None, help="Split set of a cache or of a whole dataroot (default test). Not used with --scene/--sample.")
     @click.option("--top-k", "top_k", type=int, default=10, show_default=True)
     @click.option("--json", "as_json", is_flag=True, help="One JSON object per query per line on stdout.")
     @click.option("-o", "--output", "out", type=click.Path(dir_okay=False), default=None, help="Write the results to a .jsonl or .csv file.")
     @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None, help="Checkpoint to encode INPUT (default: the map's).")
     @click.option("--version", default=None, help="nuScenes version(s) when INPUT is a dataroot.")
-    @click.option("--scene", "scenes", multiple=True, help="Scene name(s) when INPUT is a dataroot.")
+    @click.option("--scene", "scenes", multiple=True, help=SCENE_HELP)
+    @click.option("--sample", "sample_args", multiple=True, metavar="TOKEN", help=SAMPLE_HELP)
     @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
     @click.option("--batch-size", type=int, default=8, show_default=True)
     @click.option("--threads", type=int, default=None, help="CPU threads for torch and FAISS.")
     @click.option("--allow-mismatch", is_flag=True, help="Query even if map and queries come from different models.")
-    def query(map_path, input_path, set_name, top_k, as_json, out, checkpoint, version, scenes, device, batch_size,
-              threads, allow_mismatch):
+    def query(map_path, input_path, set_name, top_k, as_json, out, checkpoint, version, scenes, sample_args, device,
+              batch_size, threads, allow_mismatch):
         check_counts(batch_size=batch_size, threads=threads)
         if out:
             check_writable(out, "results")
+        set_name, scenes, samples = selection_args(set_name, scenes, sample_args, click.get_text_stream("stdin"), "test")
         recs = query_files(map_path, input_path, top_k, set_name=set_name, checkpoint=checkpoint, version=version,
-                           scenes=scenes, device=device, batch_size=batch_size, threads=threads,
+                           scenes=scenes, samples=samples, device=device, batch_size=batch_size, threads=threads,
                            allow_mismatch=allow_mismatch)
         if out:
             _write_results(out, recs)

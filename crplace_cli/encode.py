@@ -3,14 +3,14 @@
 `encode_cache(cache, set, checkpoint, out)` runs the checkpoint's model over one split set of a
 sample cache in batches and appends every batch to a `db.store.DescriptorWriter`, so memory stays
 flat in N and an interrupted run resumes (tokens already in `<out>.partial` are not encoded
-again). `--shard K/N` encodes the K-th of N contiguous parts. `encode_dataroot` first
-preprocesses a nuScenes dataroot into a temporary cache with the model's image size.
+again). `--shard K/N` encodes the K-th of N contiguous parts. `encode_dataroot` reads the samples
+of a nuScenes dataroot and preprocesses them in memory, batch by batch, with the model's image
+size (`dataroot.DatarootSamples`): only those asked for with --scene/--sample, else one split set.
 """
 from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 
 import numpy as np
 
@@ -84,9 +84,12 @@ def _partial_layout(out: str, sha: str):
 
 def encode_tokens_to_file(model, sha: str, checkpoint: str, cache, tokens: list, out: str, *, dataset: str,
                           device, batch_size: int = 8, shard=None, index: str = "flat", threads=None) -> str:
-    """Encode `tokens` of `cache` into the descriptor file `out` (resuming `<out>.partial`)."""
+    """Encode `tokens` of `cache` (a SampleCache or a dataroot.DatarootSamples) into the descriptor file
+    `out` (resuming `<out>.partial`)."""
     from db.index import index_for_build
     from db.store import DescriptorWriter
+
+    from .dataroot import locations_of
 
     if not tokens:
         raise CRPlaceError(f"{cache.path}: no samples to encode (empty set)")
@@ -95,6 +98,7 @@ def encode_tokens_to_file(model, sha: str, checkpoint: str, cache, tokens: list,
                            f"{checkpoint} expects {model.config.image_size[0]}x{model.config.image_size[1]}; "
                            "preprocess again with --image-size to match")
     attrs = model_attrs(model, checkpoint, sha, dataset)
+    attrs["locations"] = ",".join(locations_of(cache, tokens))
     if shard:
         attrs["shard"] = f"{shard[0]}/{shard[1]}"
     meta = cache.meta(tokens)
@@ -143,27 +147,31 @@ def _set_threads(threads):
         set_threads(threads)
 
 
-def encode_cache(cache_path: str, out: str, checkpoint: str, set_name: str = "database", *, device="auto",
-                 batch_size: int = 8, shard=None, threads=None, index: str = "flat", scenes=(),
-                 dataset: str | None = None) -> str:
-    """Encode one split set (or, with `scenes`, those scenes' samples of every set) of a cache."""
-    from .cache import SampleCache
-    from .dbfiles import shard_rows
-
+def _model_for(checkpoint: str, device, threads):
+    """(model, checkpoint sha256, device) for encoding, with --threads applied."""
     _set_threads(threads)
     dev = resolve_device(device)
     model, sha = load_model(checkpoint, dev)
     debug(f"encoding on {dev} with {model.config.variant} from {checkpoint}")
+    return model, sha, dev
+
+
+def encode_cache(cache_path: str, out: str, checkpoint: str, set_name: str = "database", *, device="auto",
+                 batch_size: int = 8, shard=None, threads=None, index: str = "flat", scenes=(), samples=(),
+                 dataset: str | None = None) -> str:
+    """Encode one split set (or, with `scenes` / `samples`, those samples of every set) of a cache."""
+    from .cache import SampleCache
+    from .dbfiles import shard_rows
+
+    model, sha, dev = _model_for(checkpoint, device, threads)
     with SampleCache(cache_path) as cache:
-        if scenes:
+        if scenes or samples:
+            from .dataroot import select_tokens, selection_label
+
             all_tokens = list(dict.fromkeys(t for s in cache.split for t in cache.split[s]))
-            names = cache.meta(all_tokens)["scene_names"]
-            want = set(scenes)
-            tokens = [t for t, n in zip(all_tokens, names) if n in want]
-            missing = want - set(names)
-            if missing:
-                raise CRPlaceError(f"{cache_path}: no samples of scene(s) {', '.join(sorted(missing))}")
-            label = f"{os.path.abspath(cache_path)} scenes={','.join(sorted(want))}"
+            order = list(zip(all_tokens, cache.meta(all_tokens)["scene_names"]))
+            tokens = select_tokens(order, scenes, samples, cache_path)
+            label = f"{os.path.abspath(cache_path)} {selection_label(scenes, samples)}"
         else:
             tokens = cache.tokens(set_name)
             label = f"{os.path.abspath(cache_path)} set={set_name}"
@@ -172,39 +180,52 @@ def encode_cache(cache_path: str, out: str, checkpoint: str, set_name: str = "da
                                      batch_size=batch_size, shard=shard, index=index, threads=threads)
 
 
-def _versions_of(dataroot: str, version: str | None) -> list[str]:
-    if version:
-        return [v for v in version.split(",") if v]
-    found = sorted(p for p in os.listdir(dataroot) if os.path.isfile(os.path.join(dataroot, p, "scene.json")))
-    if not found:
-        raise CRPlaceError(f"{dataroot}: no nuScenes version folder (with scene.json) found; pass --version")
-    return found
-
-
 def is_cache(path: str) -> bool:
     return os.path.isdir(path) and os.path.exists(os.path.join(path, "split.json")) and (
         os.path.exists(os.path.join(path, "samples.h5")) or os.path.exists(os.path.join(path, "samples.h5.partial")))
 
 
 def encode_dataroot(dataroot: str, out: str, checkpoint: str, version: str | None = None, scenes=(),
-                    set_name: str = "database", **kw) -> str:
-    """Preprocess a nuScenes dataroot into a temporary cache (model image size), then encode it."""
+                    set_name: str = "database", *, samples=(), shard=None, device="auto", threads=None, **kw) -> str:
+    """Encode samples of a nuScenes dataroot, read and preprocessed in memory batch by batch (model
+    image size): those of `scenes` / `samples` (no split, any location), else one split set."""
     from models.checkpoint import read_checkpoint
 
-    from .preprocess import PreprocessConfig, preprocess
+    from .dataroot import DatarootSamples, selection_label, versions_of
+    from .dbfiles import shard_rows
+    from .preprocess import PreprocessConfig
 
-    versions = _versions_of(dataroot, version)
-    image_size = tuple(read_checkpoint(checkpoint)["config"].get("image_size", PreprocessConfig().image_size))
-    label = f"{os.path.abspath(dataroot)} {','.join(versions)}" + (
-        f" scenes={','.join(scenes)}" if scenes else f" set={set_name}")
-    with tempfile.TemporaryDirectory(prefix="crplace-encode-") as tmp:
-        info(f"preprocessing {dataroot} ({', '.join(versions)}) on the fly at {image_size[0]}x{image_size[1]}")
-        preprocess(dataroot, versions, tmp, PreprocessConfig(image_size=image_size), progress=progress)
-        return encode_cache(tmp, out, checkpoint, set_name, scenes=scenes, dataset=label, **kw)
+    versions = versions_of(dataroot, version)
+    image_size = read_checkpoint(checkpoint)["config"].get("image_size", PreprocessConfig().image_size)
+    src = DatarootSamples(dataroot, versions, image_size)
+    if scenes or samples:
+        tokens = src.select(scenes, samples)  # unknown names fail here, before the model is loaded
+        label = selection_label(scenes, samples)
+    else:
+        tokens = _split_set(src, set_name)
+        label = f"set={set_name}"
+    model, sha, dev = _model_for(checkpoint, device, threads)
+    tokens = tokens[shard_rows(len(tokens), shard)]
+    return encode_tokens_to_file(model, sha, checkpoint, src, tokens, out, device=dev, shard=shard, threads=threads,
+                                 dataset=f"{os.path.abspath(dataroot)} {','.join(versions)} {label}", **kw)
+
+
+def _split_set(src, set_name: str) -> list:
+    """Tokens of one set of the dataroot's Boston split (whole-dataroot runs)."""
+    from .split import SETS, split_datasets
+
+    if set_name not in SETS:
+        raise CRPlaceError(f"--set {set_name!r}: expected one of {', '.join(SETS)}")
+    split, _ = split_datasets([src.datasets[v] for v in src.versions], src.cfg.split)
+    tokens = list(split["sets"][set_name])
+    if not tokens:
+        raise CRPlaceError(f"{src.where}: set {set_name!r} of the split is empty (--scene/--sample take any samples)")
+    return tokens
 
 
 def encode_input(input_path: str, out: str, checkpoint: str, *, set_name: str | None = None, version=None,
-                 scenes=(), device="auto", batch_size: int = 8, shard=None, threads=None, index: str = "flat") -> str:
+                 scenes=(), samples=(), device="auto", batch_size: int = 8, shard=None, threads=None,
+                 index: str = "flat") -> str:
     """A cache directory or a nuScenes dataroot -> descriptor file `out`."""
     if not os.path.exists(input_path):
         raise FileNotFoundError(2, "no such file or directory", input_path)
@@ -214,5 +235,5 @@ def encode_input(input_path: str, out: str, checkpoint: str, *, set_name: str | 
     if is_cache(input_path):
         if version:
             warn("--version is ignored for a sample cache")
-        return encode_cache(input_path, out, checkpoint, set_name or "database", scenes=scenes, **kw)
-    return encode_dataroot(input_path, out, checkpoint, version, scenes, set_name or "database", **kw)
+        return encode_cache(input_path, out, checkpoint, set_name or "database", scenes=scenes, samples=samples, **kw)
+    return encode_dataroot(input_path, out, checkpoint, version, scenes, set_name or "database", samples=samples, **kw)

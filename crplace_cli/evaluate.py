@@ -16,7 +16,7 @@ from .errors import CRPlaceError
 
 
 def resolve_descriptors(input_path: str, set_name: str | None, checkpoint: str | None, map_attrs: dict | None,
-                        tmpdir: str, *, version: str | None = None, scenes=(), device: str = "auto",
+                        tmpdir: str, *, version: str | None = None, scenes=(), samples=(), device: str = "auto",
                         batch_size: int = 8, threads: int | None = None) -> str:
     """Path of a descriptor file for INPUT, encoding a cache or dataroot when needed."""
     from db.store import is_descriptor_file
@@ -42,7 +42,7 @@ def resolve_descriptors(input_path: str, set_name: str | None, checkpoint: str |
     from . import encode
 
     out = os.path.join(tmpdir, "queries.h5")
-    encode.encode_input(input_path, out, ckpt, set_name=set_name, version=version, scenes=scenes,
+    encode.encode_input(input_path, out, ckpt, set_name=set_name, version=version, scenes=scenes, samples=samples,
                         device=device, batch_size=batch_size, threads=threads)
     return out
 
@@ -63,6 +63,11 @@ def check_compatible(map_attrs: dict, q_attrs: dict, map_path: str, q_path: str,
         if not allow_mismatch:
             raise CRPlaceError(msg + "; pass --allow-mismatch to compare anyway")
         warn(msg)
+    from .dataroot import other_location_warning
+
+    where = other_location_warning(map_attrs, q_attrs, map_path, q_path)
+    if where:
+        warn(where)
 
 
 def _open_map(map_path: str, threads):
@@ -115,14 +120,14 @@ def _load_queries(input_path, set_name, checkpoint, map_attrs, *, yaw: bool, **e
 
 
 def query_files(map_path: str, input_path: str, top_k: int = 10, *, set_name: str = "test", checkpoint=None,
-                version=None, scenes=(), device: str = "auto", batch_size: int = 8, threads=None,
+                version=None, scenes=(), samples=(), device: str = "auto", batch_size: int = 8, threads=None,
                 allow_mismatch: bool = False) -> list[dict]:
     """Top-k matches of every query as records (see `db.retrieval.matches_to_records`)."""
     from db.retrieval import is_approximate, matches_to_records, retrieve
 
     m, index, iinfo = _open_map(map_path, threads)
     q = _load_queries(input_path, set_name, checkpoint, m.attrs, yaw=True, version=version, scenes=scenes,
-                      device=device, batch_size=batch_size, threads=threads)
+                      samples=samples, device=device, batch_size=batch_size, threads=threads)
     check_compatible(m.attrs, q.attrs, map_path, input_path, allow_mismatch)
     k = _clamp_k(top_k, len(m), map_path)
     qyaw = q.yaw_signatures

@@ -100,6 +100,17 @@ def pack_depth(d: np.ndarray) -> np.ndarray:
     return np.stack([d[:, 0], d[:, 1], np.clip(np.round(d[:, 2] * 100.0), 0, 65535)], 1).astype(np.uint16)
 
 
+def sample_facts(ds, sample) -> dict:
+    """What a descriptor file records of a sample, from the tables alone (no sensor file is read):
+    pose (RADAR_FRONT ego pose, the split's), timestamp, scene_name, conditions."""
+    sample = ds.get("sample", sample) if isinstance(sample, str) else sample
+    scene = ds.get("scene", sample["scene_token"])
+    return {
+        "pose": pose7(ds.ego_to_global(ds.sample_data(sample, "RADAR_FRONT"))),
+        "timestamp": int(sample["timestamp"]),
+        "scene_name": str(scene["name"]),
+        "conditions": conditions_flags(ds.conditions(scene)),
+    }
 
 
 def process_sample(ds, token: str, cfg: PreprocessConfig) -> dict:
@@ -110,7 +121,6 @@ def process_sample(ds, token: str, cfg: PreprocessConfig) -> dict:
 
     H, W = cfg.image_size
     sample = ds.get("sample", token)
-    scene = ds.get("scene", sample["scene_token"])
     lidar_sd = ds.sample_data(sample, "LIDAR_TOP")
     lidar2global = ds.ego_to_global(lidar_sd) @ ds.sensor_to_ego(lidar_sd)
     global2lidar = np.linalg.inv(lidar2global)
@@ -137,7 +147,6 @@ def process_sample(ds, token: str, cfg: PreprocessConfig) -> dict:
         raise CRPlaceError(f"accumulate_radar for sample {token} lacks fields {missing}")
     radar_arr = np.stack([np.asarray(radar[k], dtype=np.float32) for k in RADAR_FIELDS], 1) if len(radar["x"]) else np.zeros((0, len(RADAR_FIELDS)), np.float32)
 
-    front = ds.sample_data(sample, "RADAR_FRONT")
     return {
         "token": token,
         "images": jpegs,
@@ -147,12 +156,22 @@ def process_sample(ds, token: str, cfg: PreprocessConfig) -> dict:
         "radar": radar_arr,
         "depth": np.concatenate(depth).astype(np.float32),
         "depth_offsets": np.asarray(offsets, dtype=np.int64),
-        "pose": pose7(ds.ego_to_global(front)),
         "lidar_pose": pose7(lidar2global),
-        "timestamp": int(sample["timestamp"]),
-        "scene_name": str(scene["name"]),
-        "conditions": conditions_flags(ds.conditions(scene)),
+        **sample_facts(ds, sample),
     }
+
+
+def record_arrays(rec: dict, image_size, with_depth: bool = False) -> dict:
+    """A `process_sample` record as the arrays `SampleCache.sample` gives for it once cached (the
+    JPEGs decoded, depth through its uint16 centimetres): a sample preprocessed in memory and
+    the same sample read from a cache encode to the same descriptor."""
+    from .cache import decode_images, rasterise_depth
+
+    out = {"images": decode_images(rec["images"], image_size, f"sample {rec['token']}"),
+           **{k: rec[k] for k in ("intrinsics", "cam2lidar", "img_aug", "radar")}}
+    if with_depth:
+        out["depth"] = rasterise_depth(pack_depth(rec["depth"]), rec["depth_offsets"], image_size)
+    return out
 
 
 # ------------------------------------------------------------------------------- bad files
