@@ -123,8 +123,7 @@ A rerun of an interrupted build resumes it (OUT.partial).""")
                 raise CRPlaceError("--checkpoint is required to encode INPUT (or use --from-npz)")
             from . import encode
 
-            set_name, scenes, samples = selection_args(set_name, scenes, sample_args, click.get_text_stream("stdin"),
-                                                       "database")
+            set_name, scenes, samples = selection_args(set_name, scenes, sample_args, "database")
             path = encode.encode_input(input_path, out, checkpoint, set_name=set_name, version=version,
                                        scenes=scenes, samples=samples, device=device, batch_size=batch_size, shard=sh,
                                        threads=threads, index=index_kind)
@@ -162,7 +161,7 @@ Examples:
         check_counts(batch_size=batch_size, threads=threads)
         if out:
             check_writable(out, "results")
-        set_name, scenes, samples = selection_args(set_name, scenes, sample_args, click.get_text_stream("stdin"), "test")
+        set_name, scenes, samples = selection_args(set_name, scenes, sample_args, "test")
         recs = query_files(map_path, input_path, top_k, set_name=set_name, checkpoint=checkpoint, version=version,
                            scenes=scenes, samples=samples, device=device, batch_size=batch_size, threads=threads,
                            allow_mismatch=allow_mismatch)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import difflib
 import hashlib
 import os
+import sys
 
 import numpy as np
 
@@ -31,12 +32,12 @@ def versions_of(dataroot: str, version: str | None) -> list[str]:
     return found
 
 
-def read_sample_args(values, stdin) -> list[str]:
+def read_sample_args(values, stdin=None) -> list[str]:
     """`--sample` values with `-` replaced by the tokens on `stdin` (one a line, blank lines skipped)."""
     out = []
     for v in values:
         if v == "-":
-            got = [line.strip() for line in stdin if line.strip()]
+            got = [line.strip() for line in (stdin or sys.stdin) if line.strip()]
             if not got:
                 raise CRPlaceError("--sample -: no sample tokens on stdin (one a line)")
             out.extend(got)
@@ -45,7 +46,7 @@ def read_sample_args(values, stdin) -> list[str]:
     return out
 
 
-def selection_args(set_name, scenes, sample_values, stdin, default_set: str):
+def selection_args(set_name, scenes, sample_values, default_set: str, stdin=None):
     """(set, scenes, sample tokens) of build-db / query: `--set` is for whole runs, so given together
     with `--scene`/`--sample` it is not used (a warning says so)."""
     samples = read_sample_args(sample_values, stdin)

@@ -163,7 +163,6 @@ def encode_cache(cache_path: str, out: str, checkpoint: str, set_name: str = "da
     from .cache import SampleCache
     from .dbfiles import shard_rows
 
-    model, sha, dev = _model_for(checkpoint, device, threads)
     with SampleCache(cache_path) as cache:
         if scenes or samples:
             from .dataroot import select_tokens, selection_label
@@ -176,6 +175,7 @@ def encode_cache(cache_path: str, out: str, checkpoint: str, set_name: str = "da
             tokens = cache.tokens(set_name)
             label = f"{os.path.abspath(cache_path)} set={set_name}"
         tokens = tokens[shard_rows(len(tokens), shard)]
+        model, sha, dev = _model_for(checkpoint, device, threads)  # after the names are checked
         return encode_tokens_to_file(model, sha, checkpoint, cache, tokens, out, dataset=dataset or label, device=dev,
                                      batch_size=batch_size, shard=shard, index=index, threads=threads)
 
