@@ -19,7 +19,7 @@ from .evaluate import evaluate_files, query_files
 INDEX_HELP = "Index: flat (exact L2, default), hnsw, ivfpq, or any FAISS factory string (e.g. 'IVF1024,Flat')."
 SCENE_HELP = ("Only the samples of this scene (repeatable): read and preprocessed from a dataroot batch by batch, "
               "no split, any location.")
-SAMPLE_HELP = "Only this sample token (repeatable; '-' reads tokens from stdin, one a line). As --scene."
+SAMPLE_HELP = "Only this sample token (repeatable; '-' reads tokens from stdin, one a line); read like --scene."
 
 
 
