@@ -139,7 +139,7 @@ class DatarootSamples:
         from .preprocess import BAD_FILE_ERRORS, describe_error, process_sample, record_arrays
 
         try:
-            rec = process_sample(self._ds(token), token, self.cfg)
+            rec = process_sample(self._ds(token), token, self.cfg, depth=with_depth)
         except BAD_FILE_ERRORS as e:
             raise CRPlaceError(f"{describe_error(e)} (sample {token} of {self.where})") from None
         return record_arrays(rec, self.image_size, with_depth)

@@ -113,8 +113,11 @@ def sample_facts(ds, sample) -> dict:
     }
 
 
-def process_sample(ds, token: str, cfg: PreprocessConfig) -> dict:
-    """Everything the cache stores for one sample (arrays and bytes; no file is written)."""
+def process_sample(ds, token: str, cfg: PreprocessConfig, depth: bool = True) -> dict:
+    """Everything the cache stores for one sample (arrays and bytes; no file is written).
+
+    `depth=False` (encoding only: the network needs no LiDAR at inference) leaves out `depth` and
+    `depth_offsets` and so does not read the LiDAR file."""
     from .nuscenes import read_lidar_bin
     from .nuscenes.images import load_camera_image
     from .radar import accumulate_radar
@@ -124,9 +127,9 @@ def process_sample(ds, token: str, cfg: PreprocessConfig) -> dict:
     lidar_sd = ds.sample_data(sample, "LIDAR_TOP")
     lidar2global = ds.ego_to_global(lidar_sd) @ ds.sensor_to_ego(lidar_sd)
     global2lidar = np.linalg.inv(lidar2global)
-    points = np.asarray(read_lidar_bin(ds.path(lidar_sd)))[:, :3].astype(np.float64)
+    points = np.asarray(read_lidar_bin(ds.path(lidar_sd)))[:, :3].astype(np.float64) if depth else None
 
-    jpegs, Ks, c2l, augs, depth, offsets = [], [], [], [], [], [0]
+    jpegs, Ks, c2l, augs, depths, offsets = [], [], [], [], [], [0]
     for cam in CAMERAS:
         sd = ds.sample_data(sample, cam)
         K = np.asarray(ds.camera_intrinsic(sd), dtype=np.float64).reshape(3, 3)
@@ -137,9 +140,9 @@ def process_sample(ds, token: str, cfg: PreprocessConfig) -> dict:
         Ks.append(K)
         c2l.append(cam2lidar)
         augs.append(aug)
-        d = project_depth(points, cam2lidar, K, aug, (H, W))
-        depth.append(d)
-        offsets.append(offsets[-1] + len(d))
+        if depth:
+            depths.append(project_depth(points, cam2lidar, K, aug, (H, W)))
+            offsets.append(offsets[-1] + len(depths[-1]))
 
     radar = accumulate_radar(ds, token, nsweeps=cfg.sweeps)
     missing = [k for k in RADAR_FIELDS if k not in radar]
@@ -147,18 +150,20 @@ def process_sample(ds, token: str, cfg: PreprocessConfig) -> dict:
         raise CRPlaceError(f"accumulate_radar for sample {token} lacks fields {missing}")
     radar_arr = np.stack([np.asarray(radar[k], dtype=np.float32) for k in RADAR_FIELDS], 1) if len(radar["x"]) else np.zeros((0, len(RADAR_FIELDS)), np.float32)
 
-    return {
+    rec = {
         "token": token,
         "images": jpegs,
         "intrinsics": np.stack(Ks).astype(np.float32),
         "cam2lidar": np.stack(c2l).astype(np.float32),
         "img_aug": np.stack(augs).astype(np.float32),
         "radar": radar_arr,
-        "depth": np.concatenate(depth).astype(np.float32),
-        "depth_offsets": np.asarray(offsets, dtype=np.int64),
         "lidar_pose": pose7(lidar2global),
         **sample_facts(ds, sample),
     }
+    if depth:
+        rec["depth"] = np.concatenate(depths).astype(np.float32)
+        rec["depth_offsets"] = np.asarray(offsets, dtype=np.int64)
+    return rec
 
 
 def record_arrays(rec: dict, image_size, with_depth: bool = False) -> dict:

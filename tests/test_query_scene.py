@@ -43,9 +43,9 @@ def reads(monkeypatch):
     seen = []
     real = preprocess.process_sample
 
-    def counting(ds, token, cfg):
+    def counting(ds, token, cfg, **kw):
         seen.append(token)
-        return real(ds, token, cfg)
+        return real(ds, token, cfg, **kw)
 
     monkeypatch.setattr(preprocess, "process_sample", counting)
     return seen
