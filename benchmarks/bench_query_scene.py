@@ -132,12 +132,14 @@ def main() -> None:
         t_map = crplace("build-db", city, "--sample", "-", "--checkpoint", ckpt, "-o", tmp / "map.h5", *common,
                         stdin="\n".join(m_tokens[:8]))
         t_query = crplace("query", tmp / "map.h5", city, "--scene", q_scene, "--json", *common)
+        t_one = crplace("query", tmp / "map.h5", city, "--sample", q_tokens[0], "--json", *common)
         t_prep = crplace("preprocess", city, "--version", args.version, "-o", tmp / "cache", "--image-size", f"{h}x{w}",
                          "--workers", 0, "-q")
         print(f"dataset {city}: {len(src.order)} samples; model small (untrained) at {h}x{w}, CPU, 1 thread")
         print(f"{'':48} {'wall [s]':>9} {'CPU [s]':>9}")
         for label, (wall, cpu) in ((f"map: build-db --sample - (8 of {m_scene})", t_map),
                                    (f"query --scene {q_scene} ({len(q_tokens)} samples)", t_query),
+                                   ("  its fixed part: query --sample (1 sample)", t_one),
                                    ("preprocess the whole dataroot (1 process)", t_prep)):
             print(f"{label:48} {wall:9.1f} {cpu:9.1f}")
         print(f"{'ratio query / whole preprocess (goal <= 0.2)':48} {t_query[0] / t_prep[0]:9.3f} {t_query[1] / t_prep[1]:9.3f}")
