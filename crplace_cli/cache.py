@@ -186,22 +186,11 @@ class SampleCache:
         """Raw arrays of one sample: images uint8 [N,H,W,3] (the first `cameras` cameras, default
         all), intrinsics, cam2lidar, img_aug (the same N), radar [P, F] (columns `radar_fields`)
         unless `with_radar` is false, and depth [N,H,W] float32 when asked."""
-        from PIL import Image
-
         g = self._group(token)
         H, W = self.image_size
         n = len(self.cameras) if cameras is None else cameras
-        imgs = []
-        for i, b in enumerate(g["images"][:n] if n else ()):
-            try:
-                im = np.asarray(Image.open(io.BytesIO(b.tobytes())).convert("RGB"))
-            except OSError as e:
-                raise CRPlaceError(f"{self.h5_path}: sample {token} camera {i}: bad JPEG ({e})") from None
-            if im.shape[:2] != (H, W):
-                raise CRPlaceError(f"{self.h5_path}: sample {token} camera {i}: image {im.shape[1]}x{im.shape[0]}, expected {W}x{H}")
-            imgs.append(im)
         out = {
-            "images": np.stack(imgs) if imgs else np.zeros((0, H, W, 3), np.uint8),
+            "images": decode_images(g["images"][:n] if n else (), (H, W), f"{self.h5_path}: sample {token}"),
             "intrinsics": g["intrinsics"][:n],
             "cam2lidar": g["cam2lidar"][:n],
             "img_aug": g["img_aug"][:n],
@@ -275,6 +264,23 @@ class SampleCache:
             "params": self.params,
             "size_mb": round(os.path.getsize(self.h5_path) / 2**20, 2),
         }
+
+
+def decode_images(jpegs, hw, where: str) -> np.ndarray:
+    """The cache's JPEG bytes (one per camera) -> uint8 [N_cam, H, W, 3]; `where` names the sample in errors."""
+    from PIL import Image
+
+    imgs = []
+    for i, b in enumerate(jpegs):
+        raw = b.tobytes() if hasattr(b, "tobytes") else bytes(b)
+        try:
+            im = np.asarray(Image.open(io.BytesIO(raw)).convert("RGB"))
+        except OSError as e:
+            raise CRPlaceError(f"{where} camera {i}: bad JPEG ({e})") from None
+        if im.shape[:2] != tuple(hw):
+            raise CRPlaceError(f"{where} camera {i}: image {im.shape[1]}x{im.shape[0]}, expected {hw[1]}x{hw[0]}")
+        imgs.append(im)
+    return np.stack(imgs) if imgs else np.zeros((0, *hw, 3), np.uint8)
 
 
 def collate(samples: list) -> "Batch":

@@ -149,7 +149,7 @@ def test_show_from_dataroot_with_checkpoint_matches_the_cache(encoded, tmp_path,
     import models
     from crplace_cli.cache import SampleCache
     from crplace_cli.cmd_show import network_views
-    from crplace_cli.samples import DatarootSamples
+    from crplace_cli.samples import open_samples
 
     root, cache, ckpt = encoded
     with SampleCache(cache) as c:
@@ -157,7 +157,7 @@ def test_show_from_dataroot_with_checkpoint_matches_the_cache(encoded, tmp_path,
         ref = c.sample(tok)
         ref_batch = c.batch([tok])
     net = models.load_checkpoint(ckpt).eval()
-    ds = DatarootSamples(root, net.config.image_size)
+    ds = open_samples(root, net.config.image_size)
     got = ds.sample(tok)
     np.testing.assert_array_equal(got["images"], ref["images"])
     np.testing.assert_allclose(got["radar"], ref["radar"], atol=1e-6)
