@@ -9,6 +9,8 @@ Figures, each in samples/s at the same batch size, on the same samples:
 - `forward`: the model alone on batches decoded beforehand (inference mode): the ceiling, timed
   just before and just after each build-db row (mean), as the machine may be shared;
 - `loader`: `loader.iter_batches` alone (HDF5 read + JPEG decode + collate), per worker count;
+- `in-memory loader`: the same batches from a cache opened with `keep_decoded` (train
+  --in-memory) once every sample was decoded, and the decoded bytes it holds per sample;
 - `build-db`: `encode.encode_cache` end to end (loader overlapped with the model, descriptor file
   and FAISS index written), per worker count; `ratio` = build-db / forward (goal >= 0.8).
 The cache is only read. Without `--cache`, a tiny synthetic city (crplace synth --preset tiny) is
@@ -111,6 +113,16 @@ def main(argv=None) -> dict:
                 row["forward"] = float(np.mean(fwd))
                 row["ratio"] = row["build_db"] / row["forward"]
                 res["rows"].append({k: (round(v, 3) if isinstance(v, float) else v) for k, v in row.items()})
+            with SampleCache(cache_path, keep_decoded=True) as mem:  # --in-memory: decoded once, then collate only
+                for _b in iter_batches(mem, groups, needs):
+                    pass
+                t = time.perf_counter()
+                for _ in range(a.passes):
+                    for _b in iter_batches(mem, groups, needs):
+                        pass
+                res["loader_in_memory"] = round(n / (time.perf_counter() - t), 2)
+                res["in_memory_kb_per_sample"] = round(sum(x.nbytes for d in mem._decoded.values() for x in d.values())
+                                                       / len(mem._decoded) / 1024, 1)
     if a.json:
         print(json.dumps(res))
     else:
@@ -120,6 +132,8 @@ def main(argv=None) -> dict:
         print(f"{'loader workers':>15} {'loader/s':>9} {'build-db/s':>11} {'forward/s':>10} {'build-db/forward':>17}")
         for r in res["rows"]:
             print(f"{r['loader_workers']:>15} {r['loader']:>9.1f} {r['build_db']:>11.1f} {r['forward']:>10.1f} {r['ratio']:>17.2f}")
+        print(f"in-memory loader (--in-memory, after the first pass): {res['loader_in_memory']:.1f} samples/s, "
+              f"{res['in_memory_kb_per_sample']:.0f} KB held per sample")
     return res
 
 

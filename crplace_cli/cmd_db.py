@@ -96,7 +96,7 @@ A rerun of an interrupted build resumes it (OUT.partial).""")
     @click.option("--shard", default=None, help="Encode only the K-th of N disjoint parts, e.g. 2/4; join with merge-db.")
     @click.option("--threads", type=int, default=None, help="CPU threads for torch and FAISS.")
     @click.option("--loader-workers", type=click.IntRange(0), default=None,
-                  help="Processes that read and decode samples ahead of the model (not --threads); 0 = in this process [default: one per two CPU cores, at most 8].")
+                  help="Processes that read and decode samples ahead of the model (not --threads); 0 = in this process [default: on CUDA one per two CPU cores, at most 8; on CPU 0].")
     @click.option("--from-npz", "npz", type=click.Path(dir_okay=False), default=None,
                   help="Bring descriptors computed elsewhere: arrays descriptors, poses (N x 7/3/2), sample_tokens, optional timestamps, conditions, scene_names.")
     @click.option("--model", "model_name", default=None, help="Model name recorded with --from-npz (default 'external').")

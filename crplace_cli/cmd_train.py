@@ -70,7 +70,7 @@ def register_train(group) -> None:
     @click.option("--no-amp", is_flag=True, help="Disable mixed precision on CUDA.")
     @click.option("--workers", default=0, show_default=True, type=click.IntRange(0), help="torch intra-op threads (0: torch default).")
     @click.option("--loader-workers", default=None, type=click.IntRange(0),
-                  help="Processes that read and decode samples ahead of the model (not --workers); 0 = in this process. Only what the model uses is read (no JPEGs for bevfusion-r, no radar for bevfusion-c). [default: one per two CPU cores, at most 8]")
+                  help="Processes that read and decode samples ahead of the model (not --workers); 0 = in this process. Only what the model uses is read (no JPEGs for bevfusion-r, no radar for bevfusion-c). [default: on CUDA one per two CPU cores, at most 8; on CPU 0]")
     @click.option("--in-memory", is_flag=True, help="Keep decoded samples in memory after their first use (caches that fit: 1,000 samples at 64x192 take about 220 MB); decoding then runs in this process.")
     @click.option("--chunk", default=None, type=click.IntRange(1),
                   help="GradCache: encode a step's samples (tuples x (2 + k)) without a graph, take the triplet loss's gradient with respect to the descriptors, then re-encode CHUNK samples at a time with a graph; memory is one chunk's. Gradients equal the unchunked step's, except that BatchNorm in training mode normalises by each chunk's statistics (its running statistics move once per chunk). [default: --preset paper: 12 on CPU and on an 80 GB GPU, scaled down with the GPU's memory; small/tiny: the whole step, no chunking]")

@@ -158,7 +158,7 @@ def encode_cache(cache_path: str, out: str, checkpoint: str, set_name: str = "da
 
     _set_threads(threads)
     if loader_workers is None:
-        loader_workers = default_workers()
+        loader_workers = default_workers(dev)
     dev = resolve_device(device)
     model, sha = load_model(checkpoint, dev)
     debug(f"encoding on {dev} with {model.config.variant} from {checkpoint}")

@@ -23,9 +23,14 @@ from torch.utils.data import DataLoader, Dataset
 from .cache import Needs, SampleCache, collate
 
 
-def default_workers() -> int:
-    """Loader workers when the user gives none: one per two CPU cores, at least 1, at most 8 (the
-    model's own threads need the rest)."""
+def default_workers(device="cpu") -> int:
+    """Loader workers when the user gives none. CUDA: one per two CPU cores, 1 to 8 (the model's
+    host threads need the rest). CPU: 0 -- decoding is a few percent of a CPU forward
+    (benchmarks/bench_encode.py) and a worker would take cores from torch's threads."""
+    import torch
+
+    if torch.device(device).type != "cuda":
+        return 0
     return max(1, min(8, (os.cpu_count() or 2) // 2))
 
 

@@ -315,11 +315,11 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
 
     cache = SampleCache(cache_path, keep_decoded=cfg.in_memory)
     check_training_cache(cache)
-    workers = default_workers() if cfg.loader_workers is None else cfg.loader_workers
     if cfg.mining not in ("cached", "inbatch"):
         raise CRPlaceError(f"unknown mining mode {cfg.mining!r}; choose cached or inbatch")
     run = Path(run_dir)
     ws, rank, device = _init_distributed(cfg.device)
+    workers = default_workers(device) if cfg.loader_workers is None else cfg.loader_workers
     is_main = rank == 0
 
     overrides = dict(cfg.overrides)
