@@ -157,9 +157,9 @@ def encode_cache(cache_path: str, out: str, checkpoint: str, set_name: str = "da
     from .loader import default_workers
 
     _set_threads(threads)
+    dev = resolve_device(device)
     if loader_workers is None:
         loader_workers = default_workers(dev)
-    dev = resolve_device(device)
     model, sha = load_model(checkpoint, dev)
     debug(f"encoding on {dev} with {model.config.variant} from {checkpoint}")
     with SampleCache(cache_path) as cache:
