@@ -200,7 +200,7 @@ def encode_cache(cache_path: str, out: str, checkpoint: str, set_name: str = "da
         model, sha, dev = _model_for(checkpoint, device, threads)  # after the names are checked
         return encode_tokens_to_file(model, sha, checkpoint, cache, tokens, out, dataset=dataset or label, device=dev,
                                      batch_size=batch_size, shard=shard, index=index, threads=threads, inputs=inputs,
-                                     loader_workers=default_workers() if loader_workers is None else loader_workers)
+                                     loader_workers=default_workers(dev) if loader_workers is None else loader_workers)
 
 
 def looks_like_cache(path: str) -> bool:
