@@ -65,8 +65,9 @@ VARIANTS = {
     "vdisco": ("vdisco", {}),
 }
 RERANK = {"autoplace-rcshr": ("rcshr", 20, 0.5)}  # query-time re-ranking of a row (crplace eval --rerank)
-CAMERA_ONLY = ("bevfusion-c", "netvlad-front")
-RADAR_ONLY = ("bevfusion-r",)
+SAME_RUN = {"autoplace-rcshr": "autoplace"}  # rows that only re-rank another row's trained model
+CAMERA_ONLY = ("bevfusion-c", "netvlad-front", "vdisco")
+RADAR_ONLY = ("bevfusion-r", "autoplace")
 FUSION = ("bevfusion-cr", "crplace")
 BASELINES = {"camera": "non-learned camera (thumbnail NN)", "radar": "non-learned radar (occupancy NN)"}
 
@@ -122,6 +123,7 @@ class Budget:
     optimizer: str = _DEMO.optimizer
     warmup_steps: int = _DEMO.warmup_steps
     augment: dict = dataclasses.field(default_factory=lambda: dict(_DEMO.augment))
+    in_memory: bool = _DEMO.in_memory
     seed: int = 0
     device: str = "auto"
 
@@ -181,7 +183,8 @@ def train_config(name: str, budget: Budget):
                        batch_size=budget.batch_size, mining=budget.mining, max_queries=budget.max_queries,
                        lr=budget.lr, seed=budget.seed, device=budget.device, depth_loss=budget.depth_loss,
                        anchors=budget.anchors, cross_scene_positives=budget.cross_scene_positives,
-                       optimizer=budget.optimizer, warmup_steps=budget.warmup_steps, augment=dict(budget.augment))
+                       optimizer=budget.optimizer, warmup_steps=budget.warmup_steps, augment=dict(budget.augment),
+                       in_memory=budget.in_memory)
 
 
 def epochs_done(run: Path) -> list[dict]:
@@ -247,13 +250,16 @@ def subset_metrics(map_h5: str, queries_h5: str, radius: float = 9.0, ns=(1, 5, 
     return {"all": res_all, "clear": res_clear, "dim": int(m.descriptors.shape[1])}
 
 
-def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, device: str) -> dict:
-    """Encode the database and test queries with `run/best.pt` and score them; cached in `run/result.json`."""
+def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, device: str, out: Path | None = None) -> dict:
+    """Encode the database and test queries with `run/best.pt` and score them into `out` (default
+    `run`; a row that re-ranks another row's model has its own); cached in `out/result.json`."""
     from crplace_cli.encode import encode_cache, file_sha256
     from crplace_cli.evaluate import evaluate_files
 
     ckpt = run / "best.pt"
     sha = file_sha256(str(ckpt))
+    run = out or run
+    run.mkdir(parents=True, exist_ok=True)
     result_path = run / "result.json"
     if result_path.exists():
         res = json.loads(result_path.read_text())
@@ -518,7 +524,7 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
         if res is None:
             continue
         hist = res["history"]
-        t_train = sum(float(h["seconds"]) for h in hist)
+        t_train = 0.0 if name in SAME_RUN else sum(float(h["seconds"]) for h in hist)  # trained once, for its other row
         t = t_train + res["seconds"]["encode"] + res["seconds"]["eval"]
         total += t
         best = max(hist, key=lambda h: float(h["val_r1"]))
@@ -621,9 +627,9 @@ def main(argv=None) -> int:
 
     results = {}
     for name in names:
-        run = tables / name
-        tr = train_variant(name, cache, run, budget)
-        res = evaluate_variant(name, cache, run, args.threads, args.device)
+        run = tables / SAME_RUN.get(name, name)
+        tr = train_variant(SAME_RUN.get(name, name), cache, run, budget)
+        res = evaluate_variant(name, cache, run, args.threads, args.device, out=tables / name)
         res["history"] = tr["history"]
         results[name] = res
 

@@ -40,6 +40,7 @@ class DemoConfig:
     warmup_steps: int = 0
     augment: dict = field(default_factory=lambda: {"photometric": 0.5, "camera_dropout": 0.2,
                                                    "radar_dropout": 0.1, "radar_jitter": 0.1})
+    in_memory: bool = True         # decoded samples stay in memory (the demo cache is ~250 MB decoded)
     workers: int = 2
     device: str = "auto"
     show_queries: int = 5
@@ -99,7 +100,7 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
                        batch_size=cfg.batch_size, mining=cfg.mining, max_queries=cfg.max_queries, seed=cfg.seed,
                        device=cfg.device, lr=cfg.lr, depth_loss=cfg.depth_loss, anchors=cfg.anchors,
                        cross_scene_positives=cfg.cross_scene_positives, optimizer=cfg.optimizer,
-                       warmup_steps=cfg.warmup_steps, augment=dict(cfg.augment))
+                       warmup_steps=cfg.warmup_steps, augment=dict(cfg.augment), in_memory=cfg.in_memory)
     step("train", lambda: _train_finished(p["run"], cfg.epochs),
          lambda: train(p["cache"], p["run"], tcfg, resume=(p["run"] / "last.pt").exists(), progress=progress, log=log))
     step("build-db", lambda: p["map"].exists(),
