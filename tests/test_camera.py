@@ -1,6 +1,7 @@
 """Camera stream: frustum geometry, lift + splat, forward/backward, backbone weight files."""
 import math
 
+import numpy as np
 import pytest
 import torch
 import torchvision
@@ -101,6 +102,18 @@ def test_lidar_point_projected_and_lifted_lands_in_its_cell(preset_name):
     assert seen > 1000
 
 
+def lift_by_hand(uvd, batch):
+    """[L, *S, 3] LiDAR xyz of model pixels (u', v') at depth d, in numpy float64 without the
+    model code: source pixel A^-1 [u', v', 1], camera point d K^-1 [u, v, 1], then cam2lidar."""
+    p = uvd.reshape(-1, 3).double().numpy()
+    out = []
+    for K, T, A in zip(*(m.flatten(0, 1).double().numpy() for m in (batch.intrinsics, batch.cam2lidar, batch.img_aug))):
+        src = np.linalg.solve(A, np.stack([p[:, 0], p[:, 1], np.ones(len(p))]))   # [3, P]
+        cam = np.linalg.solve(K, src / src[2]) * p[:, 2]
+        out.append((T[:3, :3] @ cam + T[:3, 3:]).T.reshape(*uvd.shape))
+    return np.stack(out)
+
+
 def test_stream_geometry_is_frustum_to_lidar_and_splat_hits_that_cell():
     cfg = preset("tiny")
     cam = CameraStream(cfg).eval()
@@ -109,7 +122,7 @@ def test_stream_geometry_is_frustum_to_lidar_and_splat_hits_that_cell():
     hw = (cfg.image_size[0] // s, cfg.image_size[1] // s)
     pts = cam.frustum_points(batch, hw)                          # [L, D, h, w, 3]
     fr = frustum(cfg.image_size, s, cfg.dbound)
-    ref = frustum_to_lidar(fr, batch.intrinsics, batch.cam2lidar, batch.img_aug).flatten(0, 1)
+    ref = torch.from_numpy(lift_by_hand(fr, batch)).float()
     torch.testing.assert_close(pts, ref, atol=1e-4, rtol=1e-5)
     # one frustum point (sample 1, CAM_BACK, bin 2, feature cell (3, 7)) carries all the mass
     L, D = pts.shape[:2]
