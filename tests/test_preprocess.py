@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 
@@ -17,7 +18,7 @@ from crplace_cli.errors import CRPlaceError
 from crplace_cli.nuscenes import img_aug_matrix, open_dataset, transform_matrix
 from crplace_cli.preprocess import RADAR_FIELDS, PreprocessConfig, preprocess
 from crplace_cli.radar import accumulate_radar
-from crplace_cli.split import Frames, SplitParams, boston_split
+from crplace_cli.split import SplitParams
 
 HW = (64, 192)
 SWEEPS = 3
@@ -48,9 +49,31 @@ def test_split_matches_boston_split_of_the_radar_front_poses(dataset, cache):
             sd = ds.sample_data(s, "RADAR_FRONT")
             p = ds.get("ego_pose", sd["ego_pose_token"])
             tok.append(s["token"]); ts.append(sd["timestamp"]); xs.append(p["translation"][0]); ys.append(p["translation"][1]); sc.append(scene["name"])
-    expect = boston_split(Frames(tok, ts, xs, ys, sc))
     doc = json.loads((out / "split.json").read_text())
-    assert doc["sets"] == expect["sets"]
+    # the AutoPlace rules by a plain loop: drop 2 samples at each scene end, time order, early
+    # (< 105 days) frames join the database when every database frame is > 1 m away, queries
+    # need a database frame within 9 m, and the late queries are split 80/20 into test/val
+    kept = []
+    for name in dict.fromkeys(sc):
+        mine = sorted((ts[i], tok[i], xs[i], ys[i]) for i in range(len(tok)) if sc[i] == name)
+        kept += mine[2:-2]
+    kept.sort()
+    t0 = min(f[0] for f in kept)
+    db, train_q, late_q = [], [], []
+    for t, token, x, y in kept:
+        if (t - t0) / 86400e6 < 105:
+            if all(math.hypot(x - dx, y - dy) > 1.0 for _, dx, dy in db):
+                db.append((token, x, y))
+            else:
+                train_q.append((token, x, y))
+        else:
+            late_q.append((token, x, y))
+    near = lambda qs: [t for t, x, y in qs if any(math.hypot(x - dx, y - dy) <= 9.0 for _, dx, dy in db)]
+    assert doc["sets"]["database"] == [d[0] for d in db]
+    assert doc["sets"]["train"] == near(train_q)
+    late = near(late_q)
+    assert sorted(doc["sets"]["val"] + doc["sets"]["test"]) == sorted(late) and len(doc["sets"]["val"]) == int(0.2 * len(late))
+    assert doc["sets"]["val"] + doc["sets"]["test"] != [] and [t for t in late if t in doc["sets"]["val"]] == doc["sets"]["val"]
     # the singapore scene and the far scene-0005 contribute nothing; each scene lost 4 samples
     singapore = set(dataset.sample_tokens["scene-0003"])
     used = {t for v in doc["sets"].values() for t in v}
@@ -264,7 +287,8 @@ def test_info_command(cache, tmp_path):
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     assert d["kind"] == "sample_cache" and d["image_size"] == list(HW)
-    assert d["sets"]["database"] == 3 and d["samples"] == 12
+    doc = json.loads((out / "split.json").read_text())
+    assert d["sets"] == {k: len(v) for k, v in doc["sets"].items()} and d["samples"] == sum(d["sets"].values())
     r = CliRunner().invoke(cli, ["info", str(out)])
     assert r.exit_code == 0 and "database" in r.stdout and "64x192" in r.stdout
     r = CliRunner().invoke(cli, ["info", str(tmp_path / "nothing")])
@@ -284,7 +308,13 @@ def test_info_on_a_descriptor_file(tmp_path):
     w.finish()
     r = CliRunner().invoke(cli, ["info", str(path), "--json"])
     assert r.exit_code == 0, r.output
-    assert json.loads(r.stdout) == json.loads(json.dumps(store.describe(path), default=str))
+    d = json.loads(r.stdout)
+    # against what was written and what h5py reads from the file, not against store.describe
+    with h5py.File(path, "r") as f:
+        assert d["samples"] == 2 == f["descriptors"].shape[0] and d["dim"] == 4 == f["descriptors"].shape[1]
+        n_rain = int(((f["conditions"][:] & 1) > 0).sum())
+    assert d["complete"] is True and d["file_bytes"] == path.stat().st_size and d["poses_known"] == 2
+    assert d["conditions"] == {"rain": n_rain, "night": 0, "clear_day": 2} and n_rain == 0
     raw = path.read_bytes()
     (tmp_path / "cut.h5").write_bytes(raw[: len(raw) // 2])
     r = CliRunner().invoke(cli, ["info", str(tmp_path / "cut.h5")])
