@@ -97,7 +97,7 @@ def test_train_writes_run_and_resume_equals_uninterrupted(cache, tmp_path):
     rows = list(csv.DictReader(open(full / "metrics.csv")))
     assert [int(r["epoch"]) for r in rows] == [1, 2]
     assert all(np.isfinite(float(r["loss"])) for r in rows)
-    assert 0.0 <= float(rows[-1]["val_r1"]) <= 1.0
+    _assert_val_r1_by_brute_force(cache, full / "last.pt", float(rows[-1]["val_r1"]))
     assert res["best"]["epoch"] in (1, 2)
     cfgj = json.loads((full / "config.json").read_text())
     assert cfgj["train"]["margin"] == 0.1 and cfgj["model"]["variant"] == "crplace"
@@ -113,13 +113,45 @@ def test_train_writes_run_and_resume_equals_uninterrupted(cache, tmp_path):
     import models
 
     torch.manual_seed(3)
-    init = models.build_model("crplace", preset="tiny", image_size=HW).state_dict()
-    assert any(not torch.equal(init[k], a[k]) for k in a if a[k].dtype.is_floating_point)
+    init = dict(models.build_model("crplace", preset="tiny", image_size=HW).named_parameters())
+    # trainable parameters (not BatchNorm buffers) moved, and not only by weight decay, which
+    # would move each one parallel to itself
+    def moved_by_gradient(k):
+        w0, delta = init[k].detach().flatten().double(), (a[k] - init[k].detach()).flatten().double()
+        return float(delta.norm()) > 0 and abs(float(torch.dot(w0, delta))) < 0.99 * float(w0.norm() * delta.norm())
+    assert any(moved_by_gradient(k) for k in init)
+
+
+def _assert_val_r1_by_brute_force(cache, checkpoint, val_r1):
+    """val R@1 re-derived from the checkpoint: each val query's nearest database descriptor by a
+    plain loop, a hit when its frame lies within 9 m."""
+    import models
+    from crplace_cli.cache import SampleCache
+    from crplace_cli.train import encode_tokens
+
+    c, model = SampleCache(cache), models.load_checkpoint(checkpoint)
+    db, val = c.tokens("database"), c.tokens("val")
+    db_d, val_d = encode_tokens(model, c, db, torch.device("cpu")), encode_tokens(model, c, val, torch.device("cpu"))
+    db_xy, val_xy = c.meta(db)["xy"], c.meta(val)["xy"]
+    hits = 0
+    for i in range(len(val)):
+        j = min(range(len(db)), key=lambda j: float(np.sum((val_d[i] - db_d[j]) ** 2)))
+        hits += float(np.hypot(*(val_xy[i] - db_xy[j]))) <= 9.0
+    assert val_r1 == pytest.approx(hits / len(val))
 
 
 def test_inbatch_mode_trains(cache, tmp_path):
-    res = train(cache, tmp_path / "ib", _cfg(mining="inbatch", epochs=1, batch_size=4))
-    assert np.isfinite(res["history"][0]["loss"])
+    """One step over all 8 queries, k = 1, margin 100: every query has another query beyond 18 m
+    (checked below from the positions), so each term is active and equals |q-p| - |q-n| + 100,
+    with unit descriptors within 2 of 100."""
+    from crplace_cli.cache import SampleCache
+
+    c = SampleCache(cache)
+    xy = c.meta(c.tokens("train"))["xy"]
+    assert len(xy) == 8 and all((np.hypot(*(xy - x).T) > 18.0).any() for x in xy)
+    res = train(cache, tmp_path / "ib", _cfg(mining="inbatch", epochs=1, batch_size=8, max_queries=8, negatives=1,
+                                             margin=100.0, depth_loss=False))
+    assert abs(res["history"][0]["loss"] - 100.0) <= 2.0
 
 
 @pytest.mark.parametrize("model", ["autoplace", "vdisco"])
@@ -151,7 +183,8 @@ def test_distributed_training_two_cpu_processes(cache, tmp_path):
         "import os, sys, torch\n"
         "torch.set_num_threads(1)\n"
         "from crplace_cli.train import TrainConfig, train\n"
-        "cfg = TrainConfig(model='crplace', preset='tiny', epochs=1, batch_size=2, negatives=2, max_queries=4, eval_batch_size=8, seed=3)\n"
+        "cfg = TrainConfig(model='crplace', preset='tiny', epochs=1, batch_size=2, negatives=2, max_queries=4, eval_batch_size=8, seed=3,\n"
+        "                  margin=100.0, depth_loss=False)\n"
         "train(sys.argv[1], sys.argv[2], cfg)\n"
     )
     env = dict(os.environ, MASTER_ADDR="127.0.0.1", MASTER_PORT=str(_free_port()), WORLD_SIZE="2")
@@ -161,7 +194,9 @@ def test_distributed_training_two_cpu_processes(cache, tmp_path):
     outs = [p.communicate(timeout=300)[0] for p in procs]
     assert all(p.returncode == 0 for p in procs), outs
     rows = list(csv.DictReader(open(tmp_path / "ddp" / "metrics.csv")))
-    assert len(rows) == 1 and np.isfinite(float(rows[0]["loss"]))
+    # margin 100: all k = 2 terms active, each |q-p| - |q-n| + 100 within 2 of 100 (unit
+    # descriptors), so the ranks' mean loss is within 4 of 200 (a sum over ranks would give 400)
+    assert len(rows) == 1 and abs(float(rows[0]["loss"]) - 200.0) <= 4.0
 
 
 def test_existing_run_is_not_overwritten_without_resume(cache, tmp_path):
