@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from crplace_cli.errors import CRPlaceError
-from crplace_cli.nuscenes import open_dataset, read_radar_pcd
+from crplace_cli.nuscenes import open_dataset, read_lidar_bin, read_radar_pcd
 
 TRIALS = 60
 
@@ -51,6 +51,31 @@ def test_radar_pcd_reader_reads_or_gives_one_line(nusc_tiny, tmp_path):
         assert pts.ndim == 2 and pts.shape[1] == good.shape[1] and pts.dtype == good.dtype
         read_ok += 1
     assert errors > 0 and read_ok + errors == TRIALS
+
+
+def test_lidar_reader_reads_or_gives_one_line(nusc_tiny, tmp_path):
+    """A truncation at a whole point is a shorter sweep; anything else, or a flip that makes a
+    value NaN / inf, is the one-line error; a flip to another finite float reads (nothing to see)."""
+    rng = np.random.default_rng(11)
+    src = next(p for p in sorted((nusc_tiny.root / "samples").rglob("*.pcd.bin")))
+    good = read_lidar_bin(src)
+    bad = tmp_path / "bad.pcd.bin"
+    errors = 0
+    for data in _mutants(src.read_bytes(), rng):
+        bad.write_bytes(data)
+        try:
+            pts = read_lidar_bin(bad)
+        except CRPlaceError as e:
+            _one_line(e, "bad.pcd.bin")
+            errors += 1
+            continue
+        assert pts.shape[1] == good.shape[1] and len(pts) == len(data) // 20 and np.isfinite(pts).all()
+    assert errors > 0
+    nan = good.copy()
+    nan[3, 1] = np.nan
+    bad.write_bytes(nan.astype("<f4").tobytes())
+    with pytest.raises(CRPlaceError, match="not finite"):
+        read_lidar_bin(bad)
 
 
 @pytest.mark.parametrize("table", ["scene", "sample_data", "calibrated_sensor"])

@@ -17,7 +17,12 @@ def read_lidar_bin(path) -> np.ndarray:
     if len(buf) % (4 * LIDAR_DIMS):
         raise CRPlaceError(f"{path}: truncated LiDAR .pcd.bin ({len(buf)} bytes is not a multiple of "
                            f"{4 * LIDAR_DIMS})")
-    return np.frombuffer(buf, dtype="<f4").reshape(-1, LIDAR_DIMS).astype(np.float32)
+    pts = np.frombuffer(buf, dtype="<f4").reshape(-1, LIDAR_DIMS).astype(np.float32)
+    bad = ~np.isfinite(pts).all(axis=1)
+    if bad.any():  # no real sweep holds NaN / inf: the file is damaged
+        raise CRPlaceError(f"{path}: damaged LiDAR .pcd.bin ({int(bad.sum())} of {len(pts)} points not finite, "
+                           f"first at point {int(np.flatnonzero(bad)[0])})")
+    return pts
 
 
 def write_lidar_bin(path, points) -> Path:
