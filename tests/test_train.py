@@ -141,16 +141,18 @@ def _assert_val_r1_by_brute_force(cache, checkpoint, val_r1):
 
 
 def test_inbatch_mode_trains(cache, tmp_path):
-    """One step over all 8 queries, k = 1, margin 100: every query has another query beyond 18 m
-    (checked below from the positions), so each term is active and equals |q-p| - |q-n| + 100,
-    with unit descriptors within 2 of 100."""
+    """One step of 8 queries, k = 1, margin 100, negatives beyond 1 m: the training queries lie
+    more than 1 m apart (checked below from the positions), so every query of the step has a
+    negative, each term is active and equals |q-p| - |q-n| + 100, within 2 of 100 for unit
+    descriptors."""
     from crplace_cli.cache import SampleCache
 
     c = SampleCache(cache)
     xy = c.meta(c.tokens("train"))["xy"]
-    assert len(xy) == 8 and all((np.hypot(*(xy - x).T) > 18.0).any() for x in xy)
+    d = np.hypot(*(xy[:, None] - xy[None]).transpose(2, 0, 1))
+    assert len(xy) >= 8 and (d[~np.eye(len(xy), dtype=bool)] > 1.0).all()
     res = train(cache, tmp_path / "ib", _cfg(mining="inbatch", epochs=1, batch_size=8, max_queries=8, negatives=1,
-                                             margin=100.0, depth_loss=False))
+                                             margin=100.0, neg_radius=1.0, depth_loss=False))
     assert abs(res["history"][0]["loss"] - 100.0) <= 2.0
 
 
