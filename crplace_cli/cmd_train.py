@@ -155,12 +155,13 @@ def print_baseline_comparison(ev: dict, baseline: dict, model: str) -> None:
 
 
 def register_demo(group) -> None:
-    @command(group, "demo", help="Run the whole pipeline on the synthetic demo city, in about 10 minutes on 2 CPU cores.\n\n"
+    @command(group, "demo", help="Run the whole pipeline on the synthetic demo city on the CPU; it prints the time of each step.\n\n"
              "Generates the `demo` city (crplace synth), preprocesses it, trains the small CRPlace model "
              "(a CPU budget: in-batch mining, database anchors, lr 0.01, no depth loss, photometric / camera-dropout / radar augmentation; `crplace train` defaults to the paper recipe), builds the map database from the database set, encodes the "
-             "test queries, prints a few query results and the evaluation table with rain and night rows. "
-             "Leaves DIR/map.h5, DIR/queries.h5, DIR/run/best.pt, DIR/eval.json (the `crplace eval --json` "
-             "output) and DIR/pr.png. A rerun reuses every finished step.", epilog=DEMO_EPILOG)
+             "test queries, prints a few query results, the evaluation table with clear, rain and night rows and the "
+             "trained model's R@1 beside a non-learned camera baseline on the same queries. "
+             "Leaves DIR/map.h5, DIR/queries.h5, DIR/run/best.pt (and run/curves.png), DIR/eval.json (the `crplace eval --json` "
+             "output), DIR/pr.png and the HTML report DIR/report/. A rerun reuses every finished step.", epilog=DEMO_EPILOG)
     @click.option("--workdir", default="demo-work", show_default=True, type=click.Path(file_okay=False), help="Where everything goes.")
     @click.option("--epochs", default=None, type=click.IntRange(1), help="Training epochs (default: the demo's budget).")
     @click.option("--model", default="crplace", show_default=True, help="Variant to train.")
