@@ -105,6 +105,7 @@ class DatarootSamples:
         self.datasets = {v: open_dataset(dataroot, v) for v in self.versions}
         self.version_of: dict = {}
         self.order: list = []  # (token, scene name) of every sample, scene by scene
+        self._kept: dict = {}  # token -> record preprocessed by drop_bad, until `sample` reads it
         for v, ds in self.datasets.items():
             for scene in ds.scenes():
                 for s in ds.scene_samples(scene):
@@ -154,8 +155,6 @@ class DatarootSamples:
         if not with_radar:
             out.pop("radar")
         return out
-
-    _kept: dict = {}
 
     def close(self) -> None:  # as SampleCache.close (nothing stays open)
         self._kept = {}
