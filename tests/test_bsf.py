@@ -14,15 +14,23 @@ def _block_out(block, cam, radar, mask):
     return block(cam, radar, mask, pos, reference_points(g, g))[0]
 
 
-def test_masked_radar_cell_only_reaches_its_conv_neighbourhood():
-    torch.manual_seed(0)
+def _masked_cell_case(seed, cell, last, perturb):
+    """A block, camera and radar maps, a mask with `cell` masked, and the `perturb` map ("cam" or
+    "radar") changed at that cell by a random vector (not a constant shift: LayerNorm would remove it)."""
+    torch.manual_seed(seed)
     c, g = CFG.bev_channels, CFG.grid.size
-    block = BSFBlock(c, CFG.attn_heads, CFG.attn_points, last=True).eval()
+    block = BSFBlock(c, CFG.attn_heads, CFG.attn_points, last=last).eval()
     cam, radar = torch.randn(1, c, g, g), torch.randn(1, c, g, g)
     mask = torch.ones(1, 1, g, g)
-    mask[0, 0, 7, 9] = 0
-    radar2 = radar.clone()
-    radar2[0, :, 7, 9] += 5.0 * torch.randn(c)  # not a constant shift (LayerNorm would remove it)
+    mask[0, 0, cell[0], cell[1]] = 0
+    changed = (cam if perturb == "cam" else radar).clone()
+    changed[0, :, cell[0], cell[1]] += 5.0 * torch.randn(c)
+    return block, cam, radar, mask, changed
+
+
+def test_masked_radar_cell_only_reaches_its_conv_neighbourhood():
+    block, cam, radar, mask, radar2 = _masked_cell_case(0, (7, 9), last=True, perturb="radar")
+    g = CFG.grid.size
     with torch.no_grad():
         diff = (_block_out(block, cam, radar2, mask) - _block_out(block, cam, radar, mask)).abs().amax(1)[0]
         near = torch.zeros(g, g, dtype=torch.bool)
@@ -37,14 +45,8 @@ def test_masked_radar_cell_only_reaches_its_conv_neighbourhood():
 def test_masked_camera_cell_only_reaches_its_conv_neighbourhood():
     """The camera twin of the test above: fails when camera DSA or I2R ignores the mask (a masked
     camera value would then reach other cells' queries through the sampling points)."""
-    torch.manual_seed(3)
+    block, cam, radar, mask, cam2 = _masked_cell_case(3, (4, 11), last=False, perturb="cam")
     c, g = CFG.bev_channels, CFG.grid.size
-    block = BSFBlock(c, CFG.attn_heads, CFG.attn_points, last=False).eval()
-    cam, radar = torch.randn(1, c, g, g), torch.randn(1, c, g, g)
-    mask = torch.ones(1, 1, g, g)
-    mask[0, 0, 4, 11] = 0
-    cam2 = cam.clone()
-    cam2[0, :, 4, 11] += 5.0 * torch.randn(c)
     pos = sine_position_embedding(g, g, c)
     ref = reference_points(g, g)
     near = torch.zeros(g, g, dtype=torch.bool)
