@@ -54,6 +54,8 @@ class ModelConfig:
     dft_crop: int = 16                      # 16 x 16 -> 256-d
     polar_norm: str = "none"                # none (paper) | center (no DC term)
     polar_supersample: int = 1              # polar samples per sector/ring side, averaged
+    dft_channels: int = 1                   # polar maps made by the head's conv (1: the paper's)
+    dft_axes: str = "2d"                    # 2d (paper: FFT over rings and sectors) | sector (per ring)
     gem_p: float = 3.0
     netvlad_clusters: int = 64
     # --- AutoPlace (variant autoplace, models/autoplace.py) ---

@@ -70,7 +70,7 @@ POLAR_NORMS = ("none", "center")
 
 
 def normalise_polar_map(pm: torch.Tensor, mode: str) -> torch.Tensor:
-    """Per-sample normalisation of polar maps [B, rings, S] before the FFT.
+    """Per-map normalisation of polar maps [..., rings, S] before the FFT.
 
     "none" is the paper's head. "center" removes the map's mean, i.e. the spectrum's DC term: the
     mean is a global brightness that weather and lighting change everywhere, and it dominated
@@ -84,13 +84,27 @@ def normalise_polar_map(pm: torch.Tensor, mode: str) -> torch.Tensor:
     return pm - pm.mean(dim=(-2, -1), keepdim=True)
 
 
+DFT_AXES = ("2d", "sector")
+
+
 class DFTHead(nn.Module):
-    """Fused BEV [B, C, NX, NY] -> (descriptor [B, crop^2], yaw_signature [B, rings, S]).
+    """Fused BEV [B, C, NX, NY] -> (descriptor [B, dim], yaw_signature [B, n * rings, S]).
 
     `cfg.polar_supersample` = s > 1 samples the BEV at s x s as many polar points and averages
     each s x s block: an outer ring's sector is wider than a BEV cell, and a single bilinear
     sample per sector misses most of a sparse (radar) BEV. A rotation by 2*pi/S is then a shift
     by s samples, i.e. still one sector after pooling, so invariance is kept.
+
+    Two generalisations of the paper's head (which is `dft_channels` = 1, `dft_axes` = "2d"),
+    both still exactly invariant to circular shifts along the sector axis:
+    - `dft_channels` = n: the conv makes n polar maps instead of one, each gets its own spectrum,
+      and the n spectra are concatenated (the paper's single channel is a 80 -> 1 bottleneck);
+    - `dft_axes` = "sector": a 1-D FFT over the sectors of each ring instead of the 2-D FFT, and
+      the magnitudes of the first `dft_crop` angular frequencies of every ring are kept. The 2-D
+      magnitude is also invariant to a circular shift along the rings, i.e. it throws away where
+      along the radius a structure lies; the per-ring spectrum keeps it.
+    Dimension: n * crop^2 ("2d") or n * rings * crop ("sector"). The yaw signature stacks the n
+    maps along the ring axis, so `estimate_yaw` reads it unchanged.
     """
 
     def __init__(self, cfg):
@@ -99,31 +113,47 @@ class DFTHead(nn.Module):
             raise ModelError(f"dft_crop {cfg.dft_crop} exceeds polar map {cfg.polar_rings}x{cfg.polar_sectors}")
         if cfg.polar_norm not in POLAR_NORMS:
             raise ModelError(f"unknown polar_norm {cfg.polar_norm!r}; choose one of {', '.join(POLAR_NORMS)}")
+        if cfg.dft_axes not in DFT_AXES:
+            raise ModelError(f"unknown dft_axes {cfg.dft_axes!r}; choose one of {', '.join(DFT_AXES)}")
+        if cfg.dft_channels < 1:
+            raise ModelError(f"dft_channels must be >= 1, got {cfg.dft_channels}")
+        if cfg.dft_axes == "sector" and cfg.dft_crop > cfg.polar_sectors // 2 + 1:
+            raise ModelError(f"dft_crop {cfg.dft_crop} exceeds the {cfg.polar_sectors // 2 + 1} distinct angular frequencies")
         self.crop = cfg.dft_crop
         self.norm = cfg.polar_norm
+        self.axes = cfg.dft_axes
+        self.channels = int(cfg.dft_channels)
+        self.rings = cfg.polar_rings
         self.supersample = int(cfg.polar_supersample)
         if self.supersample < 1:
             raise ModelError(f"polar_supersample must be >= 1, got {cfg.polar_supersample}")
-        self.conv = nn.Conv2d(cfg.bev_channels, 1, kernel_size=3, padding=(1, 0))
+        self.conv = nn.Conv2d(cfg.bev_channels, self.channels, kernel_size=3, padding=(1, 0))
         s = self.supersample
         self.register_buffer("grid", polar_sampling_grid(cfg.polar_rings * s, cfg.polar_sectors * s), persistent=False)
 
     @property
     def dim(self) -> int:
-        return self.crop * self.crop
+        per_map = self.crop * self.crop if self.axes == "2d" else self.rings * self.crop
+        return self.channels * per_map
 
     def polar_map(self, bev: torch.Tensor) -> torch.Tensor:
-        """1-channel polar map [B, rings, S]; circular padding keeps the conv shift-equivariant."""
+        """Polar maps [B, n * rings, S] (n = dft_channels, stacked along the rings); circular
+        padding keeps the conv shift-equivariant along the sectors."""
         polar = polar_resample(bev, self.grid)
         if self.supersample > 1:
             polar = F.avg_pool2d(polar, self.supersample)
-        return self.conv(F.pad(polar, (1, 1, 0, 0), mode="circular"))[:, 0]
+        return self.conv(F.pad(polar, (1, 1, 0, 0), mode="circular")).flatten(1, 2)
 
     def from_polar_map(self, pm: torch.Tensor) -> torch.Tensor:
-        pm = normalise_polar_map(pm.float(), self.norm)  # float32: no FFT in bf16 (autocast)
-        spec = torch.fft.fft2(pm, norm="ortho").abs()
-        spec = torch.fft.fftshift(spec, dim=(-2, -1))
-        return F.normalize(centre_crop(spec, self.crop).flatten(1), dim=1)
+        b, _, s = pm.shape
+        pm = pm.float().reshape(b, self.channels, self.rings, s)  # float32: no FFT in bf16 (autocast)
+        pm = normalise_polar_map(pm, self.norm)
+        if self.axes == "2d":
+            spec = torch.fft.fftshift(torch.fft.fft2(pm, norm="ortho").abs(), dim=(-2, -1))
+            spec = centre_crop(spec, self.crop)
+        else:
+            spec = torch.fft.fft(pm, dim=-1, norm="ortho").abs()[..., :self.crop]
+        return F.normalize(spec.flatten(1), dim=1)
 
     def forward(self, bev: torch.Tensor):
         pm = self.polar_map(bev)

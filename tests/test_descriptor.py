@@ -151,3 +151,53 @@ def test_supersampling_averages_finer_polar_samples():
         torch.testing.assert_close(head.polar_map(bev), got, atol=1e-6, rtol=0)
     with pytest.raises(models.ModelError):
         DFTHead(CFG.replace(polar_norm="bogus"))
+
+
+@pytest.mark.parametrize("axes,channels", [("2d", 3), ("sector", 1), ("sector", 3)])
+def test_multi_channel_and_sector_heads_keep_rot90_invariance_and_yaw(axes, channels):
+    torch.manual_seed(7)
+    cfg = CFG.replace(dft_axes=axes, dft_channels=channels, dft_crop=5, polar_norm="center")
+    head = DFTHead(cfg).eval()
+    bev = torch.rand(2, cfg.bev_channels, cfg.grid.size, cfg.grid.size)
+    per_map = 5 * 5 if axes == "2d" else cfg.polar_rings * 5
+    with torch.no_grad():
+        d0, s0 = head(bev)
+        assert d0.shape == (2, channels * per_map) == (2, head.dim)
+        assert s0.shape == (2, channels * cfg.polar_rings, cfg.polar_sectors)
+        torch.testing.assert_close(d0.norm(dim=1), torch.ones(2))
+        for k in (1, 2, 3):
+            dk, sk = head(torch.rot90(bev, k, dims=(-2, -1)))
+            torch.testing.assert_close(dk, d0, atol=1e-5, rtol=0)
+            _close_deg(estimate_yaw(sk, s0), torch.full((2,), -90.0 * k))
+
+
+def test_sector_head_is_one_fft_per_ring_and_channel_and_sees_radial_position():
+    """The sector head's descriptor is |FFT over sectors| of each centred map, frequencies 0..crop-1,
+    for each channel and ring (a direct reference); unlike the 2-D head it changes when the
+    structure moves along the radius (a circular shift along the rings)."""
+    torch.manual_seed(8)
+    cfg = CFG.replace(dft_axes="sector", dft_channels=2, dft_crop=4, polar_norm="center")
+    head = DFTHead(cfg).eval()
+    pm = torch.randn(1, 2 * cfg.polar_rings, cfg.polar_sectors, dtype=torch.float64)
+    want = []
+    for c in range(2):
+        m = pm[0, c * cfg.polar_rings:(c + 1) * cfg.polar_rings]
+        m = m - m.mean()
+        n = torch.arange(cfg.polar_sectors, dtype=torch.float64)
+        for i in range(cfg.polar_rings):
+            for f in range(4):
+                w = torch.exp(-2j * math.pi * f * n / cfg.polar_sectors)
+                want.append(float((m[i] * w).sum().abs()) / math.sqrt(cfg.polar_sectors))
+    want = torch.tensor(want, dtype=torch.float64)
+    torch.testing.assert_close(head.from_polar_map(pm.float())[0].double(), want / want.norm(), atol=1e-5, rtol=0)
+    flat = CFG.replace(dft_channels=2, dft_crop=4, polar_norm="center")
+    two_d = DFTHead(flat).eval()
+    ring_shift = torch.roll(pm.view(1, 2, cfg.polar_rings, -1), 3, dims=2).view_as(pm).float()
+    torch.testing.assert_close(two_d.from_polar_map(ring_shift), two_d.from_polar_map(pm.float()), atol=1e-5, rtol=0)
+    assert not torch.allclose(head.from_polar_map(ring_shift), head.from_polar_map(pm.float()), atol=1e-3)
+
+
+def test_dft_head_options_are_checked():
+    for bad in (dict(dft_axes="polar"), dict(dft_channels=0), dict(dft_axes="sector", dft_crop=CFG.polar_sectors)):
+        with pytest.raises(models.ModelError):
+            DFTHead(CFG.replace(**bad))
