@@ -186,3 +186,5 @@ def register_demo(group) -> None:
         click.echo(f"PR curve: {p['pr_png']}")
         click.echo("files: " + ", ".join(p[k] for k in ("map", "queries", "checkpoint", "eval", "pr_csv", "query_results")))
         click.echo("timings [s]: " + ", ".join(f"{k} {v}" for k, v in res["seconds"].items()))
+        click.echo("peak memory [MB, this process / largest worker] after each step: "
+                   + ", ".join(f"{k} {v['process']}/{v['children']}" for k, v in res["peak_rss_mb"].items()))

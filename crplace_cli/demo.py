@@ -78,7 +78,7 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
     p = paths(cfg.workdir)
     Path(cfg.workdir).mkdir(parents=True, exist_ok=True)
     version = "v1.0-mini"
-    times = {}
+    times, peak_mb = {}, {}
     image_size = tuple(models.config_for(cfg.model, cfg.preset, **cfg.overrides).image_size)
 
     def step(name, done, fn):
@@ -89,6 +89,7 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
             log(f"[{name}] ...")
             fn()
         times[name] = round(time.time() - t0, 1)
+        peak_mb[name] = peak_rss_mb()
 
     step("synth", lambda: (p["city"] / version / "scene.json").exists(),
          lambda: generate(p["city"], SynthOptions(preset=cfg.synth_preset, seed=cfg.seed, version=version,
@@ -116,11 +117,22 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
     model_name = res.pop("model")  # eval.json is exactly `crplace eval --json`
     _write_json(p["eval"], res)
     times["query+eval"] = round(time.time() - t0, 1)
+    peak_mb["query+eval"] = peak_rss_mb()
     step("baseline", lambda: p["baseline"].exists(), lambda: _write_json(p["baseline"], score_cache(p["city"], version, p["cache"], "test", ("camera",))))
     baseline = json.loads(p["baseline"].read_text())
     evaluate_files(str(p["map"]), str(p["queries"]), report=str(Path(cfg.workdir) / "report"), images=str(p["cache"]))
     return {"paths": {k: str(v) for k, v in p.items()}, "model": model_name, "eval": res, "baseline": baseline,
-            "queries": recs[: cfg.show_queries], "seconds": times}
+            "queries": recs[: cfg.show_queries], "seconds": times, "peak_rss_mb": peak_mb}
+
+
+def peak_rss_mb() -> dict:
+    """Peak resident memory so far (MB): of this process (training, encoding, FAISS run here) and of
+    the largest finished child process (synth and preprocess workers). The process figure only
+    grows, so the step after which it jumps is the step that set it."""
+    import resource
+
+    return {"process": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
+            "children": round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)}
 
 
 def _write_json(path: Path, obj) -> None:

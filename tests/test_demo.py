@@ -36,6 +36,14 @@ def test_demo_runs_every_step_then_reuses_them(tmp_path):
     for n in (1, 5, 10):
         assert abs(ev["recall"][str(n)] - (metric[:, :n] <= 9).any(axis=1).mean()) < 1e-9
 
+    # peak memory after each timed step: never falls, a torch process holds > 100 MB, and no
+    # figure exceeds this process's peak now
+    import resource
+
+    peaks = [res["peak_rss_mb"][k]["process"] for k in res["seconds"]]
+    assert set(res["peak_rss_mb"]) == set(res["seconds"]) and peaks == sorted(peaks)
+    assert 100 < peaks[0] and peaks[-1] <= resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 + 1
+
     n_map = len(load(p["map"], descriptors=False, yaw=False))
     assert res["queries"] and all(len(q["matches"]) == min(5, n_map) for q in res["queries"])
 
