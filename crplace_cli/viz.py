@@ -131,13 +131,15 @@ def draw_network_views(axes, views: dict, dynamic_xy: np.ndarray, half_range: fl
     ax_b.set_title("fused BEV, channel norm", fontsize=9)
     for ax in (ax_m, ax_b):
         ax.set_xlabel("x [m]")
+    maps = int(views.get("maps", 1))  # the head's polar maps, stacked along the rings: show the first
     pm = np.asarray(views["polar"])
+    pm = pm[: pm.shape[0] // maps]
     rings, sectors = pm.shape
     im = ax_p.imshow(pm, origin="lower", aspect="auto", extent=(0, 360, 0, rings), cmap="magma")
     ax_p.figure.colorbar(im, ax=ax_p, fraction=0.046, pad=0.02)
     ax_p.set_xlabel("sector angle [deg]")
     ax_p.set_ylabel("ring")
-    ax_p.set_title(f"polar map ({rings} x {sectors})", fontsize=9)
+    ax_p.set_title(f"polar map ({rings} x {sectors})" + (f", 1 of {maps}" if maps > 1 else ""), fontsize=9)
     spec = np.log1p(np.abs(np.fft.fftshift(np.fft.fft2(pm.astype(np.float64), norm="ortho"))))
     im = ax_f.imshow(spec, origin="lower", aspect="auto", cmap="magma")
     ax_f.figure.colorbar(im, ax=ax_f, fraction=0.046, pad=0.02)

@@ -175,3 +175,26 @@ def test_show_from_dataroot_with_checkpoint_matches_the_cache(encoded, tmp_path,
     assert r.exit_code == 0, r.output
     _png(tmp_path / "d.png")
     assert f"{100 * float((views['mask'] < 0.5).mean()):.1f}% masked" in seen["mask_title"]
+
+
+def test_show_views_of_a_multi_map_head_give_the_descriptor_and_draw(tmp_path):
+    """With dft_channels = 3 the views carry all three stacked polar maps (the descriptor is
+    computed from them) and the picture draws the first one."""
+    import torch
+
+    import models
+    from crplace_cli import viz
+    from crplace_cli.cmd_show import network_views
+
+    torch.manual_seed(0)
+    net = models.build_model("crplace", "tiny", dft_channels=3).eval()
+    batch = models.example_batch("tiny", batch_size=1)
+    views = network_views(net, batch, torch.device("cpu"))
+    assert views["maps"] == 3 and views["polar"].shape == (3 * net.config.polar_rings, net.config.polar_sectors)
+    with torch.inference_mode():
+        want = net(batch)["descriptor"]
+        got = net.head.from_polar_map(torch.as_tensor(views["polar"])[None])
+    np.testing.assert_allclose(got.numpy(), want.numpy(), atol=1e-5)
+    images = np.zeros((6, *net.config.image_size, 3), np.uint8)
+    out = viz.plot_sample(tmp_path / "m.png", images, np.zeros((0, 2)), np.zeros((0, 2)), "t", views=views)
+    assert open(out, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
