@@ -13,10 +13,10 @@ max F1, AP; all queries and the rain / night / clear subsets). The two non-learn
 `benchmarks/synth_difficulty.py` are scored on the same split. The result is `docs/results.md`:
 Table I (comparison with SOTA), Table II (BAMG / BSF ablation), Table III (aggregators), Table IV
 (rain), each beside the paper's numbers, plus the per-condition R@1, the wall time per variant and
-in total, the budget, the exact command, and whether the goals of issue 6 were met (reported, not
-asserted): (a) crplace > bevfusion-cr > single modalities on R@1, (b) on rain camera-only falls
-and fusion holds, (c) crplace beats the best non-learned baseline by >= 10 R@1 points on clear and
-on rain queries.
+in total, the budget, the exact command, every variant's learning curve (learning_curves.png), and
+whether the goals are met (reported, not asserted; a difference smaller than 2 binomial standard
+errors is said to be inside the noise): crplace >= the best non-learned baseline + 10 R@1 points on
+all, clear and rain queries and >= 30 on night; the orderings of Tables I-III; the rain drops.
 
 Steps are plain functions over paths. `--workdir` (default `demo-work`, the layout of `crplace
 demo`, so a demo's city and cache are reused) keeps `city/`, `cache/`, `baselines.json` and one

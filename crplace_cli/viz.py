@@ -59,6 +59,9 @@ def plot_training_curves(history: list[dict], path) -> str:
     return save_figure(fig, path)
 
 
+LINE_STYLES = ("-", "--", ":", "-.")
+
+
 def plot_learning_curves(runs: dict, path) -> str:
     """Every variant's training loss (left) and validation Recall@1 (right) per epoch in one
     figure; `runs`: {name: history rows as in `plot_training_curves`}."""
@@ -66,8 +69,11 @@ def plot_learning_curves(runs: dict, path) -> str:
     fig, (ax_l, ax_r) = plt.subplots(1, 2, figsize=(10, 4), dpi=110)
     for i, (name, rows) in enumerate(runs.items()):
         ep = _col(rows, "epoch")
-        ax_l.plot(ep, _col(rows, "loss"), "o-", color=f"C{i % 10}", markersize=3, label=name)
-        ax_r.plot(ep, 100 * _col(rows, "val_r1"), "o-", color=f"C{i % 10}", markersize=3, label=name)
+        # ten colours, then the same colours dashed, dotted, ...: every line stays distinguishable
+        style = dict(color=f"C{i % 10}", linestyle=LINE_STYLES[(i // 10) % len(LINE_STYLES)], marker="o",
+                     markersize=3, label=name)
+        ax_l.plot(ep, _col(rows, "loss"), **style)
+        ax_r.plot(ep, 100 * _col(rows, "val_r1"), **style)
     ax_l.set_ylabel("training loss")
     ax_r.set_ylabel("validation R@1 [%]")
     ax_r.set_ylim(0, 102)

@@ -63,6 +63,20 @@ def test_training_curves_draw_the_values(tmp_path, monkeypatch):
     _png(tmp_path / "l.png")
 
 
+def test_learning_curves_of_many_variants_are_all_distinguishable(tmp_path, monkeypatch):
+    """13 variants (the tables have 12): no two lines share colour and line style."""
+    seen = []
+    real = viz.save_figure
+
+    def grab(fig, path):
+        seen.extend((l.get_color(), l.get_linestyle()) for l in fig.axes[1].get_lines())
+        return real(fig, path)
+
+    monkeypatch.setattr(viz, "save_figure", grab)
+    viz.plot_learning_curves({f"v{i}": _history(2) for i in range(13)}, tmp_path / "l.png")
+    assert len(seen) == 13 and len(set(seen)) == 13
+
+
 def test_interrupted_plot_leaves_no_file(tmp_path, monkeypatch):
     import matplotlib.figure
 
