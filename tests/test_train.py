@@ -157,10 +157,29 @@ def test_inbatch_mode_trains(cache, tmp_path):
 
 
 @pytest.mark.parametrize("model", ["autoplace", "vdisco"])
-def test_baseline_variants_train(cache, tmp_path, model):
-    """AutoPlace (its sequences from the real cache index) and vDiSCO train and validate."""
+def test_baseline_variants_train(cache, tmp_path, model, monkeypatch):
+    """AutoPlace (its sequences from the real cache index) and vDiSCO train and validate: the
+    loss is finite, and the saved weights moved away from the ones the model was built with
+    (most parameters, all finite)."""
+    import models
+
+    built = {}
+    real_build = models.build_model
+
+    def spy(*a, **k):  # the weights train() starts from
+        net = real_build(*a, **k)
+        built.update({n: p.detach().clone() for n, p in net.named_parameters()})
+        return net
+
+    monkeypatch.setattr(models, "build_model", spy)
     res = train(cache, tmp_path / model, _cfg(model=model, epochs=1))
-    assert np.isfinite(res["history"][0]["loss"]) and 0 <= res["history"][0]["val_r1"] <= 1
+    h = res["history"][0]
+    assert np.isfinite(h["loss"]) and 0 <= h["val_r1"] <= 1
+    after = dict(models.load_checkpoint(tmp_path / model / "last.pt", variant=model).named_parameters())
+    assert built and set(built) == set(after)
+    moved = [n for n in built if not torch.equal(built[n], after[n])]
+    assert all(torch.isfinite(p).all() for p in after.values())
+    assert len(moved) >= len(after) // 2, f"only {len(moved)} of {len(after)} parameters moved"
 
 
 def test_cli_train_errors_are_one_line(cache, tmp_path):
