@@ -116,6 +116,9 @@ def main(argv=None):
     ap.add_argument("--negatives", type=int, default=1)
     ap.add_argument("--chunks", default="1,3")
     ap.add_argument("--checkpointing", default="none,backbone")
+    ap.add_argument("--tuples-chunk", type=int, default=None,
+                    help="run tuples counts above the fewest only at this chunk (the flatness check), "
+                         "the other chunks at the fewest tuples only")
     ap.add_argument("--bf16", action="store_true", help="bf16 autocast (CUDA)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -127,6 +130,8 @@ def main(argv=None):
     for ck in a.checkpointing.split(","):
         for t in [int(x) for x in a.tuples.split(",")]:
             for c in [int(x) for x in a.chunks.split(",")]:
+                if a.tuples_chunk is not None and t != min(int(x) for x in a.tuples.split(",")) and c != a.tuples_chunk:
+                    continue
                 r = run_child({"tuples": t, "negatives": a.negatives, "chunk": c, "ckpt": None if ck == "none" else ck,
                                "device": a.device, "bf16": a.bf16})
                 rows.append(r)
@@ -135,14 +140,43 @@ def main(argv=None):
                       + (f"error {r['error']}" if "error" in r else
                          f"peak {r['peak_mb']:.0f} MB, step {r['step_mb']:.0f} MB over {r['before_mb']:.0f} MB before, {r['seconds']} s"),
                       flush=True)
+    if not a.json:
+        summary(rows, a.checkpointing.split(","))
     for ck in a.checkpointing.split(","):
         same = [r for r in rows if r.get("checkpointing", ck) == ck and r.get("tuples") == min(int(x) for x in a.tuples.split(","))]
         p = predict(same)
-        if p:
-            print(json.dumps({"checkpointing": ck, **p}) if a.json else
-                  f"predicted paper step (4 tuples x 12 = 48 samples, chunk 12, {ck}): {p['predicted_peak_gb']} GB "
-                  f"({p['activation_mb_per_chunk_sample']} MB activations per chunk sample, {p['fixed_step_mb']} MB fixed)")
+        if p and a.json:
+            print(json.dumps({"checkpointing": ck, **p}))
 
+
+def summary(rows: list, modes: list) -> None:
+    """The measured rows, the flatness in tuples per step (peak at each tuples count against the
+    fewest, same chunk and checkpointing; goal +<=10 %) and the predicted paper step per mode."""
+    ok = [r for r in rows if "error" not in r]
+    print("\n| checkpointing | tuples | samples | chunk | peak MB | step MB | s |\n|---|---|---|---|---|---|---|")
+    for r in ok:
+        print(f"| {r['checkpointing']} | {r['tuples']} | {r['samples']} | {r['chunk']} | {r['peak_mb']:.0f} | {r['step_mb']:.0f} | {r['seconds']} |")
+    flat = []
+    for ck in modes:
+        for c in sorted({r["chunk"] for r in ok}):
+            same = sorted((r for r in ok if r["checkpointing"] == ck and r["chunk"] == c), key=lambda r: r["tuples"])
+            for r in same[1:]:
+                flat.append(f"| {ck} | {c} | {same[0]['tuples']} -> {r['tuples']} | {same[0]['peak_mb']:.0f} -> {r['peak_mb']:.0f} | "
+                            f"{100 * (r['peak_mb'] / same[0]['peak_mb'] - 1):+.1f} % |")
+    if flat:
+        print("\nflatness in tuples per step (goal +<=10 %):\n| checkpointing | chunk | tuples | peak MB | change |\n|---|---|---|---|---|")
+        print("\n".join(flat))
+    preds = []
+    for ck in modes:
+        fewest = min((r["tuples"] for r in ok if r["checkpointing"] == ck), default=None)
+        p = predict([r for r in ok if r["checkpointing"] == ck and r["tuples"] == fewest])
+        if p:
+            preds.append(f"| {ck} | {p['activation_mb_per_chunk_sample']} | {p['fixed_step_mb']} | {p['model_and_process_mb']} | "
+                         f"{p['predicted_peak_gb']} | {'yes' if p['predicted_peak_gb'] < 40 else 'no'} |")
+    if preds:
+        print("\npredicted paper step (4 tuples x (2 + 10) = 48 samples, chunk 12; fitted on the measured chunks):\n"
+              "| checkpointing | MB per chunk sample | fixed step MB | model+process MB | predicted peak GB | < 40 GB |\n|---|---|---|---|---|---|")
+        print("\n".join(preds))
 
 if __name__ == "__main__":
     main()

@@ -13,10 +13,11 @@ chunk's own statistics (as with a smaller batch), so a chunked step then differs
 unchunked one; BatchNorm running statistics are updated once per chunk (phase 1 does not move
 them). Randomness in the forward (none in these models) would have to be replayed per chunk.
 
-Activation checkpointing (`enable_checkpointing`): the image backbone (and with "all" the FPN neck
-and every BSF block) keeps only its inputs and recomputes its activations in the backward
-(torch.utils.checkpoint); the recomputation does not update BatchNorm running statistics a
-second time. Gradients are unchanged.
+Activation checkpointing (`enable_checkpointing`): each block of the image backbone (and with
+"all" the FPN neck, the camera lift-splat and every BSF block) keeps only its inputs and
+recomputes its activations in the backward (torch.utils.checkpoint, non-reentrant, RNG state
+replayed); the recomputation does not update BatchNorm running statistics a second time.
+Gradients are unchanged.
 """
 from __future__ import annotations
 
@@ -157,35 +158,50 @@ def _checkpointed(module, forward, *args):
     return checkpoint(run, *args, use_reentrant=False)
 
 
-def _wrap(module) -> None:
-    if getattr(module, "_crplace_checkpointed", False):
+def _wrap(module, method: str = "forward") -> None:
+    """`module.method` (an instance attribute shadowing the class's) keeps only its inputs."""
+    flag = f"_crplace_checkpointed_{method}"
+    if getattr(module, flag, False):
         return
-    module.forward = functools.partial(_checkpointed, module, module.forward)
-    module._crplace_checkpointed = True
+    setattr(module, method, functools.partial(_checkpointed, module, getattr(module, method)))
+    setattr(module, flag, True)
+
+
+def checkpoint_units(model, which: str) -> list[tuple[str, object, str]]:
+    """(name, module, method) of the units `which` recomputes, each on its own in the backward.
+
+    "backbone": every residual block of the image backbone (Swin-T: its 12 transformer blocks;
+    ResNet: its basic/bottleneck blocks). One checkpoint around the whole backbone would keep
+    little: its backward recomputes all of it at once (~2.4 GB per paper-preset sample), which
+    is itself the peak; block by block only the blocks' inputs stay, plus one block's activations.
+    "all" adds the FPN neck, the camera lift-splat (depth net, frustum cells, softmax depth x
+    context splat, BEV downsample convs: `CameraStream.lift_splat`) and every BSF block."""
+    units = []
+    cam, front, bsf = getattr(model, "camera", None), getattr(model, "front", None), getattr(model, "bsf", None)
+    for prefix, owner in (("camera", cam), ("front", front)):
+        if owner is not None:
+            bb = owner.backbone
+            units += [(f"{prefix}.backbone.{n}", b, "forward") for n, b in bb.blocks()] if hasattr(bb, "blocks") \
+                else [(f"{prefix}.backbone", bb, "forward")]
+    if which == "all":
+        if cam is not None:
+            units += [("camera.fpn", cam.fpn, "forward"), ("camera.lift_splat", cam, "lift_splat")]
+        if bsf is not None:
+            units += [(f"bsf.blocks.{i}", blk, "forward") for i, blk in enumerate(bsf.blocks)]
+    return units
 
 
 def enable_checkpointing(model, which: str | None) -> list[str]:
-    """Recompute activations in the backward for the image backbone ("backbone") or the
-    backbone, FPN neck and BSF blocks ("all"); returns the wrapped modules' names. The state
-    dict and the forward's results are unchanged."""
+    """Recompute activations in the backward, unit by unit (`checkpoint_units`): the image
+    backbone's blocks ("backbone"), or those and the FPN neck, the camera lift-splat and the BSF
+    blocks ("all"); returns the wrapped units' names. The state dict and the forward's results
+    are unchanged."""
     if not which:
         return []
     if which not in CHECKPOINTING:
         raise ValueError(f"checkpointing {which!r}: choose {' or '.join(CHECKPOINTING)}")
-    targets = {}
-    cam, front, bsf = getattr(model, "camera", None), getattr(model, "front", None), getattr(model, "bsf", None)
-    if cam is not None:
-        targets["camera.backbone"] = cam.backbone
-        if which == "all":
-            targets["camera.fpn"] = cam.fpn
-    if front is not None:
-        targets["front.backbone"] = front.backbone
-    if which == "all" and bsf is not None:
-        for i, blk in enumerate(bsf.blocks):
-            targets[f"bsf.blocks.{i}"] = blk
     names = []
-    for name, mod in targets.items():
-        if mod is not None:
-            _wrap(mod)
-            names.append(name)
+    for name, mod, method in checkpoint_units(model, which):
+        _wrap(mod, method)
+        names.append(name)
     return names

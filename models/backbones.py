@@ -47,6 +47,12 @@ class ResNetBackbone(nn.Module):
         c4 = self.layer4(c3)
         return [c2, c3, c4]
 
+    def blocks(self) -> list[tuple[str, nn.Module]]:
+        """The residual blocks (layer1.0 ... layer4.1), the units activation checkpointing
+        recomputes one at a time."""
+        return [(f"{layer}.{j}", b) for layer in ("layer1", "layer2", "layer3", "layer4")
+                for j, b in enumerate(getattr(self, layer))]
+
 
 class SwinBackbone(nn.Module):
     """torchvision Swin-T without its classifier; returns stages 2, 3, 4 (NHWC -> NCHW)."""
@@ -66,6 +72,21 @@ class SwinBackbone(nn.Module):
                 outs.append(x.permute(0, 3, 1, 2))
         outs.append(self.norm(x).permute(0, 3, 1, 2))
         return outs
+
+    def blocks(self) -> list[tuple[str, nn.Module]]:
+        """The patch embedding (features.0), the 12 Swin transformer blocks and the 3 patch
+        mergings, in order: the units activation checkpointing recomputes one at a time (one
+        stage-1 block of a 6-camera sample at 256x704 holds ~400 MB of activations, the whole
+        backbone ~2.4 GB)."""
+        units = [("features.0", self.features[0])]
+        for i, stage in enumerate(self.features):
+            if i == 0:
+                continue
+            if isinstance(stage, nn.Sequential):
+                units += [(f"features.{i}.{j}", b) for j, b in enumerate(stage)]
+            else:
+                units.append((f"features.{i}", stage))
+        return units
 
 
 def build_backbone(name: str, weights: str | None = None) -> nn.Module:

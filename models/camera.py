@@ -187,10 +187,14 @@ class CameraStream(nn.Module):
         """Camera grid -> fused grid `cfg.grid`, `cfg.bev_channels` channels (contiguous NCHW)."""
         return self.bev_down(bev).contiguous()
 
+    def lift_splat(self, x: torch.Tensor, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """FPN features -> (F_C, depth logits): view transform, pool and downsample, the part
+        after the neck (one unit for activation checkpointing)."""
+        depth, context, index = self.view_transform(x, batch)
+        return self.downsample(self.pool(depth, context, index, batch.images.shape[0])), depth
+
     def forward(self, batch: Batch) -> dict:
-        B = batch.images.shape[0]
-        depth, context, index = self.view_transform(self.neck(self.backbone_features(batch.images)), batch)
-        bev = self.downsample(self.pool(depth, context, index, B))
+        bev, depth = self.lift_splat(self.neck(self.backbone_features(batch.images)), batch)
         return {"bev": bev, "depth": depth}
 
     # -- geometry ----------------------------------------------------------------------------

@@ -103,7 +103,9 @@ def test_checkpointing_gives_the_same_gradients_and_bn_statistics(batch, which):
     ref = _net().train()
     net = copy.deepcopy(ref)
     names = enable_checkpointing(net, which)
-    assert "camera.backbone" in names and (which == "backbone") == ("bsf.blocks.0" not in names)
+    assert [n for n in names if n.startswith("camera.backbone.")] == [f"camera.backbone.layer{i}.{j}" for i in (1, 2, 3, 4) for j in (0, 1)]
+    extra = {"camera.fpn", "camera.lift_splat", "bsf.blocks.0"}
+    assert extra <= set(names) if which == "all" else not extra & set(names)
     term = _depth_term(ref.config)
     for m in (ref, net):
         grad_cache_step(m, batch, _loss, batch.batch_size, "cpu", term)
@@ -113,6 +115,36 @@ def test_checkpointing_gives_the_same_gradients_and_bn_statistics(batch, which):
     for n in s_ref:  # the recomputation in the backward does not update the statistics again
         torch.testing.assert_close(s[n], s_ref[n], rtol=0, atol=0, msg=n)
     assert ref.state_dict().keys() == net.state_dict().keys()
+
+
+def _saved_bytes(net, batch) -> int:
+    """Bytes the autograd graph of one training forward keeps for the backward (parameters aside)."""
+    params, seen = {p.untyped_storage().data_ptr() for p in net.parameters()}, {}
+
+    def pack(t):
+        st = t.untyped_storage()
+        if st.data_ptr() not in params:
+            seen[st.data_ptr()] = st.nbytes()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        net(batch)
+    return sum(seen.values())
+
+
+def test_checkpointed_units_keep_only_their_inputs(batch):
+    """Each level of checkpointing keeps less for the backward: "backbone" less than none, "all"
+    (adding the FPN, the camera lift-splat and the BSF blocks) less again, and wrapping the
+    lift-splat alone on top of "backbone" already keeps less than "backbone"."""
+    nets = {w: _net().train() for w in ("none", "backbone", "all", "lift")}
+    enable_checkpointing(nets["backbone"], "backbone")
+    enable_checkpointing(nets["all"], "all")
+    enable_checkpointing(nets["lift"], "backbone")
+    from crplace_cli.gradcache import _wrap
+    _wrap(nets["lift"].camera, "lift_splat")
+    saved = {w: _saved_bytes(n, batch) for w, n in nets.items()}
+    assert saved["all"] < saved["backbone"] < saved["none"], saved
+    assert saved["lift"] < saved["backbone"], saved
 
 
 def test_default_chunk():
