@@ -11,7 +11,9 @@ so activation memory is that of one chunk. The parameter gradients equal the unc
 exactly when no layer mixes samples: BatchNorm in training mode normalises each chunk by the
 chunk's own statistics (as with a smaller batch), so a chunked step then differs slightly from an
 unchunked one; BatchNorm running statistics are updated once per chunk (phase 1 does not move
-them). Randomness in the forward (none in these models) would have to be replayed per chunk.
+them). Randomness in the forward (Swin-T's stochastic depth in training mode) is replayed: each
+chunk's phase-3 forward starts from the RNG state its phase-1 forward started from, so both
+draw the same masks (GradCache's "random state snapshot").
 
 Activation checkpointing (`enable_checkpointing`): each block of the image backbone (and with
 "all" the FPN neck, the camera lift-splat and every BSF block) keeps only its inputs and
@@ -69,6 +71,18 @@ def _restore(saved) -> None:
         m.num_batches_tracked.copy_(n)
 
 
+def _rng_state(device):
+    """The RNG state a forward on `device` draws from (CPU, plus that CUDA device's)."""
+    dev = torch.device(device)
+    return torch.get_rng_state(), (torch.cuda.get_rng_state(dev) if dev.type == "cuda" else None)
+
+
+def _set_rng_state(state, device) -> None:
+    torch.set_rng_state(state[0])
+    if state[1] is not None:
+        torch.cuda.set_rng_state(state[1], torch.device(device))
+
+
 def grad_cache_step(net, batch, loss_fn, chunk: int, device, sample_loss=None, autocast=contextlib.nullcontext,
                     no_sync=None) -> float:
     """One step's backward with memory bounded by `chunk` samples; returns the loss value.
@@ -92,10 +106,11 @@ def grad_cache_step(net, batch, loss_fn, chunk: int, device, sample_loss=None, a
         return float(loss.detach())
     bounds = [(lo, min(lo + chunk, n)) for lo in range(0, n, chunk)]
     saved = _bn_buffers(net)
-    descs, weights, extra = [], [], 0.0
+    descs, weights, extra, rng = [], [], 0.0, []
     with torch.no_grad():  # phase 1: descriptors of every sample, no graph
         for lo, hi in bounds:
             sub = take(batch, lo, hi).to(device)
+            rng.append(_rng_state(device))  # replayed in phase 3 (Swin-T's stochastic depth)
             with autocast():
                 out = net(sub)
             descs.append(out["descriptor"].float())
@@ -113,6 +128,7 @@ def grad_cache_step(net, batch, loss_fn, chunk: int, device, sample_loss=None, a
         ctx = no_sync() if (no_sync is not None and i < len(bounds) - 1) else contextlib.nullcontext()
         with ctx:
             sub = take(batch, lo, hi).to(device)
+            _set_rng_state(rng[i], device)
             with autocast():
                 out = net(sub)
             surrogate = (out["descriptor"].float() * grad[lo:hi]).sum()

@@ -75,6 +75,21 @@ def test_chunked_gradients_equal_unchunked_with_frozen_bn(batch, chunk):
     assert_grads_close(g, g_ref)
 
 
+def test_chunked_step_replays_the_randomness_of_phase_one(batch):
+    """With a random layer in the forward (as Swin-T's stochastic depth), phase 3 draws the masks
+    phase 1 drew: the gradients equal those of one graph over the same per-chunk forwards."""
+    ref = _net().train()
+    _freeze_bn(ref)
+    ref.camera.fpn.smooth.append(torch.nn.Dropout(0.5))
+    net = copy.deepcopy(ref)
+    torch.manual_seed(7)
+    d = torch.cat([ref(take(batch, lo, lo + 2))["descriptor"] for lo in (0, 2)])
+    _loss(d).backward()
+    torch.manual_seed(7)
+    grad_cache_step(net, batch, _loss, 2, "cpu")
+    assert_grads_close(_grads(net), _grads(ref))
+
+
 def test_chunked_step_moves_bn_statistics_once_per_chunk(batch):
     """Phase 1 (no graph) must not move BatchNorm statistics: after a chunked step they equal
     those of one plain training forward per chunk."""
