@@ -3,6 +3,11 @@ size and activation checkpointing (issue 10 item 5), and the predicted memory of
 
     .venv/bin/python benchmarks/bench_train_memory.py                       # CPU: bounded, ~minutes
     .venv/bin/python benchmarks/bench_train_memory.py --device cuda --tuples 1,2,4 --chunks 4,12,48 --negatives 10
+    .venv/bin/python benchmarks/bench_train_memory.py --checkpointing all,none --chunks 1,3 --tuples 1,2 --tuples-chunk 1
+
+It prints one line per configuration, then a table of the rows, the flatness in tuples per step
+(peak at each tuples count against the fewest, same chunk) and the predicted paper step per
+checkpointing mode.
 
 Each configuration runs one step (GradCache phases 1-3 of crplace_cli/gradcache.py, SGD with
 momentum, depth loss on) in its own subprocess on random `models.example_batch` samples. Memory:

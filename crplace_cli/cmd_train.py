@@ -16,7 +16,7 @@ Examples:
   crplace train cache -o run --mining inbatch --epochs 3      # cheap CPU budget
   crplace train cache -o run --resume                         # continue where it stopped
   torchrun --nproc_per_node 4 -m crplace_cli.cli train cache -o run --preset paper
-  crplace train cache -o run --preset paper --set backbone_weights=imagenet --chunk 12 --checkpointing backbone
+  crplace train cache -o run --preset paper --set backbone_weights=imagenet --chunk 12 --checkpointing all
   crplace train cache -o run --val-every 2 --val-database 500 --loader-workers 2 --in-memory
 """
 
