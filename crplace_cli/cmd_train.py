@@ -16,7 +16,7 @@ Examples:
   crplace train cache -o run --mining inbatch --epochs 3      # cheap CPU budget
   crplace train cache -o run --resume                         # continue where it stopped
   torchrun --nproc_per_node 4 -m crplace_cli.cli train cache -o run --preset paper
-  crplace train cache -o run --preset paper --set backbone_weights=imagenet --chunk 12 --checkpointing backbone
+  crplace train cache -o run --preset paper --set backbone_weights=imagenet --chunk 12 --checkpointing all
   crplace train cache -o run --val-every 2 --val-database 500 --loader-workers 2 --in-memory
 """
 
@@ -85,7 +85,7 @@ def register_train(group) -> None:
     @click.option("--chunk", default=None, type=click.IntRange(1),
                   help="GradCache: encode a step's samples (tuples x (2 + k)) without a graph, take the triplet loss's gradient with respect to the descriptors, then re-encode CHUNK samples at a time with a graph; memory is one chunk's. Gradients equal the unchunked step's, except that BatchNorm in training mode normalises by each chunk's statistics (its running statistics move once per chunk). [default: --preset paper: 12 on CPU and on an 80 GB GPU, scaled down with the GPU's memory; small/tiny: the whole step, no chunking]")
     @click.option("--checkpointing", default=None, type=click.Choice(["backbone", "all"]),
-                  help="Activation checkpointing: recompute the image backbone's activations (all: also the FPN and the BSF blocks) in the backward instead of keeping them. Same gradients, less memory, about one more forward of those layers.")
+                  help="Activation checkpointing: keep only the inputs of each unit and recompute its activations in the backward, one unit at a time. backbone: every block of the image backbone (Swin-T: patch embedding, its 12 transformer blocks and 3 patch mergings; ResNet: its residual blocks). all: those, plus the FPN neck, the camera view transform (depth net, frustum cells, the softmax-depth x context lift and the BEV pooling, the BEV downsample convs) and every BSF block. Same gradients and BatchNorm statistics, less memory, about one more forward of those layers.")
     @click.option("--val-every", default=1, show_default=True, type=click.IntRange(1), help="Validate every N epochs (and after the last); best.pt is chosen among validated epochs. Paper: 1.")
     @click.option("--val-database", default=None, type=click.IntRange(1),
                   help="Validate against a fixed subset of this many database samples (every database positive of a validation query, then a fixed random draw) instead of the whole database (the paper's); recall on a subset reads higher, it is a cheap proxy for picking best.pt.")

@@ -11,12 +11,15 @@ so activation memory is that of one chunk. The parameter gradients equal the unc
 exactly when no layer mixes samples: BatchNorm in training mode normalises each chunk by the
 chunk's own statistics (as with a smaller batch), so a chunked step then differs slightly from an
 unchunked one; BatchNorm running statistics are updated once per chunk (phase 1 does not move
-them). Randomness in the forward (none in these models) would have to be replayed per chunk.
+them). Randomness in the forward (Swin-T's stochastic depth in training mode) is replayed: each
+chunk's phase-3 forward starts from the RNG state its phase-1 forward started from, so both
+draw the same masks (GradCache's "random state snapshot").
 
-Activation checkpointing (`enable_checkpointing`): the image backbone (and with "all" the FPN neck
-and every BSF block) keeps only its inputs and recomputes its activations in the backward
-(torch.utils.checkpoint); the recomputation does not update BatchNorm running statistics a
-second time. Gradients are unchanged.
+Activation checkpointing (`enable_checkpointing`): each block of the image backbone (and with
+"all" the FPN neck, the camera lift-splat and every BSF block) keeps only its inputs and
+recomputes its activations in the backward (torch.utils.checkpoint, non-reentrant, RNG state
+replayed); the recomputation does not update BatchNorm running statistics a second time.
+Gradients are unchanged.
 """
 from __future__ import annotations
 
@@ -68,6 +71,18 @@ def _restore(saved) -> None:
         m.num_batches_tracked.copy_(n)
 
 
+def _rng_state(device):
+    """The RNG state a forward on `device` draws from (CPU, plus that CUDA device's)."""
+    dev = torch.device(device)
+    return torch.get_rng_state(), (torch.cuda.get_rng_state(dev) if dev.type == "cuda" else None)
+
+
+def _set_rng_state(state, device) -> None:
+    torch.set_rng_state(state[0])
+    if state[1] is not None:
+        torch.cuda.set_rng_state(state[1], torch.device(device))
+
+
 def grad_cache_step(net, batch, loss_fn, chunk: int, device, sample_loss=None, autocast=contextlib.nullcontext,
                     no_sync=None) -> float:
     """One step's backward with memory bounded by `chunk` samples; returns the loss value.
@@ -91,10 +106,11 @@ def grad_cache_step(net, batch, loss_fn, chunk: int, device, sample_loss=None, a
         return float(loss.detach())
     bounds = [(lo, min(lo + chunk, n)) for lo in range(0, n, chunk)]
     saved = _bn_buffers(net)
-    descs, weights, extra = [], [], 0.0
+    descs, weights, extra, rng = [], [], 0.0, []
     with torch.no_grad():  # phase 1: descriptors of every sample, no graph
         for lo, hi in bounds:
             sub = take(batch, lo, hi).to(device)
+            rng.append(_rng_state(device))  # replayed in phase 3 (Swin-T's stochastic depth)
             with autocast():
                 out = net(sub)
             descs.append(out["descriptor"].float())
@@ -112,6 +128,7 @@ def grad_cache_step(net, batch, loss_fn, chunk: int, device, sample_loss=None, a
         ctx = no_sync() if (no_sync is not None and i < len(bounds) - 1) else contextlib.nullcontext()
         with ctx:
             sub = take(batch, lo, hi).to(device)
+            _set_rng_state(rng[i], device)
             with autocast():
                 out = net(sub)
             surrogate = (out["descriptor"].float() * grad[lo:hi]).sum()
@@ -157,35 +174,50 @@ def _checkpointed(module, forward, *args):
     return checkpoint(run, *args, use_reentrant=False)
 
 
-def _wrap(module) -> None:
-    if getattr(module, "_crplace_checkpointed", False):
+def _wrap(module, method: str = "forward") -> None:
+    """`module.method` (an instance attribute shadowing the class's) keeps only its inputs."""
+    flag = f"_crplace_checkpointed_{method}"
+    if getattr(module, flag, False):
         return
-    module.forward = functools.partial(_checkpointed, module, module.forward)
-    module._crplace_checkpointed = True
+    setattr(module, method, functools.partial(_checkpointed, module, getattr(module, method)))
+    setattr(module, flag, True)
+
+
+def checkpoint_units(model, which: str) -> list[tuple[str, object, str]]:
+    """(name, module, method) of the units `which` recomputes, each on its own in the backward.
+
+    "backbone": every residual block of the image backbone (Swin-T: its 12 transformer blocks;
+    ResNet: its basic/bottleneck blocks). One checkpoint around the whole backbone would keep
+    little: its backward recomputes all of it at once (~2.4 GB per paper-preset sample), which
+    is itself the peak; block by block only the blocks' inputs stay, plus one block's activations.
+    "all" adds the FPN neck, the camera lift-splat (depth net, frustum cells, softmax depth x
+    context splat, BEV downsample convs: `CameraStream.lift_splat`) and every BSF block."""
+    units = []
+    cam, front, bsf = getattr(model, "camera", None), getattr(model, "front", None), getattr(model, "bsf", None)
+    for prefix, owner in (("camera", cam), ("front", front)):
+        if owner is not None:
+            bb = owner.backbone
+            units += [(f"{prefix}.backbone.{n}", b, "forward") for n, b in bb.blocks()] if hasattr(bb, "blocks") \
+                else [(f"{prefix}.backbone", bb, "forward")]
+    if which == "all":
+        if cam is not None:
+            units += [("camera.fpn", cam.fpn, "forward"), ("camera.lift_splat", cam, "lift_splat")]
+        if bsf is not None:
+            units += [(f"bsf.blocks.{i}", blk, "forward") for i, blk in enumerate(bsf.blocks)]
+    return units
 
 
 def enable_checkpointing(model, which: str | None) -> list[str]:
-    """Recompute activations in the backward for the image backbone ("backbone") or the
-    backbone, FPN neck and BSF blocks ("all"); returns the wrapped modules' names. The state
-    dict and the forward's results are unchanged."""
+    """Recompute activations in the backward, unit by unit (`checkpoint_units`): the image
+    backbone's blocks ("backbone"), or those and the FPN neck, the camera lift-splat and the BSF
+    blocks ("all"); returns the wrapped units' names. The state dict and the forward's results
+    are unchanged."""
     if not which:
         return []
     if which not in CHECKPOINTING:
         raise ValueError(f"checkpointing {which!r}: choose {' or '.join(CHECKPOINTING)}")
-    targets = {}
-    cam, front, bsf = getattr(model, "camera", None), getattr(model, "front", None), getattr(model, "bsf", None)
-    if cam is not None:
-        targets["camera.backbone"] = cam.backbone
-        if which == "all":
-            targets["camera.fpn"] = cam.fpn
-    if front is not None:
-        targets["front.backbone"] = front.backbone
-    if which == "all" and bsf is not None:
-        for i, blk in enumerate(bsf.blocks):
-            targets[f"bsf.blocks.{i}"] = blk
     names = []
-    for name, mod in targets.items():
-        if mod is not None:
-            _wrap(mod)
-            names.append(name)
+    for name, mod, method in checkpoint_units(model, which):
+        _wrap(mod, method)
+        names.append(name)
     return names

@@ -75,6 +75,21 @@ def test_chunked_gradients_equal_unchunked_with_frozen_bn(batch, chunk):
     assert_grads_close(g, g_ref)
 
 
+def test_chunked_step_replays_the_randomness_of_phase_one(batch):
+    """With a random layer in the forward (as Swin-T's stochastic depth), phase 3 draws the masks
+    phase 1 drew: the gradients equal those of one graph over the same per-chunk forwards."""
+    ref = _net().train()
+    _freeze_bn(ref)
+    ref.camera.fpn.smooth.append(torch.nn.Dropout(0.5))
+    net = copy.deepcopy(ref)
+    torch.manual_seed(7)
+    d = torch.cat([ref(take(batch, lo, lo + 2))["descriptor"] for lo in (0, 2)])
+    _loss(d).backward()
+    torch.manual_seed(7)
+    grad_cache_step(net, batch, _loss, 2, "cpu")
+    assert_grads_close(_grads(net), _grads(ref))
+
+
 def test_chunked_step_moves_bn_statistics_once_per_chunk(batch):
     """Phase 1 (no graph) must not move BatchNorm statistics: after a chunked step they equal
     those of one plain training forward per chunk."""
@@ -103,7 +118,9 @@ def test_checkpointing_gives_the_same_gradients_and_bn_statistics(batch, which):
     ref = _net().train()
     net = copy.deepcopy(ref)
     names = enable_checkpointing(net, which)
-    assert "camera.backbone" in names and (which == "backbone") == ("bsf.blocks.0" not in names)
+    assert [n for n in names if n.startswith("camera.backbone.")] == [f"camera.backbone.layer{i}.{j}" for i in (1, 2, 3, 4) for j in (0, 1)]
+    extra = {"camera.fpn", "camera.lift_splat", "bsf.blocks.0"}
+    assert extra <= set(names) if which == "all" else not extra & set(names)
     term = _depth_term(ref.config)
     for m in (ref, net):
         grad_cache_step(m, batch, _loss, batch.batch_size, "cpu", term)
@@ -113,6 +130,36 @@ def test_checkpointing_gives_the_same_gradients_and_bn_statistics(batch, which):
     for n in s_ref:  # the recomputation in the backward does not update the statistics again
         torch.testing.assert_close(s[n], s_ref[n], rtol=0, atol=0, msg=n)
     assert ref.state_dict().keys() == net.state_dict().keys()
+
+
+def _saved_bytes(net, batch) -> int:
+    """Bytes the autograd graph of one training forward keeps for the backward (parameters aside)."""
+    params, seen = {p.untyped_storage().data_ptr() for p in net.parameters()}, {}
+
+    def pack(t):
+        st = t.untyped_storage()
+        if st.data_ptr() not in params:
+            seen[st.data_ptr()] = st.nbytes()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        net(batch)
+    return sum(seen.values())
+
+
+def test_checkpointed_units_keep_only_their_inputs(batch):
+    """Each level of checkpointing keeps less for the backward: "backbone" less than none, "all"
+    (adding the FPN, the camera lift-splat and the BSF blocks) less again, and wrapping the
+    lift-splat alone on top of "backbone" already keeps less than "backbone"."""
+    nets = {w: _net().train() for w in ("none", "backbone", "all", "lift")}
+    enable_checkpointing(nets["backbone"], "backbone")
+    enable_checkpointing(nets["all"], "all")
+    enable_checkpointing(nets["lift"], "backbone")
+    from crplace_cli.gradcache import _wrap
+    _wrap(nets["lift"].camera, "lift_splat")
+    saved = {w: _saved_bytes(n, batch) for w, n in nets.items()}
+    assert saved["all"] < saved["backbone"] < saved["none"], saved
+    assert saved["lift"] < saved["backbone"], saved
 
 
 def test_default_chunk():
