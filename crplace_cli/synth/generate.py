@@ -128,11 +128,19 @@ def _near_objects(parked: W.Objects, traffic: W.Traffic, t: float, ego_xy, radiu
     """(indices of the parked cars near the ego at time t, the moving traffic near it), without agents
     that would overlap the ego."""
     mov = traffic.at(t)
-    if len(mov):
-        d = np.linalg.norm(mov.center - ego_xy, axis=1)
-        mov = mov.take(np.flatnonzero((d > 7.0) & (d < radius)))
-    d = np.linalg.norm(parked.center - ego_xy, axis=1) if len(parked) else np.zeros(0)
-    return np.flatnonzero(d < radius), mov
+    idx, near = _near_agents(parked.center, mov.center, ego_xy, radius)
+    return idx, mov.take(near) if len(mov) else mov
+
+
+def _near_agents(parked_xy: np.ndarray, moving_xy: np.ndarray, ego_xy, radius: float = 110.0):
+    """(indices of the parked cars, indices of the moving agents) near the ego, without moving agents
+    that would overlap it."""
+    near = np.zeros(0, np.intp)
+    if len(moving_xy):
+        d = np.linalg.norm(moving_xy - ego_xy, axis=1)
+        near = np.flatnonzero((d > 7.0) & (d < radius))
+    d = np.linalg.norm(parked_xy - ego_xy, axis=1) if len(parked_xy) else np.zeros(0)
+    return np.flatnonzero(d < radius), near
 
 
 def _objects_at(parked: W.Objects, traffic: W.Traffic, t: float, ego_xy, radius: float = 110.0) -> W.Objects:
@@ -195,6 +203,8 @@ def simulate_scene(job: SceneJob) -> list[SampleOut]:
         times = times[(times >= 0) & (times <= end_us + S.RADAR_PERIOD_US // 2)]
         nearest = {int(np.argmin(np.abs(times - kt))): i for i, kt in enumerate(key_t)}
         c = cal[ch]
+        moving = traffic.at_times(times / 1e6)      # the traffic at every sweep, and its parts, at once
+        moving_parts, n_mov = S.ObjectParts.of(moving), len(traffic.ids)
         for j, tr in enumerate(times):
             if j in nearest:
                 si, is_key = nearest[j], True
@@ -210,8 +220,8 @@ def simulate_scene(job: SceneJob) -> list[SampleOut]:
                 local[si] = (city.walls.near(ref, S.RADAR_RANGE + 15),
                              city.reflectors[(d * d).sum(1) < (S.RADAR_RANGE + 15) ** 2])
             walls, refl = local[si]
-            idx, mov = _near_objects(parked, traffic, tr / 1e6, st["xy"])
-            parts = S.ObjectParts.concat(parked_parts.take(idx), S.ObjectParts.of(mov))
+            idx, mov = _near_agents(parked.center, moving.center[j * n_mov:(j + 1) * n_mov], st["xy"])
+            parts = S.ObjectParts.concat(parked_parts.take(idx), moving_parts.take(j * n_mov + mov))
             rxy, _, ryaw = S.sensor_pose(st["xy"], st["yaw"], c)
             lever = rxy - st["xy"]
             vel = st["vel"] + st["omega"] * np.array([-lever[1], lever[0]])

@@ -57,20 +57,11 @@ def ray_walls(origin, angles, walls: W.Walls, k: int = 8, max_range: float = 200
     crossings, the wall index of the padding is arbitrary; callers use only finite entries.)
     """
     o = np.asarray(origin, np.float64)
-    d = np.stack([np.cos(angles), np.sin(angles)], 1)            # [R, 2]
     R = len(angles)
     if len(walls) == 0 or R == 0:
         return np.full((R, k), np.inf), np.zeros((R, k), int), np.zeros((R, k))
-    a = walls.seg[:, :2] - o                                      # [S, 2]
+    t, ri, wi, u = _crossings(o, angles, walls, max_range)
     e = walls.seg[:, 2:] - walls.seg[:, :2]
-    ri, wi = _candidate_pairs(d, a, walls.seg[:, 2:] - o)
-    den = d[ri, 0] * e[wi, 1] - d[ri, 1] * e[wi, 0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / den
-        t = (a[:, 0] * e[:, 1] - a[:, 1] * e[:, 0])[wi] * inv
-        u = (a[wi, 0] * d[ri, 1] - a[wi, 1] * d[ri, 0]) * inv
-    ok = np.flatnonzero((t > 0.05) & (u >= 0) & (u <= 1) & (np.abs(den) > 1e-12) & (t < max_range))
-    t, ri, wi, u = t[ok], ri[ok], wi[ok], u[ok]
     order = np.lexsort((t, ri))                                   # by ray, then distance
     t, ri, wi, u = t[order], ri[order], wi[order], u[order]
     rank = np.arange(len(t)) - np.searchsorted(ri, np.arange(R))[ri]
@@ -87,6 +78,33 @@ def ray_walls(origin, angles, walls: W.Walls, k: int = 8, max_range: float = 200
         rows = np.unique(tied)
         dist[rows], widx[rows], along[rows] = ray_walls_dense(o, np.asarray(angles)[rows], walls, k, max_range)
     return dist, widx, along
+
+
+def ray_depth(origin, angles, walls: W.Walls, max_range: float = 200.0) -> np.ndarray:
+    """Distance [R] along each ray to its nearest wall crossing (inf where none): the same
+    numbers as `ray_walls(..., k=1)[0][:, 0]`, without sorting the crossings (a 1-D depth buffer)."""
+    o = np.asarray(origin, np.float64)
+    dist = np.full(len(angles), np.inf)
+    if len(walls) and len(angles):
+        t, ri, _, _ = _crossings(o, angles, walls, max_range)
+        np.minimum.at(dist, ri, t)
+    return dist
+
+
+def _crossings(o: np.ndarray, angles, walls: W.Walls, max_range: float):
+    """(distance t, ray index, wall index, fraction u along the wall) of every crossing of a ray
+    with a wall within (0.05, max_range), testing each ray against its `_candidate_pairs` walls."""
+    d = np.stack([np.cos(angles), np.sin(angles)], 1)            # [R, 2]
+    a = walls.seg[:, :2] - o                                      # [S, 2]
+    e = walls.seg[:, 2:] - walls.seg[:, :2]
+    ri, wi = _candidate_pairs(d, a, walls.seg[:, 2:] - o)
+    den = d[ri, 0] * e[wi, 1] - d[ri, 1] * e[wi, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / den
+        t = (a[:, 0] * e[:, 1] - a[:, 1] * e[:, 0])[wi] * inv
+        u = (a[wi, 0] * d[ri, 1] - a[wi, 1] * d[ri, 0]) * inv
+    ok = np.flatnonzero((t > 0.05) & (u >= 0) & (u <= 1) & (np.abs(den) > 1e-12) & (t < max_range))
+    return t[ok], ri[ok], wi[ok], u[ok]
 
 
 def _candidate_pairs(d: np.ndarray, a: np.ndarray, b: np.ndarray, margin: float = 1e-4):
@@ -329,6 +347,12 @@ def _sky_columns(look: Look, azim: np.ndarray):
 
 def _sky(look: Look, elev: np.ndarray, columns, idx=None) -> np.ndarray:
     """Sky colour at elevations `elev` with the azimuth terms `columns` (taken at `idx` if given)."""
+    gradient, sine = _sky_elevation_terms(look, elev)
+    return _sky_clouds(look, gradient, sine, columns if idx is None else (columns[0][idx], columns[1][idx]))
+
+
+def _sky_elevation_terms(look: Look, elev: np.ndarray):
+    """The elevation-only terms of the sky: (colour gradient [..., 3], cloud sine or None at night)."""
     e = np.clip(elev, 0, np.pi / 2)[..., None]
     if look.night:
         hor, zen = np.array([0.06, 0.07, 0.1]), np.array([0.01, 0.015, 0.04])
@@ -337,13 +361,32 @@ def _sky(look: Look, elev: np.ndarray, columns, idx=None) -> np.ndarray:
     else:
         hor, zen = np.array([0.78, 0.85, 0.93]), np.array([0.35, 0.55, 0.85])
     t = np.sqrt(e / (np.pi / 2))
-    c = hor * (1 - t) + zen * t
+    return hor * (1 - t) + zen * t, None if look.night else np.sin(elev * 9 + look.cloud_phase * 0.7)
+
+
+def _sky_clouds(look: Look, c: np.ndarray, sine, columns) -> np.ndarray:
+    """Sky colour from the elevation terms and the azimuth terms (a3, a7) of the same points."""
     if not look.night:
-        a3, a7 = columns if idx is None else (columns[0][idx], columns[1][idx])
-        cl = a3 * np.sin(elev * 9 + look.cloud_phase * 0.7) + a7
+        a3, a7 = columns
+        cl = a3 * sine + a7
         cloud = np.clip(cl - 0.3, 0, 1)[..., None] * (0.6 if not look.rain else 0.3)
         c = c * (1 - cloud) + (np.array([0.95, 0.95, 0.96]) if not look.rain else np.array([0.4, 0.41, 0.43])) * cloud
     return c.astype(np.float32)
+
+
+_SKY_IMAGES: dict = {}
+
+
+def _sky_image(look: Look, fy: float, cy: float, cosf: np.ndarray, rows: int):
+    """`_sky_elevation_terms` of every pixel of the top `rows` rows (flat, row-major) of a camera: they
+    depend on the intrinsics and the scene's look only, so they are kept for the last few cameras."""
+    key = (fy, cy, cosf.tobytes(), rows, look.night, look.rain, look.cloud_phase)
+    if key not in _SKY_IMAGES:
+        if len(_SKY_IMAGES) >= 8:
+            del _SKY_IMAGES[next(iter(_SKY_IMAGES))]
+        elev = (((cy - (np.arange(rows) + 0.5)) / fy)[:, None] * cosf[None, :]).ravel()
+        _SKY_IMAGES[key] = _sky_elevation_terms(look, np.arctan(elev))
+    return _SKY_IMAGES[key]
 
 
 # ------------------------------------------------------------------------------------ the camera
@@ -530,9 +573,11 @@ def render_camera(city: W.City, walls: W.Walls, cyl: W.Cylinders, cam_xy, cam_h:
     if r1 > 0:
         smask = np.flatnonzero((layer[:r1] < 0).ravel())
         if len(smask):
-            sv, su = np.divmod(smask, width)
-            elev = ((cy - (np.arange(r1) + 0.5)) / fy)[sv] * cosf[su]
-            out[smask] = _sky(look, np.arctan(elev), _sky_columns(look, ang), su)
+            su = smask % width
+            gradient, sine = _sky_image(look, fy, cy, cosf, r1)
+            a3, a7 = _sky_columns(look, ang) or (None, None)
+            out[smask] = _sky_clouds(look, gradient[smask], None if sine is None else sine[smask],
+                                     None if a3 is None else (a3[su], a7[su]))
 
     img = out.reshape(height, width, 3)
     img *= look.exposure

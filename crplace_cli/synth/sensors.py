@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import world as W
-from .render import GROUND_INTENSITY, ray_walls
+from .render import GROUND_INTENSITY, ray_depth, ray_walls
 
 DEG = np.pi / 180.0
 # channel: (translation in the ego frame, yaw, focal length at 1600 px width)
@@ -254,8 +254,7 @@ def simulate_radar(city: W.City, walls: W.Walls, objects: W.Objects | None, rada
     nb = 121
     bins = np.linspace(-RADAR_FOV, RADAR_FOV, nb)
     occ = _in_fan(W.Walls.concat([walls, parts.walls]), radar_xy, radar_yaw, RADAR_FOV + 1e-3).near(radar_xy, RADAR_RANGE)
-    dist, _, _ = ray_walls(radar_xy, radar_yaw + bins, occ, k=1, max_range=RADAR_RANGE + 10)
-    depth = dist[:, 0]
+    depth = ray_depth(radar_xy, radar_yaw + bins, occ, max_range=RADAR_RANGE + 10)
     b = np.clip(np.rint((az + RADAR_FOV) / (2 * RADAR_FOV) * (nb - 1)).astype(int), 0, nb - 1)
     visible = rng_ <= depth[b] + 0.6
     # detection: stronger and nearer reflectors are found more often

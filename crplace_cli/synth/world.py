@@ -17,6 +17,7 @@ function of (x, y) (`City.ground_kind`): road, lane marks, crosswalks, sidewalk,
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -71,21 +72,26 @@ class Materials:
 
 # ------------------------------------------------------------------------------------ geometry
 
+@functools.cache
+def _field_names(cls) -> tuple:
+    return tuple(f.name for f in dataclasses.fields(cls))
+
+
 class _Columns:
     """Row operations of a dataclass whose fields are equal-length arrays (one row per primitive)."""
 
     def __len__(self) -> int:
-        return len(getattr(self, dataclasses.fields(self)[0].name))
+        return len(getattr(self, _field_names(type(self))[0]))
 
     def take(self, idx):
-        return type(self)(*(getattr(self, f.name)[idx] for f in dataclasses.fields(self)))
+        return type(self)(*(getattr(self, name)[idx] for name in _field_names(type(self))))
 
     @classmethod
     def concat(cls, parts):
         parts = [p for p in parts if len(p)]
         if not parts:
             return cls.empty()
-        return cls(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(cls)))
+        return cls(*(np.concatenate([getattr(p, name) for p in parts]) for name in _field_names(cls)))
 
 
 @dataclass
@@ -544,17 +550,23 @@ class Traffic:
         return self._flat_cache
 
     def at(self, t: float) -> Objects:
-        n = len(self.ids)
+        return self.at_times(np.array([t], np.float64))
+
+    def at_times(self, times: np.ndarray) -> Objects:
+        """The agents at each of the times [T] (s), time-major: row j * N + i is agent i at times[j]
+        (each row computed as `at(times[j])` computes it, so the rows are the same numbers)."""
+        n, nt = len(self.ids), len(times)
         if n == 0:
             return Objects.empty()
         allp, allc, offs, last, length = self._flat()
-        s = np.clip(self.start + self.speed * t, 0, length - 1e-6) + offs
+        s = (np.clip(self.start + self.speed * times[:, None], 0, length - 1e-6) + offs).ravel()
         k = np.searchsorted(allc, s, side="right") - 1
-        k = np.minimum(k, last - 1)
+        k = np.minimum(k, np.tile(last, nt) - 1)
         d = allp[k + 1] - allp[k]
         seg = np.maximum(allc[k + 1] - allc[k], 1e-9)
         f = ((s - allc[k]) / seg)[:, None]
         c = allp[k] + f * d
         yaw = np.arctan2(d[:, 1], d[:, 0])
-        vel = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9) * self.speed[:, None]
-        return Objects(self.ids.copy(), list(self.category), c, yaw, self.size.copy(), vel, self.mat.copy(), np.ones(n, bool))
+        vel = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9) * np.tile(self.speed, nt)[:, None]
+        return Objects(np.tile(self.ids, nt), list(self.category) * nt, c, yaw, np.tile(self.size, (nt, 1)), vel,
+                       np.tile(self.mat, nt), np.ones(n * nt, bool))
