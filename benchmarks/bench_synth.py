@@ -2,6 +2,7 @@
 
     python benchmarks/bench_synth.py [--preset demo] [--workers 2] [--image-size WxH]
                                      [--compare-with /path/to/other/checkout] [--repeat 1] [--json]
+                                     [--keep DIR]
 
 Runs the generator as the CLI does (worker processes, temporary folder renamed at the end), each run
 in a fresh process, and prints per run: wall seconds, key frames per second, MB written, the time
@@ -90,6 +91,7 @@ def _child(args) -> None:
     for mod in (R, S):
         timer.wrap(mod, "ray_walls", "ray casting")
         timer.wrap(mod, "ray_walls_dense", "ray casting")
+        timer.wrap(mod, "ray_depth", "ray casting")
     timer.wrap(R, "render_camera", "camera shading")
     timer.wrap(G, "encode_jpeg", "jpeg encoding")
     timer.wrap(S, "simulate_lidar", "lidar")
@@ -104,7 +106,7 @@ def _child(args) -> None:
     _STATE.update(timer=timer, logdir=logdir, simulate=G.simulate_scene)
     G.simulate_scene = _timed_simulate
     size = tuple(int(v) for v in args.image_size.split("x")) if args.image_size else None
-    out = Path(args.tmp) / args.preset
+    out = Path(args.keep) if args.keep else Path(args.tmp) / args.preset
     c0, t0 = time.process_time(), time.perf_counter()
     res = G.generate(out, G.SynthOptions(preset=args.preset, workers=args.workers, image_size=size, overwrite=True))
     wall, main_cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -124,10 +126,12 @@ def _child(args) -> None:
                       "stages": dict(stages), "worker_busy_s": sorted(busy.values(), reverse=True)}))
 
 
-def _run(code_root: Path, args) -> dict:
+def _run(code_root: Path, args, name: str) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, str(Path(__file__).resolve()), "--child", "--tmp", tmp, "--preset", args.preset,
                "--workers", str(args.workers)] + (["--image-size", args.image_size] if args.image_size else [])
+        if args.keep:
+            cmd += ["--keep", str(Path(args.keep).resolve() / name)]
         env = {**os.environ, "PYTHONPATH": str(code_root)}
         r = subprocess.run(cmd, env=env, capture_output=True, text=True)
         if r.returncode:
@@ -158,6 +162,7 @@ def main(argv=None) -> None:
     ap.add_argument("--compare-with", default=None, help="another checkout (folder holding crplace_cli/)")
     ap.add_argument("--repeat", type=int, default=1, help="runs of each code, interleaved")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--keep", default=None, help="write each code's dataset to KEEP/this, KEEP/other (to compare bytes)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--tmp", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -169,7 +174,7 @@ def main(argv=None) -> None:
     runs = defaultdict(list)
     for _ in range(args.repeat):
         for name, root in codes.items():
-            runs[name].append(_run(root, args))
+            runs[name].append(_run(root, args, name))
     out = {}
     for name, rs in runs.items():
         best = min(rs, key=lambda r: r["wall_s"])
