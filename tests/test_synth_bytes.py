@@ -6,8 +6,9 @@ generator as it was before the speed-up (commit eff84f9), so the vectorised ray 
 and radar must reproduce those files bit for bit.
 
 The images and point clouds go through numpy's sin, cos, exp, ... whose last bit may differ between
-CPUs (SIMD implementations); the fixture records a fingerprint of those functions on the machine
-that wrote it, and where the fingerprint differs the comparison cannot be made and the test says so.
+CPUs (SIMD implementations); the fixture holds one manifest per fingerprint of those functions
+(each written by the pre-speed-up generator, `git archive eff84f9`, on such a CPU), and on a CPU
+with no manifest the comparison cannot be made and the test says so.
 The faster ray casting is also compared against its dense reference on any machine (below).
 """
 from __future__ import annotations
@@ -48,12 +49,14 @@ def folder_digests(root: Path) -> dict:
 
 
 def test_tiny_dataset_is_byte_identical_to_the_frozen_manifest(tmp_path):
-    ref = json.loads(FIXTURE.read_text())
-    if numpy_fingerprint() != ref["numpy_fingerprint"]:
-        pytest.skip("numpy's sin/cos/exp give other last bits on this CPU than where the manifest was written")
+    manifests = json.loads(FIXTURE.read_text())["manifests"]
+    fp = numpy_fingerprint()
+    if fp not in manifests:
+        pytest.skip(f"no manifest for this CPU's numpy (fingerprint {fp[:12]}; known: "
+                    f"{', '.join(m['cpu'] for m in manifests.values())}); write one with the pre-speed-up generator")
     G.generate(tmp_path / "city", G.SynthOptions(preset="tiny", seed=0, image_size=(64, 36), workers=2))
     got = folder_digests(tmp_path / "city")
-    assert got == ref["folders"]
+    assert got == manifests[fp]["folders"]
 
 
 def test_sparse_ray_casting_equals_the_dense_reference():
