@@ -131,11 +131,12 @@ def main(argv=None):
     if a.child:
         print(json.dumps(child(**json.loads(a.child))))
         return
+    modes, tuples, chunks = a.checkpointing.split(","), [int(x) for x in a.tuples.split(",")], [int(x) for x in a.chunks.split(",")]
     rows = []
-    for ck in a.checkpointing.split(","):
-        for t in [int(x) for x in a.tuples.split(",")]:
-            for c in [int(x) for x in a.chunks.split(",")]:
-                if a.tuples_chunk is not None and t != min(int(x) for x in a.tuples.split(",")) and c != a.tuples_chunk:
+    for ck in modes:
+        for t in tuples:
+            for c in chunks:
+                if a.tuples_chunk is not None and t != min(tuples) and c != a.tuples_chunk:
                     continue
                 r = run_child({"tuples": t, "negatives": a.negatives, "chunk": c, "ckpt": None if ck == "none" else ck,
                                "device": a.device, "bf16": a.bf16})
@@ -146,11 +147,11 @@ def main(argv=None):
                          f"peak {r['peak_mb']:.0f} MB, step {r['step_mb']:.0f} MB over {r['before_mb']:.0f} MB before, {r['seconds']} s"),
                       flush=True)
     if not a.json:
-        summary(rows, a.checkpointing.split(","))
-    for ck in a.checkpointing.split(","):
-        same = [r for r in rows if r.get("checkpointing", ck) == ck and r.get("tuples") == min(int(x) for x in a.tuples.split(","))]
-        p = predict(same)
-        if p and a.json:
+        summary(rows, modes)
+        return
+    for ck in modes:
+        p = predict([r for r in rows if r.get("checkpointing", ck) == ck and r.get("tuples") == min(tuples)])
+        if p:
             print(json.dumps({"checkpointing": ck, **p}))
 
 
@@ -182,6 +183,7 @@ def summary(rows: list, modes: list) -> None:
         print("\npredicted paper step (4 tuples x (2 + 10) = 48 samples, chunk 12; fitted on the measured chunks):\n"
               "| checkpointing | MB per chunk sample | fixed step MB | model+process MB | predicted peak GB | < 40 GB |\n|---|---|---|---|---|---|")
         print("\n".join(preds))
+
 
 if __name__ == "__main__":
     main()
