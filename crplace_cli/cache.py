@@ -6,7 +6,7 @@ A cache is a directory:
   "counts": {...}, "skipped": [{"token", "error"}]}`; written last, so its presence (with
   `samples.h5`) means the cache is complete.
 - `samples.h5` -- attributes `kind="sample_cache"`, `format_version`, `image_height`,
-  `image_width`, `sweeps`, `cameras`, `radar_fields` (JSON lists), `dataroot`, `versions`,
+  `image_width`, `image_fit` (crop | full; absent in older caches = crop), `sweeps`, `cameras`, `radar_fields` (JSON lists), `dataroot`, `versions`,
   `params`, `tool_version`, `created`. While preprocessing runs it is `samples.h5.partial`.
   - `samples/<token>/` one group per sample (attribute `complete` set last):
     - `images` [6] variable-length uint8: JPEG bytes at model resolution (H x W), camera order
@@ -99,6 +99,7 @@ class SampleCache:
             raise CRPlaceError(f"{self.h5_path}: not a sample cache (kind={a.get('kind')!r})")
         self.attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in a.items()}
         self.image_size = (int(a["image_height"]), int(a["image_width"]))
+        self.image_fit = str(a.get("image_fit", "crop"))   # caches before the attribute were cropped
         self.radar_fields = tuple(json.loads(a["radar_fields"]))
         self.cameras = tuple(json.loads(a["cameras"]))
         self.has_depth = bool(a.get("depth", False))

@@ -49,19 +49,23 @@ def register(group) -> None:
     @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Cache directory to write.")
     @click.option("--sweeps", default=6, show_default=True, type=click.IntRange(1, 50), help="Radar sweeps per radar.")
     @click.option("--image-size", default="256x704", show_default=True, callback=_image_size, help="Model input HxW.")
+    @click.option("--image-fit", default="crop", show_default=True, type=click.Choice(["crop", "full"]),
+                  help="crop: BEVFusion's resize then bottom/centre crop (the paper); full: the whole frame "
+                       "resized to HxW, x and y scaled apart (what the small preset uses: its 64x192 crop "
+                       "would keep only the bottom 55 % of a frame).")
     @click.option("--workers", default=0, show_default=True, type=click.IntRange(0, 256),
                   help="Processes reading/encoding samples (0 or 1: in this process).")
     @click.option("--location", default="boston-seaport", show_default=True, help="Log location to split.")
     @click.option("--skip-bad", is_flag=True, help="Skip samples with unreadable files and list them at the end.")
     @click.option("--json", "as_json", is_flag=True, help="Print the counts as JSON on stdout.")
-    def preprocess_cmd(dataroot, versions, out_dir, sweeps, image_size, workers, location, skip_bad, as_json):
+    def preprocess_cmd(dataroot, versions, out_dir, sweeps, image_size, image_fit, workers, location, skip_bad, as_json):
         from .preprocess import PreprocessConfig, preprocess
         from .split import SplitParams
 
         check_outputs([os.path.join(out_dir, n) for n in CACHE_FILES],
                       [os.path.join(dataroot, d) for d in (*versions, *DATA_FOLDERS)])
         check_writable(os.path.join(out_dir, "samples.h5"), "cache")
-        cfg = PreprocessConfig(sweeps=sweeps, image_size=image_size, split=SplitParams(location=location))
+        cfg = PreprocessConfig(sweeps=sweeps, image_size=image_size, image_fit=image_fit, split=SplitParams(location=location))
         res = preprocess(dataroot, list(versions), out_dir, cfg, workers=workers, skip_bad=skip_bad, progress=progress)
         for token, err in res["skipped"]:
             warn(f"skipped sample {token}: {err}")

@@ -39,6 +39,7 @@ MAX_DEPTH = 655.0  # m; the cache stores depth as uint16 centimetres
 class PreprocessConfig:
     sweeps: int = 6
     image_size: tuple = (256, 704)   # model input H, W
+    image_fit: str = "crop"          # crop (BEVFusion's bottom crop) | full (whole frame; nuscenes/images.py)
     jpeg_quality: int = JPEG_QUALITY
     split: SplitParams = field(default_factory=SplitParams)
 
@@ -134,7 +135,7 @@ def process_sample(ds, token: str, cfg: PreprocessConfig, depth: bool = True) ->
         sd = ds.sample_data(sample, cam)
         K = np.asarray(ds.camera_intrinsic(sd), dtype=np.float64).reshape(3, 3)
         cam2lidar = global2lidar @ ds.ego_to_global(sd) @ ds.sensor_to_ego(sd)
-        img, aug = load_camera_image(ds.path(sd), (H, W))
+        img, aug = load_camera_image(ds.path(sd), (H, W), cfg.image_fit)
         aug = np.asarray(aug, dtype=np.float64)
         jpegs.append(encode_jpeg(np.ascontiguousarray(img), cfg.jpeg_quality))
         Ks.append(K)
@@ -274,6 +275,8 @@ def _check_compatible(h5, path: str, cfg: PreprocessConfig, dataroot: str) -> No
     for k, v in want.items():
         if int(a.get(k, -1)) != int(v):
             raise CRPlaceError(f"{path}: made with {k}={a.get(k)} but this run asks for {v}; use another -o or delete it")
+    if a.get("image_fit", "crop") != cfg.image_fit:
+        raise CRPlaceError(f"{path}: made with image_fit={a.get('image_fit', 'crop')} but this run asks for {cfg.image_fit}; use another -o or delete it")
 
 
 def _open_h5(path: str, mode: str, **kw):
@@ -355,7 +358,7 @@ def preprocess(dataroot: str, versions: list, out_dir: str, cfg: PreprocessConfi
             h5.attrs.update({
                 "kind": "sample_cache", "format_version": FORMAT_VERSION,
                 "image_height": int(cfg.image_size[0]), "image_width": int(cfg.image_size[1]),
-                "sweeps": int(cfg.sweeps), "cameras": json.dumps(CAMERAS), "radar_fields": json.dumps(RADAR_FIELDS),
+                "image_fit": cfg.image_fit, "sweeps": int(cfg.sweeps), "cameras": json.dumps(CAMERAS), "radar_fields": json.dumps(RADAR_FIELDS),
                 "depth": True, "tool_version": __version__,
                 "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             })

@@ -121,6 +121,27 @@ def test_image_resize_crop_and_aug_matrix(tmp_path):
         load_camera_image(tmp_path / "bad.jpg")
 
 
+def test_image_full_fit_keeps_the_whole_frame(tmp_path):
+    """fit="full": x and y scaled apart, no crop; a block in the top rows (cut by the crop) stays
+    where the matrix puts it."""
+    np.testing.assert_allclose(img_aug_matrix((900, 1600), (64, 192), "full"), [[0.12, 0, 0], [0, 64 / 900, 0], [0, 0, 1]])
+    src = np.zeros((180, 320, 3), np.uint8)
+    src[10:50, 40:120] = 255                        # top rows: outside the bottom crop
+    Image.fromarray(src).save(tmp_path / "c.jpg", quality=95)
+    crop, _ = load_camera_image(tmp_path / "c.jpg", out_hw=(64, 192))
+    assert crop[..., 0].max() < 128                 # the crop loses the block
+    img, aug = load_camera_image(tmp_path / "c.jpg", out_hw=(64, 192), fit="full")
+    assert img.shape == (64, 192, 3)
+    np.testing.assert_allclose(aug @ [320, 180, 1], [192, 64, 1])   # the far corner maps to the far corner
+    u0, v0, _ = aug @ [40, 10, 1]
+    u1, v1, _ = aug @ [120, 50, 1]
+    rows, cols = np.nonzero(img[..., 0] > 128)
+    assert abs(rows.min() - v0) <= 1 and abs(rows.max() + 1 - v1) <= 1
+    assert abs(cols.min() - u0) <= 1 and abs(cols.max() + 1 - u1) <= 1
+    with pytest.raises(CRPlaceError, match="image fit 'pad'"):
+        img_aug_matrix((900, 1600), (64, 192), "pad")
+
+
 def test_camera_images_of_the_dataset_load(ds, nusc_tiny):
     cam = ds.sample_data(nusc_tiny.sample_tokens["scene-0002"][0], "CAM_BACK")
     img, aug = load_camera_image(ds.path(cam), out_hw=(32, 88))
