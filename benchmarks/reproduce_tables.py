@@ -136,7 +136,7 @@ def log(msg: str) -> None:
 # Steps
 
 
-def prepare_data(city: Path, cache: Path, seed: int, workers: int, image_size: tuple) -> dict:
+def prepare_data(city: Path, cache: Path, seed: int, workers: int, image_size: tuple, image_fit: str = "crop") -> dict:
     """Generate the `demo` city and preprocess it unless they are already complete; returns seconds per step."""
     from crplace_cli.preprocess import PreprocessConfig, preprocess
     from crplace_cli.synth.generate import SynthOptions, generate
@@ -154,7 +154,7 @@ def prepare_data(city: Path, cache: Path, seed: int, workers: int, image_size: t
         log(f"[preprocess] {cache} exists, reusing")
     else:
         log(f"[preprocess] {city} -> {cache} ...")
-        preprocess(str(city), [VERSION], str(cache), PreprocessConfig(image_size=tuple(image_size)), workers=workers)
+        preprocess(str(city), [VERSION], str(cache), PreprocessConfig(image_size=tuple(image_size), image_fit=image_fit), workers=workers)
     times["preprocess"] = round(time.time() - t0, 1)
     return times
 
@@ -172,6 +172,7 @@ def split_counts(cache: Path) -> dict:
             out[s] = {"n": len(toks), "rain": int(((cond & COND_RAIN) > 0).sum()),
                       "night": int(((cond & COND_NIGHT) > 0).sum()), "clear": int(((cond & (COND_RAIN | COND_NIGHT)) == 0).sum())}
         out["image_size"] = list(c.image_size)
+        out["image_fit"] = c.image_fit
     return out
 
 
@@ -455,7 +456,8 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
 
     L.append("## Data and budget\n")
     L.append(f"The `demo` synthetic city (seed {b.seed}), Boston split, cache images "
-             f"{counts['image_size'][0]}×{counts['image_size'][1]}:\n")
+             f"{counts['image_size'][0]}×{counts['image_size'][1]} ({counts.get('image_fit', 'crop')} fit, "
+             "crplace_cli/nuscenes/images.py):\n")
     L.append(_table(["set", "samples", "rain", "night", "clear"],
                     [[s, counts[s]["n"], counts[s]["rain"], counts[s]["night"], counts[s]["clear"]]
                      for s in ("database", "train", "val", "test")]) + "\n")
@@ -615,8 +617,8 @@ def main(argv=None) -> int:
     city = Path(args.city) if args.city else workdir / "city"
     cache = Path(args.cache) if args.cache else workdir / "cache"
     tables = workdir / "tables"
-    image_size = tuple(models.config_for("crplace", args.preset).image_size)
-    prep = prepare_data(city, cache, args.seed, args.workers, image_size)
+    mcfg = models.config_for("crplace", args.preset)
+    prep = prepare_data(city, cache, args.seed, args.workers, tuple(mcfg.image_size), mcfg.image_fit)
     counts = split_counts(cache)
 
     baselines, t_bl = None, 0.0

@@ -337,3 +337,13 @@ def check_training_cache(cache: SampleCache, sets=("database", "train", "val")) 
             raise CRPlaceError(f"{cache.path}: set {s!r} is empty; training needs {', '.join(sets)} (a larger dataset, or check --location)")
     if not cache.has_depth:
         raise CRPlaceError(f"{cache.path}: cache has no LiDAR depth; rerun crplace preprocess")
+
+
+def check_images_match(cache, image_size, image_fit: str, who: str = "the model") -> None:
+    """One-line error when a cache's images were made at another size or fit than `who` expects
+    (a model trained on whole frames must not be fed bottom crops, and the other way round)."""
+    (h, w), fit = tuple(cache.image_size), getattr(cache, "image_fit", "crop")
+    if (h, w) != tuple(image_size) or fit != image_fit:
+        raise CRPlaceError(f"{cache.path}: cache images are {h}x{w} ({fit}) but {who} expects "
+                           f"{image_size[0]}x{image_size[1]} ({image_fit}); preprocess again with "
+                           f"--image-size {image_size[0]}x{image_size[1]} --image-fit {image_fit}")

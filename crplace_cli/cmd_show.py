@@ -40,7 +40,8 @@ def show_sample(source: str, token: str, out: str, checkpoint: str | None = None
         dev = resolve_device(device)
         model = load_model(checkpoint, dev)[0]
         half_range = model.config.half_range
-    src = open_samples(source, None if model is None else tuple(model.config.image_size))
+    src = open_samples(source, None if model is None else tuple(model.config.image_size),
+                       "crop" if model is None else model.config.image_fit)
     try:
         sample = src.sample(token)
         d = describe(src, token)

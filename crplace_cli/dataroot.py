@@ -94,14 +94,15 @@ def selection_label(scenes=(), samples=()) -> str:
 class DatarootSamples:
     """Samples of a nuScenes dataroot, preprocessed in memory on demand (no file is written)."""
 
-    def __init__(self, dataroot: str, versions: list[str], image_size):
+    def __init__(self, dataroot: str, versions: list[str], image_size, image_fit: str = "crop"):
         from .nuscenes import open_dataset
         from .preprocess import PreprocessConfig
 
         self.path = dataroot
         self.versions = list(versions)
         self.image_size = tuple(int(v) for v in image_size)
-        self.cfg = PreprocessConfig(image_size=self.image_size)  # default sweeps, as `crplace preprocess`
+        self.image_fit = image_fit
+        self.cfg = PreprocessConfig(image_size=self.image_size, image_fit=image_fit)  # default sweeps, as `crplace preprocess`
         self.datasets = {v: open_dataset(dataroot, v) for v in self.versions}
         self.version_of: dict = {}
         self.order: list = []  # (token, scene name) of every sample, scene by scene

@@ -79,7 +79,8 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
     Path(cfg.workdir).mkdir(parents=True, exist_ok=True)
     version = "v1.0-mini"
     times, peak_mb = {}, {}
-    image_size = tuple(models.config_for(cfg.model, cfg.preset, **cfg.overrides).image_size)
+    mcfg = models.config_for(cfg.model, cfg.preset, **cfg.overrides)
+    image_size = tuple(mcfg.image_size)
 
     def step(name, done, fn):
         t0 = time.time()
@@ -95,7 +96,7 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
          lambda: generate(p["city"], SynthOptions(preset=cfg.synth_preset, seed=cfg.seed, version=version,
                                                   workers=cfg.workers, overwrite=True), progress=progress))
     step("preprocess", lambda: (p["cache"] / "split.json").exists(),
-         lambda: preprocess(p["city"], [version], p["cache"], PreprocessConfig(image_size=image_size),
+         lambda: preprocess(p["city"], [version], p["cache"], PreprocessConfig(image_size=image_size, image_fit=mcfg.image_fit),
                             workers=cfg.workers, progress=progress))
     tcfg = TrainConfig(model=cfg.model, preset=cfg.preset, overrides=dict(cfg.overrides), epochs=cfg.epochs,
                        batch_size=cfg.batch_size, mining=cfg.mining, max_queries=cfg.max_queries, seed=cfg.seed,

@@ -104,17 +104,14 @@ def encode_tokens_to_file(model, sha: str, checkpoint: str, cache, tokens: list,
     from db.index import check_factory, index_for_build
     from db.store import DescriptorWriter
 
-    from .cache import Needs
+    from .cache import Needs, check_images_match
     from .loader import iter_batches
     from .sequence import add_history
     from .dataroot import locations_of
 
     if not tokens:
         raise CRPlaceError(f"{cache.path}: no samples to encode (empty set)")
-    if tuple(cache.image_size) != tuple(model.config.image_size):
-        raise CRPlaceError(f"{cache.path}: cache images are {cache.image_size[0]}x{cache.image_size[1]} but the model "
-                           f"{checkpoint} expects {model.config.image_size[0]}x{model.config.image_size[1]}; "
-                           "preprocess again with --image-size to match")
+    check_images_match(cache, model.config.image_size, model.config.image_fit, f"the model {checkpoint}")
     attrs = model_attrs(model, checkpoint, sha, dataset)
     attrs["inputs"] = inputs if inputs is not None else inputs_identity([cache.path])
     attrs["locations"] = ",".join(locations_of(cache, tokens))
@@ -226,8 +223,9 @@ def encode_dataroot(dataroot: str, out: str, checkpoint: str, version: str | Non
     from .preprocess import PreprocessConfig
 
     versions = versions_of(dataroot, version)
-    image_size = read_checkpoint(checkpoint)["config"].get("image_size", PreprocessConfig().image_size)
-    src = DatarootSamples(dataroot, versions, image_size)
+    mcfg = read_checkpoint(checkpoint)["config"]
+    src = DatarootSamples(dataroot, versions, mcfg.get("image_size", PreprocessConfig().image_size),
+                          mcfg.get("image_fit", "crop"))
     if scenes or samples:
         tokens = src.select(scenes, samples)  # unknown names fail here, before the model is loaded
         label = selection_label(scenes, samples)

@@ -11,7 +11,7 @@ import os
 
 import numpy as np
 
-from .cache import SampleCache
+from .cache import SampleCache, check_images_match
 from .dataroot import DatarootSamples, versions_of
 from .errors import CRPlaceError
 from .preprocess import PreprocessConfig
@@ -40,19 +40,21 @@ def check_source(path) -> None:
                            "(a version folder with scene.json)")
 
 
-def open_samples(path, image_size=None):
-    """A `SampleCache` or a `DatarootSamples` for PATH. `image_size` (H, W): the size a model
-    needs (a cache must match it; a dataroot is resized to it; default the preprocess size)."""
+def open_samples(path, image_size=None, image_fit: str = "crop"):
+    """A `SampleCache` or a `DatarootSamples` for PATH. `image_size` (H, W) and `image_fit`: what a
+    model needs (a cache must match them; a dataroot is resized so; default the preprocess size)."""
     from .encode import is_cache
 
     check_source(path)
     if not is_cache(path):
-        return DatarootSamples(path, versions_of(path, None), image_size or PreprocessConfig().image_size)
+        return DatarootSamples(path, versions_of(path, None), image_size or PreprocessConfig().image_size, image_fit)
     src = SampleCache(path)
-    if image_size is not None and tuple(src.image_size) != tuple(image_size):
-        src.close()
-        raise CRPlaceError(f"{path}: cache images are {src.image_size[0]}x{src.image_size[1]} but the model expects "
-                           f"{image_size[0]}x{image_size[1]}")
+    if image_size is not None:
+        try:
+            check_images_match(src, image_size, image_fit)
+        except CRPlaceError:
+            src.close()
+            raise
     return src
 
 

@@ -346,7 +346,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     from models.checkpoint import read_checkpoint
     from models.depth import depth_loss, depth_targets
 
-    from .cache import SampleCache, check_training_cache
+    from .cache import SampleCache, check_images_match, check_training_cache
     from .sequence import add_history
 
     from .cache import Needs
@@ -364,6 +364,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
 
     overrides = dict(cfg.overrides)
     overrides.setdefault("image_size", tuple(cache.image_size))
+    overrides.setdefault("image_fit", cache.image_fit)
     last = run / "last.pt"
     start_epoch, best, history = 0, {"epoch": -1, "val_r1": -1.0}, []
     if resume and last.exists():
@@ -381,8 +382,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         torch.manual_seed(cfg.seed)
         model = models.build_model(cfg.model, preset=cfg.preset, **overrides)
     mcfg = model.config
-    if tuple(mcfg.image_size) != tuple(cache.image_size):
-        raise CRPlaceError(f"{cache_path}: cache images are {cache.image_size[0]}x{cache.image_size[1]} but the model expects {mcfg.image_size[0]}x{mcfg.image_size[1]}; preprocess with --image-size or --set image_size=HxW")
+    check_images_match(cache, mcfg.image_size, mcfg.image_fit)
     model.to(device)
     enable_checkpointing(model, cfg.checkpointing)
     net = model

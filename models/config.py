@@ -25,6 +25,7 @@ class ModelConfig:
     aggregator: str = "dft"
     # --- camera stream (BEVFusion / LSS) ---
     image_size: tuple = (256, 704)          # model input H, W
+    image_fit: str = "crop"                 # how a frame becomes H x W: crop | full (crplace_cli/nuscenes/images.py)
     cameras: int = 6
     backbone: str = "swin_t"
     backbone_weights: str | None = None     # "imagenet" (torchvision's, TORCH_HOME cache) or a state-dict path
@@ -93,6 +94,8 @@ class ModelConfig:
             raise ModelError(f"unknown aggregator {self.aggregator!r}; choose one of {', '.join(AGGREGATORS)}")
         if self.backbone not in BACKBONES:
             raise ModelError(f"unknown backbone {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
+        if self.image_fit not in ("crop", "full"):
+            raise ModelError(f"unknown image_fit {self.image_fit!r}; choose crop or full")
         h, w = self.image_size
         if h % 32 or w % 32:
             raise ModelError(f"image_size {h}x{w} must be multiples of 32")

@@ -350,3 +350,28 @@ def test_build_db_resumes_and_reads_a_dataroot(encoded, tmp_path, monkeypatch):
     r = run("build-db", root, "--version", "v1.0-mini", "--scene", "scene-0202", "--checkpoint", ckpt, "-o", tmp_path / "sc.h5")
     assert r.exit_code == 0, r.output
     assert set(load(tmp_path / "sc.h5").scene_names.tolist()) == {"scene-0202"}
+
+
+def test_image_fit_follows_the_checkpoint(encoded, tmp_path):
+    """A model made for whole frames (image_fit=full) refuses a cropped cache with one line that
+    says how to preprocess, writes nothing; on a dataroot it streams whole frames, equal to a
+    cache preprocessed with --image-fit full."""
+    import models
+
+    root, cache, _ = encoded
+    net = models.build_model("crplace", preset="tiny", image_size=HW, image_fit="full")
+    ckpt = tmp_path / "full.pt"
+    models.save_checkpoint(ckpt, net)
+    r = run("build-db", cache, "--set", "database", "--checkpoint", ckpt, "-o", tmp_path / "m.h5")
+    assert r.exit_code == 1 and "(crop)" in r.stderr and "--image-fit full" in r.stderr and "Traceback" not in r.output
+    assert not (tmp_path / "m.h5").exists() and not (tmp_path / "m.h5.partial").exists()
+    r = run("preprocess", root, "--version", "v1.0-mini", "-o", tmp_path / "full", "--image-size", "x".join(map(str, HW)),
+            "--image-fit", "full")
+    assert r.exit_code == 0, r.output
+    r = run("build-db", tmp_path / "full", "--set", "database", "--checkpoint", ckpt, "-o", tmp_path / "m.h5")
+    assert r.exit_code == 0, r.output
+    r = run("build-db", root, "--version", "v1.0-mini", "--set", "database", "--checkpoint", ckpt, "-o", tmp_path / "dr.h5")
+    assert r.exit_code == 0, r.output
+    np.testing.assert_allclose(load(tmp_path / "dr.h5").descriptors, load(tmp_path / "m.h5").descriptors, atol=1e-5)
+    d_crop, _ = _direct(cache, ckpt, load(tmp_path / "m.h5").sample_tokens.tolist())
+    assert np.abs(d_crop - load(tmp_path / "m.h5").descriptors).max() > 1e-3   # the fit reaches the descriptor
