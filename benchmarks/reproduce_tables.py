@@ -21,7 +21,10 @@ all, clear and rain queries and >= 30 on night; the orderings of Tables I-III; t
 Steps are plain functions over paths. `--workdir` (default `demo-work`, the layout of `crplace
 demo`, so a demo's city and cache are reused) keeps `city/`, `cache/`, `baselines.json` and one
 folder per variant under `tables/`; a rerun reuses the city, the cache, every finished run (a run
-with fewer epochs than asked is resumed) and every finished evaluation.
+with fewer epochs than asked is resumed) and every finished evaluation. `--jobs N` trains and
+evaluates N variants at a time in child processes of this script (each with cores / N torch
+threads; their logs in WORKDIR/jobs/), then writes the tables from their finished runs: on 2 cores
+`--jobs 2 --threads 1` is how the budget's wall time is meant to be measured.
 """
 from __future__ import annotations
 
@@ -228,6 +231,45 @@ def train_variant(name: str, cache: Path, run: Path, budget: Budget) -> dict:
         + (f" (resuming after epoch {len(rows)})" if resume else ""))
     train(str(cache), str(run), cfg, resume=resume, progress=progress, log=lambda m: log(f"[{name}] {m}"))
     return {"trained_now": True, "history": epochs_done(run)}
+
+
+def run_units(names: list[str], args, workdir: Path) -> None:
+    """Train and evaluate `names` in `args.jobs` child processes of this script, one unit (a
+    trained run with the rows that share it) per child, the next unit starting when one ends.
+    Each child writes only its runs and result.json files; the caller then renders everything."""
+    units: dict[str, list[str]] = {}
+    for n in names:
+        units.setdefault(SAME_RUN.get(n, n), []).append(n)
+    logs = workdir / "jobs"
+    logs.mkdir(parents=True, exist_ok=True)
+    threads = args.threads or max(1, (os.cpu_count() or 1) // args.jobs)
+    common = ["--workdir", str(workdir), "--epochs", str(args.epochs), "--batch-size", str(args.batch_size),
+              "--mining", args.mining, "--preset", args.preset, "--seed", str(args.seed), "--device", args.device,
+              "--threads", str(threads), "--workers", "1", "--no-baselines", "--jobs", "1"]
+    common += ["--max-queries", str(args.max_queries)] if args.max_queries else []
+    common += ["--city", args.city] if args.city else []
+    common += ["--cache", args.cache] if args.cache else []
+    queue, running, failed = list(units.items()), {}, []
+    while queue or running:
+        while queue and len(running) < args.jobs:
+            unit, rows = queue.pop(0)
+            cmd = [sys.executable, os.path.abspath(__file__), *common, "--variants", ",".join(rows),
+                   "--out", str(logs / f"{unit}.md"), "--curves", str(logs / f"{unit}.png")]
+            f = open(logs / f"{unit}.log", "w")
+            running[unit] = (subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
+                                              env={**os.environ, "OMP_NUM_THREADS": str(threads)}), f, time.time())
+            log(f"[jobs] {unit}: started ({', '.join(rows)}; log {logs / (unit + '.log')})")
+        time.sleep(2)
+        for unit, (proc, f, t0) in list(running.items()):
+            if proc.poll() is None:
+                continue
+            f.close()
+            del running[unit]
+            log(f"[jobs] {unit}: {'done' if proc.returncode == 0 else f'FAILED (exit {proc.returncode})'} after {time.time() - t0:.0f} s")
+            if proc.returncode:
+                failed.append(unit)
+    if failed:
+        raise SystemExit(f"reproduce_tables: {', '.join(failed)} failed; see {logs}/<variant>.log (finished runs are kept; rerun to resume)")
 
 
 def subset_metrics(map_h5: str, queries_h5: str, radius: float = 9.0, ns=(1, 5, 10)) -> dict:
@@ -526,19 +568,21 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
         if res is None:
             continue
         hist = res["history"]
-        t_train = 0.0 if name in SAME_RUN else sum(float(h["seconds"]) for h in hist)  # trained once, for its other row
+        # training steps + validation passes (metrics.csv keeps them apart); 0 for a row re-ranking another's run
+        t_train = 0.0 if name in SAME_RUN else sum(float(h["seconds"]) + float(h.get("val_seconds") or 0) for h in hist)
         t = t_train + res["seconds"]["encode"] + res["seconds"]["eval"]
         total += t
         best = max(hist, key=lambda h: float(h["val_r1"]))
         rows.append([f"`{name}`", res.get("dim", "?"), len(hist), f"{t_train:.0f}", f"{t_train / max(len(hist), 1):.1f}",
                      f"{res['seconds']['encode'] + res['seconds']['eval']:.0f}", f"{t:.0f}",
                      f"{best['epoch']} ({_pct(float(best['val_r1']))})", f"{float(hist[-1]['loss']):.3f}"])
-    L.append(_table(["variant", "descriptor dim", "epochs", "train s", "s / epoch", "encode + eval s", "total s", "best epoch (val R@1)",
+    L.append(_table(["variant", "descriptor dim", "epochs", "train + val s", "s / epoch", "encode + eval s", "total s", "best epoch (val R@1)",
                      "last loss"], rows) + "\n")
     prep = ctx["prep_seconds"]
     L.append(f"Variants together: {total:.0f} s ({total / 60:.1f} min); data (synth {prep['synth']} s, preprocess "
              f"{prep['preprocess']} s, 0 when reused), non-learned baselines {ctx['baseline_seconds']} s; this "
-             f"invocation ran {ctx['invocation_seconds']:.0f} s ({ctx['invocation_seconds'] / 60:.1f} min; reused steps cost "
+             f"invocation ran {ctx['invocation_seconds']:.0f} s of wall time ({ctx['invocation_seconds'] / 60:.1f} min, "
+             f"{ctx.get('jobs', 1)} variant(s) at a time; reused steps cost "
              f"nothing here, their time is the one recorded when they ran). Load average (1 min) at start / end: "
              f"{ctx['load'][0]:.1f} / {ctx['load'][1]:.1f} on {os.cpu_count()} cores — times depend on what else ran.\n")
 
@@ -590,6 +634,7 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="auto")
     ap.add_argument("--threads", type=int, default=None, help="torch / FAISS threads (default: torch's)")
     ap.add_argument("--workers", type=int, default=2, help="processes for synth / preprocess")
+    ap.add_argument("--jobs", type=int, default=1, help="variants trained side by side in child processes (default 1)")
     ap.add_argument("--no-baselines", action="store_true", help="skip the non-learned baselines (goal (c) not evaluated)")
     ap.add_argument("--out", default=str(REPO / "docs" / "results.md"))
     ap.add_argument("--curves", default=None, help="learning curves PNG (default: learning_curves.png beside --out)")
@@ -602,6 +647,7 @@ def main(argv=None) -> int:
     if args.epochs < 1:
         ap.error("--epochs must be >= 1")
     t_start = time.time()
+    commit = _git_commit()   # before anything is written (curves inside the repo would make it "+dirty")
     load0 = os.getloadavg()[0]
     import torch
 
@@ -627,6 +673,8 @@ def main(argv=None) -> int:
         baselines = run_baselines(city, workdir)
         t_bl = baselines.get("seconds", round(time.time() - t0, 1))
 
+    if args.jobs > 1:
+        run_units(names, args, workdir)
     results = {}
     for name in names:
         run = tables / SAME_RUN.get(name, name)
@@ -653,11 +701,11 @@ def main(argv=None) -> int:
         plot_learning_curves({n: r["history"] for n, r in results.items()}, curves_png)
     ctx = {"budget": budget, "counts": counts, "smoke": " ".join(smoke),
            "command": ".venv/bin/python benchmarks/reproduce_tables.py " + shlex.join(sys.argv[1:] if argv is None else argv),
-           "commit": _git_commit(), "when": time.strftime("%Y-%m-%d %H:%M %Z"),
+           "commit": commit, "when": time.strftime("%Y-%m-%d %H:%M %Z"),
            "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}",
            "device": str(resolve_device(args.device)), "threads": torch.get_num_threads(), "prep_seconds": prep,
            "baseline_seconds": t_bl, "invocation_seconds": time.time() - t_start, "load": (load0, os.getloadavg()[0]),
-           "tables_dir": str(tables)}
+           "tables_dir": str(tables), "jobs": args.jobs}
     text = render(results, baselines, goals, ctx)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".partial")

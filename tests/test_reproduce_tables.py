@@ -41,3 +41,42 @@ def test_goals_by_hand():
 def test_noise_is_two_standard_errors():
     assert abs(rt._noise(0.5, 0.5, 100) - 200 * (0.5 / 100) ** 0.5) < 1e-12
     assert rt._augment_text({}) == "none" and rt._augment_text({"yaw": True, "photometric": 0.5}) == "`yaw,photometric=0.5`"
+
+
+def test_jobs_train_side_by_side_and_the_tables_reuse_them(tmp_path, capsys):
+    """--jobs 2: the variants are trained and evaluated in child processes (autoplace-rcshr in the
+    same unit as autoplace, which it re-ranks), then the parent renders every row from their runs
+    without training or encoding anything itself; the wall-time table counts validation too."""
+    import csv
+
+    from conftest_split import SceneSpec, make_dataset
+    from crplace_cli.preprocess import PreprocessConfig, preprocess
+
+    scenes = (SceneSpec("scene-0101", "boston-seaport", 0.0, speed=6.0, n_samples=12),
+              SceneSpec("scene-0102", "boston-seaport", 5.0, y=0.5, speed=6.0, n_samples=12),
+              SceneSpec("scene-0103", "boston-seaport", 120.0, y=1.0, speed=6.0, n_samples=12, description="Rain"),
+              SceneSpec("scene-0104", "boston-seaport", 130.0, y=-1.0, speed=6.0, n_samples=12, description="Night"))
+    city, cache, work = tmp_path / "city", tmp_path / "cache", tmp_path / "work"
+    make_dataset(city, scenes=scenes, lidar_points=200)
+    preprocess(city, ["v1.0-mini"], cache, PreprocessConfig(sweeps=2, image_size=(64, 160)))
+    rows = ["bevfusion-r", "autoplace", "autoplace-rcshr"]
+    rc = rt.main(["--workdir", str(work), "--city", str(city), "--cache", str(cache), "--preset", "tiny", "--epochs", "1",
+                  "--batch-size", "2", "--max-queries", "4", "--variants", ",".join(rows), "--jobs", "2", "--threads", "1",
+                  "--no-baselines", "--out", str(tmp_path / "r.md"), "--curves", str(tmp_path / "c.png")])
+    out = capsys.readouterr().out
+    assert rc == 0
+    logs = sorted(p.name for p in (work / "jobs").glob("*.log"))
+    assert logs == ["autoplace.log", "bevfusion-r.log"]
+    for unit in ("autoplace", "bevfusion-r"):
+        assert f"[jobs] {unit}: done" in out
+        assert "training " in (work / "jobs" / f"{unit}.log").read_text()
+    for name in rows:   # the parent reused the children's runs and evaluations
+        assert f"[{name}] evaluation up to date" in out
+    assert "[bevfusion-r] training complete" in out and "[autoplace] training complete" in out
+    text = (tmp_path / "r.md").read_text()
+    with open(work / "tables" / "bevfusion-r" / "metrics.csv") as f:
+        h = next(csv.DictReader(f))
+    want = float(h["seconds"]) + float(h["val_seconds"])
+    line = next(ln for ln in text.splitlines() if ln.startswith("| `bevfusion-r` |") and "train" not in ln and ln.count("|") == 10)
+    assert line.split("|")[4].strip() == f"{want:.0f}"
+    assert "2 variant(s) at a time" in text
