@@ -568,8 +568,8 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
         if res is None:
             continue
         hist = res["history"]
-        # training steps + validation passes (metrics.csv keeps them apart); 0 for a row re-ranking another's run
-        t_train = 0.0 if name in SAME_RUN else sum(float(h["seconds"]) + float(h.get("val_seconds") or 0) for h in hist)
+        # an epoch's seconds in metrics.csv include its validation pass; 0 for a row re-ranking another's run
+        t_train = 0.0 if name in SAME_RUN else sum(float(h["seconds"]) for h in hist)
         t = t_train + res["seconds"]["encode"] + res["seconds"]["eval"]
         total += t
         best = max(hist, key=lambda h: float(h["val_r1"]))

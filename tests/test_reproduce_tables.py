@@ -46,7 +46,7 @@ def test_noise_is_two_standard_errors():
 def test_jobs_train_side_by_side_and_the_tables_reuse_them(tmp_path, capsys):
     """--jobs 2: the variants are trained and evaluated in child processes (autoplace-rcshr in the
     same unit as autoplace, which it re-ranks), then the parent renders every row from their runs
-    without training or encoding anything itself; the wall-time table counts validation too."""
+    without training or encoding anything itself."""
     import csv
 
     from conftest_split import SceneSpec, make_dataset
@@ -76,7 +76,7 @@ def test_jobs_train_side_by_side_and_the_tables_reuse_them(tmp_path, capsys):
     text = (tmp_path / "r.md").read_text()
     with open(work / "tables" / "bevfusion-r" / "metrics.csv") as f:
         h = next(csv.DictReader(f))
-    want = float(h["seconds"]) + float(h["val_seconds"])
+    want = float(h["seconds"])   # an epoch's seconds include its validation (train.py)
     line = next(ln for ln in text.splitlines() if ln.startswith("| `bevfusion-r` |") and "train" not in ln and ln.count("|") == 10)
     assert line.split("|")[4].strip() == f"{want:.0f}"
     assert "2 variant(s) at a time" in text
