@@ -98,11 +98,7 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
     step("preprocess", lambda: (p["cache"] / "split.json").exists(),
          lambda: preprocess(p["city"], [version], p["cache"], PreprocessConfig(image_size=image_size, image_fit=mcfg.image_fit),
                             workers=cfg.workers, progress=progress))
-    tcfg = TrainConfig(model=cfg.model, preset=cfg.preset, overrides=dict(cfg.overrides), epochs=cfg.epochs,
-                       batch_size=cfg.batch_size, mining=cfg.mining, max_queries=cfg.max_queries, seed=cfg.seed,
-                       device=cfg.device, lr=cfg.lr, depth_loss=cfg.depth_loss, anchors=cfg.anchors,
-                       cross_scene_positives=cfg.cross_scene_positives, optimizer=cfg.optimizer,
-                       warmup_steps=cfg.warmup_steps, augment=dict(cfg.augment), in_memory=cfg.in_memory)
+    tcfg = train_config(cfg)
     step("train", lambda: _train_finished(p["run"], cfg.epochs),
          lambda: train(p["cache"], p["run"], tcfg, resume=(p["run"] / "last.pt").exists(), progress=progress, log=log))
     step("build-db", lambda: p["map"].exists(),
@@ -124,6 +120,17 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
     evaluate_files(str(p["map"]), str(p["queries"]), report=str(Path(cfg.workdir) / "report"), images=str(p["cache"]))
     return {"paths": {k: str(v) for k, v in p.items()}, "model": model_name, "eval": res, "baseline": baseline,
             "queries": recs[: cfg.show_queries], "seconds": times, "peak_rss_mb": peak_mb}
+
+
+def train_config(cfg: DemoConfig):
+    """The `crplace train` settings of the demo's budget (also measured by benchmarks/bench_demo_memory.py)."""
+    from .train import TrainConfig
+
+    return TrainConfig(model=cfg.model, preset=cfg.preset, overrides=dict(cfg.overrides), epochs=cfg.epochs,
+                       batch_size=cfg.batch_size, mining=cfg.mining, max_queries=cfg.max_queries, seed=cfg.seed,
+                       device=cfg.device, lr=cfg.lr, depth_loss=cfg.depth_loss, anchors=cfg.anchors,
+                       cross_scene_positives=cfg.cross_scene_positives, optimizer=cfg.optimizer,
+                       warmup_steps=cfg.warmup_steps, augment=dict(cfg.augment), in_memory=cfg.in_memory)
 
 
 def peak_rss_mb() -> dict:
