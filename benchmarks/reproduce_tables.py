@@ -490,7 +490,12 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
     L = []
     L.append("# Synthetic counterparts of the paper's Tables I–IV\n")
     L.append("Written by `benchmarks/reproduce_tables.py`; every number below comes from one run of it, as is.\n")
+    if ctx.get("missing") and not ctx["smoke"]:
+        L.append(f"> **Partial run.** {len(VARIANTS) - len(ctx['missing'])} of the {len(VARIANTS)} variants, at the full "
+                 f"budget; not run: {', '.join(ctx['missing'])}. Goals that need a missing row are not evaluated.\n")
     if ctx["smoke"]:
+        if ctx.get("missing"):
+            ctx["smoke"] += f" Only {len(VARIANTS) - len(ctx['missing'])} of the {len(VARIANTS)} variants."
         L.append(f"> **Smoke run, not the reproduction.** {ctx['smoke']} The numbers only show that the "
                  "script works end to end; do not read them as results.\n")
     L.append("Command:\n\n```\n" + ctx["command"] + "\n```\n")
@@ -687,8 +692,7 @@ def main(argv=None) -> int:
     smoke = []
     if args.epochs < Budget.epochs:
         smoke.append(f"{args.epochs} epoch(s) instead of the default {Budget.epochs}.")
-    if set(names) != set(VARIANTS):
-        smoke.append(f"Only {len(names)} of the {len(VARIANTS)} variants ({', '.join(names)}).")
+    missing = [n for n in VARIANTS if n not in names]
     if args.max_queries and args.max_queries < (Budget.max_queries or args.max_queries + 1):
         smoke.append(f"At most {args.max_queries} training queries per epoch (default {Budget.max_queries}).")
     out = Path(args.out)
@@ -699,7 +703,7 @@ def main(argv=None) -> int:
         from crplace_cli.viz import plot_learning_curves
 
         plot_learning_curves({n: r["history"] for n, r in results.items()}, curves_png)
-    ctx = {"budget": budget, "counts": counts, "smoke": " ".join(smoke),
+    ctx = {"budget": budget, "counts": counts, "smoke": " ".join(smoke), "missing": missing,
            "command": ".venv/bin/python benchmarks/reproduce_tables.py " + shlex.join(sys.argv[1:] if argv is None else argv),
            "commit": commit, "when": time.strftime("%Y-%m-%d %H:%M %Z"),
            "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}",

@@ -80,3 +80,4 @@ def test_jobs_train_side_by_side_and_the_tables_reuse_them(tmp_path, capsys):
     line = next(ln for ln in text.splitlines() if ln.startswith("| `bevfusion-r` |") and "train" not in ln and ln.count("|") == 10)
     assert line.split("|")[4].strip() == f"{want:.0f}"
     assert "2 variant(s) at a time" in text
+    assert "**Smoke run" in text and f"Only 3 of the {len(rt.VARIANTS)} variants" in text and "Partial run" not in text
