@@ -138,14 +138,16 @@ PRESETS: dict[str, ModelConfig] = {
     # learning issue): the polar map is centred before the FFT (no DC term, which held 80 % of
     # |d|^2 and is a global brightness), and two residual BEV blocks run before the head (the
     # radar-only model did not learn without them). 32x32 instead of 64x64 makes a training step
-    # 1.7x cheaper on CPU at no loss on validation. The head makes 8 polar maps instead of one and
-    # keeps the central 8 x 8 of each spectrum (512-d): the paper's 80 -> 1 channel bottleneck
-    # held validation R@5 near 0.15-0.31 in the first 3 epochs where 8 maps reached 0.39-0.44.
+    # 1.7x cheaper on CPU at no loss on validation. The head makes 32 polar maps instead of one and
+    # keeps the central 8 x 8 of each spectrum (2048-d): the paper's 80 -> 1 channel bottleneck
+    # held validation R@5 near 0.15-0.31 in the first 3 epochs where 8 maps reached 0.39-0.44, and
+    # 32 maps led 8 by 7 points of val R@1 on average over epochs 3-8 (best 0.437 vs 0.366), at
+    # the same step cost (the head is a 1x1 conv and FFTs of 24 x 60 maps).
     "small": ModelConfig(
         image_size=(64, 192), backbone="resnet18", fpn_channels=64, dbound=(1.0, 61.0, 2.0),
         context_channels=32, camera_bev_cell=1.6, bev_downsample=2, bev_channels=32,
         pillar_channels=32, bsf_blocks=2, attn_heads=4, attn_points=4, polar_rings=24, polar_sectors=60,
-        dft_crop=8, dft_channels=8, netvlad_clusters=16, polar_norm="center", bev_encoder_blocks=2,
+        dft_crop=8, dft_channels=32, netvlad_clusters=16, polar_norm="center", bev_encoder_blocks=2,
         vgg_channels=(16, 32, 64, 64), lstm_hidden=256, former_layers=2, former_ffn=128,
     ),
     # Unit tests: 16x16 fused grid, 8 channels, one block.
