@@ -23,7 +23,8 @@ def network_views(model, batch, device) -> dict:
     return {"mask": None if mask is None else mask[0, 0].float().cpu().numpy(),
             "bev_norm": torch.linalg.vector_norm(out["bev"][0].float(), dim=0).cpu().numpy(),
             "polar": out["yaw_signature"][0].float().cpu().numpy(),
-            "crop": model.config.dft_crop if model.config.aggregator == "dft" and model.config.dft_axes == "2d" else None,
+            "crop": model.config.dft_crop if model.config.aggregator == "dft" else None,
+            "axes": model.config.dft_axes, "norm": model.config.polar_norm,
             "maps": model.config.dft_channels if model.config.aggregator == "dft" else 1}
 
 

@@ -146,18 +146,39 @@ def draw_network_views(axes, views: dict, dynamic_xy: np.ndarray, half_range: fl
     ax_p.set_xlabel("sector angle [deg]")
     ax_p.set_ylabel("ring")
     ax_p.set_title(f"polar map ({rings} x {sectors})" + (f", 1 of {maps}" if maps > 1 else ""), fontsize=9)
-    spec = np.log1p(np.abs(np.fft.fftshift(np.fft.fft2(pm.astype(np.float64), norm="ortho"))))
-    im = ax_f.imshow(spec, origin="lower", aspect="auto", cmap="magma")
+    axes, crop = views.get("axes", "2d"), views.get("crop")
+    spec, rect = polar_spectrum(pm, axes, crop, views.get("norm", "none"))
+    im = ax_f.imshow(np.log1p(spec), origin="lower", aspect="auto", cmap="magma")
     ax_f.figure.colorbar(im, ax=ax_f, fraction=0.046, pad=0.02)
-    crop = views.get("crop")
-    if crop:
+    if rect:
         from matplotlib.patches import Rectangle
 
-        top, left = rings // 2 - crop // 2, sectors // 2 - crop // 2
-        ax_f.add_patch(Rectangle((left - 0.5, top - 0.5), crop, crop, fill=False, ec="cyan", lw=1))
+        top, left, h, w = rect
+        ax_f.add_patch(Rectangle((left - 0.5, top - 0.5), w, h, fill=False, ec="cyan", lw=1))
     ax_f.set_xlabel("sector frequency")
-    ax_f.set_ylabel("ring frequency")
-    ax_f.set_title("log(1 + |DFT|)" + (f", descriptor crop {crop}x{crop}" if crop else ""), fontsize=9)
+    ax_f.set_ylabel("ring frequency" if axes == "2d" else "ring")
+    ax_f.set_title(("log(1 + |DFT|)" if axes == "2d" else "log(1 + |DFT over sectors|) per ring")
+                   + (f", kept {rect[2]}x{rect[3]}" if rect else ""), fontsize=9)
+
+
+def polar_spectrum(pm: np.ndarray, axes: str = "2d", crop: int | None = None, norm: str = "none"):
+    """(|DFT| the DFT head takes of one polar map [rings, S], the block it keeps as (row, col,
+    rows, cols) or None): the 2-D spectrum, zero frequency centred, and its central crop x crop;
+    or per ring the sector spectrum's S // 2 + 1 distinct frequencies and the first `crop`. Uses
+    the head's own normalisation (models/descriptor.py), so the kept block is the descriptor's."""
+    import torch
+
+    from models.descriptor import normalise_polar_map
+
+    t = normalise_polar_map(torch.as_tensor(np.asarray(pm), dtype=torch.float64), norm)
+    rings, sectors = t.shape
+    if axes == "2d":
+        spec = torch.fft.fftshift(torch.fft.fft2(t, norm="ortho").abs(), dim=(-2, -1))
+        rect = (rings // 2 - crop // 2, sectors // 2 - crop // 2, crop, crop) if crop else None
+    else:
+        spec = torch.fft.fft(t, dim=-1, norm="ortho").abs()[:, : sectors // 2 + 1]
+        rect = (0, 0, rings, crop) if crop else None
+    return spec.numpy(), rect
 
 
 def plot_sample(path, images: np.ndarray, static_xy: np.ndarray, dynamic_xy: np.ndarray, title: str,

@@ -212,3 +212,27 @@ def test_show_views_of_a_multi_map_head_give_the_descriptor_and_draw(tmp_path):
     images = np.zeros((6, *net.config.image_size, 3), np.uint8)
     out = viz.plot_sample(tmp_path / "m.png", images, np.zeros((0, 2)), np.zeros((0, 2)), "t", views=views)
     assert open(out, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_show_spectrum_block_is_the_descriptor_for_2d_and_sector_heads():
+    """The block `crplace show` outlines in the spectrum of the first polar map is, up to the
+    L2 norm, the first map's part of the descriptor: for the paper's 2-D head (centred or not) and
+    for per-ring sector spectra."""
+    import torch
+
+    import models
+    from crplace_cli import viz
+    from crplace_cli.cmd_show import network_views
+
+    for kw in ({"dft_channels": 3}, {"dft_channels": 2, "dft_axes": "sector", "dft_crop": 5},
+               {"dft_channels": 1, "polar_norm": "center"}):
+        torch.manual_seed(0)
+        net = models.build_model("crplace", "tiny", **kw).eval()
+        batch = models.example_batch("tiny", batch_size=1)
+        views = network_views(net, batch, torch.device("cpu"))
+        rings = net.config.polar_rings
+        spec, (top, left, h, w) = viz.polar_spectrum(views["polar"][:rings], views["axes"], views["crop"], views["norm"])
+        block = spec[top:top + h, left:left + w].ravel()
+        with torch.inference_mode():
+            d = net(batch)["descriptor"][0].double().numpy()[: h * w]
+        np.testing.assert_allclose(block / np.linalg.norm(block), d / np.linalg.norm(d), atol=1e-5, err_msg=str(kw))
