@@ -168,15 +168,15 @@ def polar_spectrum(pm: np.ndarray, axes: str = "2d", crop: int | None = None, no
     the head's own normalisation (models/descriptor.py), so the kept block is the descriptor's."""
     import torch
 
-    from models.descriptor import normalise_polar_map
+    from models.descriptor import centre_origin, dft_magnitude, normalise_polar_map
 
     t = normalise_polar_map(torch.as_tensor(np.asarray(pm), dtype=torch.float64), norm)
     rings, sectors = t.shape
+    spec = dft_magnitude(t, axes)
     if axes == "2d":
-        spec = torch.fft.fftshift(torch.fft.fft2(t, norm="ortho").abs(), dim=(-2, -1))
-        rect = (rings // 2 - crop // 2, sectors // 2 - crop // 2, crop, crop) if crop else None
+        rect = (*centre_origin(rings, sectors, crop), crop, crop) if crop else None
     else:
-        spec = torch.fft.fft(t, dim=-1, norm="ortho").abs()[:, : sectors // 2 + 1]
+        spec = spec[:, : sectors // 2 + 1]
         rect = (0, 0, rings, crop) if crop else None
     return spec.numpy(), rect
 

@@ -59,11 +59,24 @@ def polar_resample(bev: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
                          padding_mode="zeros", align_corners=False)
 
 
+def centre_origin(h: int, w: int, size: int) -> tuple[int, int]:
+    """(top, left) of the central size x size block of an h x w map (after fftshift the zero
+    frequency is at n // 2)."""
+    return h // 2 - size // 2, w // 2 - size // 2
+
+
 def centre_crop(x: torch.Tensor, size: int) -> torch.Tensor:
-    """Central size x size block of the last two dims (after fftshift the zero frequency is at n // 2)."""
-    h, w = x.shape[-2:]
-    top, left = h // 2 - size // 2, w // 2 - size // 2
+    """Central size x size block of the last two dims."""
+    top, left = centre_origin(*x.shape[-2:], size)
     return x[..., top:top + size, left:left + size]
+
+
+def dft_magnitude(pm: torch.Tensor, axes: str) -> torch.Tensor:
+    """|DFT| of polar maps [..., rings, S] as the DFT head takes it: "2d" the 2-D magnitude with
+    the zero frequency centred, "sector" per ring the magnitude over the sectors (all S)."""
+    if axes == "2d":
+        return torch.fft.fftshift(torch.fft.fft2(pm, norm="ortho").abs(), dim=(-2, -1))
+    return torch.fft.fft(pm, dim=-1, norm="ortho").abs()
 
 
 POLAR_NORMS = ("none", "center")
@@ -148,11 +161,8 @@ class DFTHead(nn.Module):
         b, _, s = pm.shape
         pm = pm.float().reshape(b, self.channels, self.rings, s)  # float32: no FFT in bf16 (autocast)
         pm = normalise_polar_map(pm, self.norm)
-        if self.axes == "2d":
-            spec = torch.fft.fftshift(torch.fft.fft2(pm, norm="ortho").abs(), dim=(-2, -1))
-            spec = centre_crop(spec, self.crop)
-        else:
-            spec = torch.fft.fft(pm, dim=-1, norm="ortho").abs()[..., :self.crop]
+        spec = dft_magnitude(pm, self.axes)
+        spec = centre_crop(spec, self.crop) if self.axes == "2d" else spec[..., :self.crop]
         return F.normalize(spec.flatten(1), dim=1)
 
     def forward(self, bev: torch.Tensor):
