@@ -494,8 +494,6 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
         L.append(f"> **Partial run.** {len(VARIANTS) - len(ctx['missing'])} of the {len(VARIANTS)} variants, at the full "
                  f"budget; not run: {', '.join(ctx['missing'])}. Goals that need a missing row are not evaluated.\n")
     if ctx["smoke"]:
-        if ctx.get("missing"):
-            ctx["smoke"] += f" Only {len(VARIANTS) - len(ctx['missing'])} of the {len(VARIANTS)} variants."
         L.append(f"> **Smoke run, not the reproduction.** {ctx['smoke']} The numbers only show that the "
                  "script works end to end; do not read them as results.\n")
     L.append("Command:\n\n```\n" + ctx["command"] + "\n```\n")
@@ -695,6 +693,8 @@ def main(argv=None) -> int:
     missing = [n for n in VARIANTS if n not in names]
     if args.max_queries and args.max_queries < (Budget.max_queries or args.max_queries + 1):
         smoke.append(f"At most {args.max_queries} training queries per epoch (default {Budget.max_queries}).")
+    if smoke and missing:
+        smoke.append(f"Only {len(VARIANTS) - len(missing)} of the {len(VARIANTS)} variants.")
     out = Path(args.out)
     pr_png = workdir / "pr_curves.png"
     plot_curves(results, pr_png)
