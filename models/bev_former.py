@@ -122,7 +122,7 @@ class BEVFormerStream(nn.Module):
         self.backbone = build_backbone(cfg.backbone, cfg.backbone_weights)
         self.fpn = FPN(self.backbone.out_channels, cfg.fpn_channels)
         self.input_proj = nn.Conv2d(cfg.fpn_channels, c, 1)
-        self.image_norm = ImageNorm()
+        self.image_norm = ImageNorm(cfg.image_norm)
         self.queries = nn.Parameter(0.1 * torch.randn(g * g, c))
         self.query_pos = nn.Parameter(0.1 * torch.randn(g * g, c))
         z = len(cfg.former_heights)

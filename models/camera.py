@@ -25,14 +25,24 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 class ImageNorm(nn.Module):
-    """ImageNet mean/std normalisation of images in [0, 1], as torchvision backbones expect."""
+    """Normalisation of images in [0, 1] before the backbone.
 
-    def __init__(self):
+    imagenet: torchvision's ImageNet mean/std, as its (pretrained) backbones expect.
+    instance: each image, each colour channel, to zero mean and unit std over its pixels: a global
+    brightness or contrast change (dusk, rain haze) no longer reaches the backbone, as the
+    non-learned thumbnail baseline (crplace_cli/baselines.py) normalises its thumbnails.
+    """
+
+    def __init__(self, mode: str = "imagenet"):
         super().__init__()
+        self.mode = mode
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.mode == "instance":
+            mean = x.mean((-2, -1), keepdim=True)
+            return (x - mean) / (x.std((-2, -1), keepdim=True) + 1e-3)
         return (x - self.mean.to(x.dtype)) / self.std.to(x.dtype)
 Z_RANGE = (-10.0, 10.0)   # frustum points outside this height band (metres, LiDAR z) are dropped
 
@@ -150,7 +160,7 @@ class CameraStream(nn.Module):
         self.D, self.C = cfg.depth_bins, cfg.context_channels
         self.depth_net = nn.Conv2d(cfg.fpn_channels, self.D + self.C, 1)
         self.bev_down = BEVDownsample(self.C, cfg.bev_channels, cfg.bev_downsample)
-        self.image_norm = ImageNorm()
+        self.image_norm = ImageNorm(cfg.image_norm)
         self.register_buffer("depths", depth_values(cfg.dbound), persistent=False)
         self._pixels: dict = {}
 
@@ -180,8 +190,19 @@ class CameraStream(nn.Module):
     def pool(self, depth_logits: torch.Tensor, context: torch.Tensor, index: torch.Tensor,
              batch_size: int) -> torch.Tensor:
         """Lift (softmax depth x context) and splat: [B, C, NX, NY] on `cfg.camera_grid`
-        (a channels-last view, which the downsampling convs take as is)."""
-        return lss_pool(depth_logits.softmax(1), context, index, self.cfg.camera_grid, batch_size)
+        (a channels-last view, which the downsampling convs take as is).
+
+        camera_pool "sum" is LSS's sum over the frustum points of a cell. "mean" divides it by
+        the cell's summed depth probability (a depth-weighted mean; empty cells stay 0): with sum,
+        the fixed frustum geometry (many points near the ego, few far away) puts the same
+        density pattern into every sample's map, which the polar DFT head then describes.
+        """
+        prob = depth_logits.softmax(1)
+        pooled = lss_pool(prob, context, index, self.cfg.camera_grid, batch_size)
+        if self.cfg.camera_pool == "mean":
+            weight = lss_pool(prob, torch.ones_like(context[..., :1]), index, self.cfg.camera_grid, batch_size)
+            pooled = pooled / (weight + 1e-2)
+        return pooled
 
     def downsample(self, bev: torch.Tensor) -> torch.Tensor:
         """Camera grid -> fused grid `cfg.grid`, `cfg.bev_channels` channels (contiguous NCHW)."""

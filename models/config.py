@@ -33,6 +33,8 @@ class ModelConfig:
     feature_stride: int = 8                 # FPN output stride
     dbound: tuple = (1.0, 60.0, 0.5)        # depth bins [lo, hi) step -> D = 118
     context_channels: int = 80
+    image_norm: str = "imagenet"            # imagenet (torchvision's mean/std) | instance (each image to zero mean, unit std)
+    camera_pool: str = "sum"                # splat: sum (LSS/BEVFusion) | mean (depth-weighted mean per cell)
     camera_bev_cell: float = 0.4            # LSS pooling grid (256x256), then downsampled
     bev_downsample: int = 2                 # camera grid -> fused grid (0.4 m -> 0.8 m)
     half_range: float = 51.2                # BEV covers +-51.2 m in x and y
@@ -96,6 +98,10 @@ class ModelConfig:
             raise ModelError(f"unknown backbone {self.backbone!r}; choose one of {', '.join(BACKBONES)}")
         if self.image_fit not in ("crop", "full"):
             raise ModelError(f"unknown image_fit {self.image_fit!r}; choose crop or full")
+        if self.image_norm not in ("imagenet", "instance"):
+            raise ModelError(f"unknown image_norm {self.image_norm!r}; choose imagenet or instance")
+        if self.camera_pool not in ("sum", "mean"):
+            raise ModelError(f"unknown camera_pool {self.camera_pool!r}; choose sum or mean")
         h, w = self.image_size
         if h % 32 or w % 32:
             raise ModelError(f"image_size {h}x{w} must be multiples of 32")

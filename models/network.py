@@ -67,7 +67,7 @@ class FrontCameraNetVLAD(nn.Module):
 
         self.backbone = build_backbone(cfg.backbone, cfg.backbone_weights)
         self.head = NetVLADHead(cfg, in_channels=self.backbone.out_channels[-1])
-        self.image_norm = ImageNorm()
+        self.image_norm = ImageNorm(cfg.image_norm)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         return self.head(self.backbone(self.image_norm(images[:, 0]))[-1], with_signature=False)[0]
