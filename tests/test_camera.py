@@ -209,3 +209,60 @@ def test_backbone_weights_file(tmp_path):
         build_backbone("resnet18", str(junk))
     with pytest.raises(ModelError, match="nope.pth"):
         build_backbone("resnet18", str(tmp_path / "nope.pth"))
+
+
+def test_instance_image_norm_cancels_a_per_image_gain_and_offset():
+    cfg = preset("tiny", image_norm="instance")
+    cam = CameraStream(cfg).eval()
+    images = torch.rand(1, 2, 3, *cfg.image_size)
+    darker = images.clone()
+    darker[0, 0] = 0.3 * darker[0, 0] + 0.05          # dusk on one camera
+    darker[0, 1, 2] = 0.6 * darker[0, 1, 2]           # one colour channel of the other
+    x = cam.image_norm(images[0])
+    torch.testing.assert_close(x.mean((-2, -1)), torch.zeros(2, 3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(x.std((-2, -1)), torch.ones(2, 3), atol=5e-3, rtol=0)   # std + 1e-3
+    torch.testing.assert_close(cam.image_norm(darker[0]), x, atol=3e-2, rtol=0)
+    with torch.no_grad():
+        for a, b in zip(cam.backbone_features(darker), cam.backbone_features(images)):
+            torch.testing.assert_close(a, b, atol=3e-2, rtol=3e-2)
+    # the ImageNet norm does not cancel it (what the option changes)
+    inet = CameraStream(preset("tiny")).image_norm
+    assert (inet(darker[0]) - inet(images[0])).abs().max() > 0.5
+    with pytest.raises(ModelError, match="image_norm"):
+        preset("tiny", image_norm="per-pixel").validate()
+
+
+def test_mean_camera_pool_is_the_depth_weighted_mean_of_each_cell():
+    torch.manual_seed(0)
+    cfg = preset("tiny")
+    batch = make_batch(cfg, batch_size=2, seed=3)
+    s = cfg.feature_stride
+    hw = (cfg.image_size[0] // s, cfg.image_size[1] // s)
+    summed, meaned = CameraStream(cfg).eval(), CameraStream(cfg.replace(camera_pool="mean")).eval()
+    index = summed.frustum_cells(batch, hw)
+    L, D = index.shape[:2]
+    logits = torch.randn(L, D, *hw)
+    context = torch.randn(L, *hw, cfg.context_channels)
+    # reference: per cell, sum of p * context over its frustum points / (sum of p + eps)
+    p = logits.softmax(1).permute(0, 2, 3, 1)                          # [L, h, w, D]
+    cell = index.permute(0, 2, 3, 1)
+    n = cfg.camera_grid.size
+    num = torch.zeros(2 * n * n, cfg.context_channels)
+    den = torch.zeros(2 * n * n)
+    ok = cell >= 0
+    num.index_add_(0, cell[ok], (p.unsqueeze(-1) * context.unsqueeze(3))[ok])
+    den.index_add_(0, cell[ok], p[ok])
+    ref = (num / (den[:, None] + 1e-2)).view(2, n, n, -1).permute(0, 3, 1, 2)
+    got = meaned.pool(logits, context, index, batch_size=2)
+    torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(summed.pool(logits, context, index, batch_size=2),
+                               num.view(2, n, n, -1).permute(0, 3, 1, 2), atol=1e-5, rtol=1e-4)
+    # a constant context gives a flat map where cells hold mass: the frustum's density pattern,
+    # which the sum keeps in every sample, is gone
+    ones = torch.ones_like(context)
+    flat, dense = meaned.pool(logits, ones, index, 2), summed.pool(logits, ones, index, 2)
+    full = den.view(2, n, n) > 1.0
+    assert full.sum() > 10
+    assert (flat[:, 0][full] - 1).abs().max() < 0.01 < dense[:, 0][full].std()
+    with pytest.raises(ModelError, match="camera_pool"):
+        preset("tiny", camera_pool="max").validate()
