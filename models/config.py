@@ -149,9 +149,9 @@ PRESETS: dict[str, ModelConfig] = {
     # held validation R@5 near 0.15-0.31 in the first 3 epochs where 8 maps reached 0.39-0.44, and
     # 32 maps led 8 by 7 points of val R@1 on average over epochs 3-8 (best 0.437 vs 0.366), at
     # the same step cost (the head is a 1x1 conv and FFTs of 24 x 60 maps). Each camera image is
-    # normalised on its own (image_norm="instance"): the camera-only model's val R@1 averaged 0.170
+    # normalised on its own (image_norm="instance"): the camera-only model's val R@1 averaged 0.171
     # over 8 epochs against 0.102 with the ImageNet norm (its loss left the k x margin plateau),
-    # CRPlace's 0.329 against 0.301 (best epoch 0.423 vs 0.437: level), R@5 0.541 against 0.495.
+    # CRPlace's 0.329 against 0.301 (best epoch 0.423 vs 0.437: level), R@5 0.540 against 0.502.
     "small": ModelConfig(
         image_size=(64, 192), backbone="resnet18", fpn_channels=64, dbound=(1.0, 61.0, 2.0),
         context_channels=32, camera_bev_cell=1.6, bev_downsample=2, bev_channels=32,
