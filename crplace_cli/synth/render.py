@@ -12,6 +12,7 @@ adds fog, streaks, droplets and blur; night darkens everything and lights window
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -323,7 +324,7 @@ GROUND_INTENSITY = np.array([8, 60, 50, 18, 12, 6, 1, 65], np.float32)
 def ground_color(city: W.City, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(RGB [N, 3], ground kind [N]) at global points."""
     kind = city.ground_kind(x, y)
-    col = GROUND_COLORS[kind]
+    col = GROUND_COLORS.take(kind, axis=0)
     n = hash_noise(np.floor(x * 0.7), np.floor(y * 0.7), seed=3)
     col *= (0.9 + 0.2 * n)[:, None]
     side = np.flatnonzero(kind == W.G_SIDEWALK)
@@ -512,7 +513,7 @@ def render_camera(city: W.City, walls: W.Walls, cyl: W.Cylinders, cam_xy, cam_h:
     p = np.flatnonzero(flat >= 0)
     if len(p):
         vi, ui = np.divmod(p, width)
-        c = ui * n_layers + flat[p]
+        c = ui * n_layers + flat.take(p)
         fin = np.flatnonzero(finite.ravel())
         wi_c = widx.ravel()
         mat_c = ww.mat[wi_c]
@@ -525,27 +526,27 @@ def render_camera(city: W.City, walls: W.Walls, cyl: W.Cylinders, cam_xy, cam_h:
         f_c = np.exp(d_c * np.float32(-1 / fog_d))[:, None]
         fog_c = fogc * (1 - f_c)
         row_term = np.arange(height).astype(np.float32) + np.float32(0.5 - cy)
-        h = np.float32(cam_h) - row_term[vi] * s.ravel()[c] * np.float32(1 / fy)
+        h = np.float32(cam_h) - row_term.take(vi) * s.ravel().take(c) * np.float32(1 / fy)
         ih = np.clip((h * (1 / ATLAS_DH)).astype(np.intp), 0, ATLAS_H - 1)
-        lin = base_c[c] + ih
+        lin = base_c.take(c) + ih
         col = atlas["albedo_f32"].take(lin, axis=0)
-        cornice = np.flatnonzero(h > (ww.zhi[wi_c] - 0.5)[c])
-        col[cornice] *= np.float32(0.7)
+        cornice = np.flatnonzero(h > (ww.zhi[wi_c] - 0.5).take(c))
+        _put_rows(col, cornice, col.take(cornice, axis=0) * np.float32(0.7))
         if look.night:
             light_c = np.zeros(len(d_c), np.float32)
             cs = np.stack([cos_a, sin_a], 1)[fin // n_layers]
             light_c[fin] = 0.9 * _lamp_light(city, cam_xy + d_c[fin, None] * cs)
-            col = col * (0.10 + light_c[c] * np.exp(-np.maximum(h - 6, 0) / 6))[:, None] * LAMP_TINT
+            col = col * (0.10 + light_c.take(c) * np.exp(-np.maximum(h - 6, 0) / 6))[:, None] * LAMP_TINT
             col += atlas["emit_f32"].take(lin, axis=0)
         else:
             e = ww.seg[wi_c[fin], 2:] - ww.seg[wi_c[fin], :2]
             nrm = np.stack([e[:, 1], -e[:, 0]], 1) / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-9)
             sun_c = np.zeros(len(d_c), np.float32)
             sun_c[fin] = _sun(look, nrm)
-            col *= sun_c[c, None]
-        col *= f_c[c]
-        col += fog_c[c]
-        out[p] = col
+            col *= sun_c.take(c)[:, None]
+        col *= f_c.take(c, axis=0)
+        col += fog_c.take(c, axis=0)
+        _put_rows(out, p, col)
 
     # ground (below the horizon, not covered by a wall), on the rows below the horizon
     r0 = horizon_row + 1
@@ -567,7 +568,9 @@ def render_camera(city: W.City, walls: W.Walls, cyl: W.Cylinders, cam_xy, cam_h:
             else:
                 col = col * np.float32(_sun(look, None))
             f = np.exp(-dg / fog_d).astype(np.float32)[:, None]
-            out[r0 * width + gmask] = col * f + fogc * (1 - f)
+            col *= f
+            col += fogc * (1 - f)
+            _put_rows(out, r0 * width + gmask, col)
     # sky: above the horizon (rows 0..horizon_row), not covered by a wall
     r1 = min(max(r0, 0), height)
     if r1 > 0:
@@ -576,8 +579,8 @@ def render_camera(city: W.City, walls: W.Walls, cyl: W.Cylinders, cam_xy, cam_h:
             su = smask % width
             gradient, sine = _sky_image(look, fy, cy, cosf, r1)
             a3, a7 = _sky_columns(look, ang) or (None, None)
-            out[smask] = _sky_clouds(look, gradient[smask], None if sine is None else sine[smask],
-                                     None if a3 is None else (a3[su], a7[su]))
+            _put_rows(out, smask, _sky_clouds(look, gradient.take(smask, axis=0), None if sine is None else sine.take(smask),
+                                              None if a3 is None else (a3.take(su), a7.take(su))))
 
     img = out.reshape(height, width, 3)
     img *= look.exposure
@@ -590,26 +593,50 @@ def render_camera(city: W.City, walls: W.Walls, cyl: W.Cylinders, cam_xy, cam_h:
         img8 = rain_effects(img8, look, frame_seed)
     rng = np.random.default_rng(frame_seed)
     amp = 4 if not look.night else 7
-    noise = rng.integers(-amp, amp + 1, size=(height, width, 1), dtype=np.int16)
-    return np.clip(img8.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+    noisy = img8.astype(np.int16)
+    noisy += rng.integers(-amp, amp + 1, size=(height, width, 1), dtype=np.int16)
+    return np.clip(noisy, 0, 255, out=noisy).astype(np.uint8)
+
+
+def _put_rows(out: np.ndarray, idx: np.ndarray, rows: np.ndarray) -> None:
+    """out[idx] = rows for C-contiguous 2-D arrays of one dtype, moving each row as one item
+    (several times faster than numpy's 2-D fancy assignment; the same bytes land in the same places)."""
+    item = np.dtype((np.void, out.itemsize * out.shape[1]))
+    np.put(out.view(item).reshape(-1), idx, np.ascontiguousarray(rows, out.dtype).view(item).reshape(-1))
 
 
 def _wall_layers(s, finite, ww: W.Walls, widx, cam_h: float, fy: float, cy: float, height: int) -> np.ndarray:
-    """[H, W] index of the nearest wall layer covering each pixel (-1: none), walls painted far to near."""
-    width = s.shape[0]
+    """[H, W] index of the nearest wall layer covering each pixel (-1: none), walls painted far to near.
+
+    Layer k of a column covers the rows r with top <= r + 0.5 < bot (float32 top, bot), i.e.
+    ceil(top - 0.5) <= r < ceil(bot - 0.5); the coverage bits 2^k of every layer are summed down each
+    column (a difference array) and the nearest layer is the lowest set bit: the same answer as
+    painting the layers' masks far to near."""
+    width, n_layers = s.shape
     zlo = ww.zlo[widx] if len(ww) else np.zeros_like(s)
     zhi = ww.zhi[widx] if len(ww) else np.zeros_like(s)
     with np.errstate(invalid="ignore", divide="ignore"):
         top = np.where(finite, cy + fy * (cam_h - zhi) / s, np.inf).astype(np.float32)
         bot = np.where(finite, cy + fy * (cam_h - zlo) / s, -np.inf).astype(np.float32)
-    rows = (np.arange(height, dtype=np.float32) + 0.5)[:, None]
-    layer = np.full((height, width), -1, np.int8)
-    for k in range(s.shape[1] - 1, -1, -1):
-        if not finite[:, k].any():
-            continue
-        m = (rows >= top[None, :, k]) & (rows < bot[None, :, k])
-        layer[m] = k
-    return layer
+    first = np.clip(np.ceil(top.astype(np.float64) - 0.5), 0, height).astype(np.intp)
+    end = np.clip(np.ceil(bot.astype(np.float64) - 0.5), 0, height).astype(np.intp)
+    col, k = np.nonzero((first < end) & ~np.isnan(top) & ~np.isnan(bot))     # (NaN covers nothing, as before)
+    bits = (1 << k).astype(np.int32)
+    diff = np.zeros((height + 1, width), np.int32)
+    np.add.at(diff, (first[col, k], col), bits)
+    np.add.at(diff, (end[col, k], col), -bits)
+    covered = np.cumsum(diff[:height], axis=0, dtype=np.int32)
+    return _lowest_bit(n_layers).take(covered)
+
+
+@functools.cache
+def _lowest_bit(n: int) -> np.ndarray:
+    """int8 table: index of the lowest set bit of each n-bit number, -1 for 0."""
+    m = np.arange(1 << n)
+    out = np.full(1 << n, -1, np.int8)
+    for k in range(n - 1, -1, -1):
+        out[(m >> k) & 1 == 1] = k
+    return out
 
 
 def _sun(look: Look, nrm):
