@@ -204,7 +204,8 @@ def simulate_scene(job: SceneJob) -> list[SampleOut]:
         nearest = {int(np.argmin(np.abs(times - kt))): i for i, kt in enumerate(key_t)}
         c = cal[ch]
         moving = traffic.at_times(times / 1e6)      # the traffic at every sweep, and its parts, at once
-        moving_parts, n_mov = S.ObjectParts.of(moving), len(traffic.ids)
+        n_mov = len(traffic.ids)      # parked cars first, then the traffic at every sweep: one take per sweep
+        all_parts = S.ObjectParts.concat(parked_parts, S.ObjectParts.of(moving))
         for j, tr in enumerate(times):
             if j in nearest:
                 si, is_key = nearest[j], True
@@ -221,7 +222,7 @@ def simulate_scene(job: SceneJob) -> list[SampleOut]:
                              city.reflectors[(d * d).sum(1) < (S.RADAR_RANGE + 15) ** 2])
             walls, refl = local[si]
             idx, mov = _near_agents(parked.center, moving.center[j * n_mov:(j + 1) * n_mov], st["xy"])
-            parts = S.ObjectParts.concat(parked_parts.take(idx), moving_parts.take(j * n_mov + mov))
+            parts = all_parts.take(np.concatenate([idx, len(parked) + j * n_mov + mov]))
             rxy, _, ryaw = S.sensor_pose(st["xy"], st["yaw"], c)
             lever = rxy - st["xy"]
             vel = st["vel"] + st["omega"] * np.array([-lever[1], lever[0]])

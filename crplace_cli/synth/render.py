@@ -369,9 +369,14 @@ def _sky_clouds(look: Look, c: np.ndarray, sine, columns) -> np.ndarray:
     """Sky colour from the elevation terms and the azimuth terms (a3, a7) of the same points."""
     if not look.night:
         a3, a7 = columns
-        cl = a3 * sine + a7
-        cloud = np.clip(cl - 0.3, 0, 1)[..., None] * (0.6 if not look.rain else 0.3)
-        c = c * (1 - cloud) + (np.array([0.95, 0.95, 0.96]) if not look.rain else np.array([0.4, 0.41, 0.43])) * cloud
+        cloud = a3 * sine                       # (in place, the same operations as before)
+        cloud += a7
+        cloud -= 0.3
+        np.clip(cloud, 0, 1, out=cloud)
+        cloud *= 0.6 if not look.rain else 0.3
+        cloud = cloud[..., None]
+        c = c * (1 - cloud)
+        c += (np.array([0.95, 0.95, 0.96]) if not look.rain else np.array([0.4, 0.41, 0.43])) * cloud
     return c.astype(np.float32)
 
 

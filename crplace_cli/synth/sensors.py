@@ -47,6 +47,7 @@ RADAR_FOV = 60.0 * DEG          # half angle
 RADAR_RANGE = 100.0
 RADAR_PERIOD_US = 76_923        # ~13 Hz
 RADAR_MAX_POINTS = 125
+RADAR_BINS = np.linspace(-RADAR_FOV, RADAR_FOV, 121)    # azimuths of the radar's occlusion depth buffer
 LIDAR_BEAMS = np.linspace(10.67, -30.67, 32) * DEG
 LIDAR_RANGE = 70.0
 
@@ -251,10 +252,9 @@ def simulate_radar(city: W.City, walls: W.Walls, objects: W.Objects | None, rada
     inside = (np.abs(az) < RADAR_FOV) & (rng_ > 0.8) & (rng_ < RADAR_RANGE)
     cxy, crcs, cvel, cid, rng_, az = cxy[inside], crcs[inside], cvel[inside], cid[inside], rng_[inside], az[inside]
     # occlusion: a 1-D depth buffer over azimuth from the walls (structure and vehicles)
-    nb = 121
-    bins = np.linspace(-RADAR_FOV, RADAR_FOV, nb)
+    nb = len(RADAR_BINS)
     occ = _in_fan(W.Walls.concat([walls, parts.walls]), radar_xy, radar_yaw, RADAR_FOV + 1e-3).near(radar_xy, RADAR_RANGE)
-    depth = ray_depth(radar_xy, radar_yaw + bins, occ, max_range=RADAR_RANGE + 10)
+    depth = ray_depth(radar_xy, radar_yaw + RADAR_BINS, occ, max_range=RADAR_RANGE + 10)
     b = np.clip(np.rint((az + RADAR_FOV) / (2 * RADAR_FOV) * (nb - 1)).astype(int), 0, nb - 1)
     visible = rng_ <= depth[b] + 0.6
     # detection: stronger and nearer reflectors are found more often

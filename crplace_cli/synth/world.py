@@ -258,10 +258,10 @@ class City:
             a, cr = a_across[j], cross_on[j]
             far = cr > hw + 4.0
             yellow = far & (a > 0.1) & (a < 0.3)
-            dash = far & (np.abs(a - lw) < 0.09) & (np.mod(along[j], 9.0) < 3.0)
+            dash = _mod_below(far & (np.abs(a - lw) < 0.09), along, 9.0, 3.0, rows=j)
             park = far & (np.abs(a - 2 * lw) < 0.07)
             stop = (np.abs(cr - hw - 3.8) < 0.25) & (a < 2 * lw)
-            zebra = (cr > hw + 0.5) & (cr < hw + 3.3) & (np.mod(a, 1.2) < 0.6)
+            zebra = _mod_below((cr > hw + 0.5) & (cr < hw + 3.3), a, 1.2, 0.6)
             k = np.where(yellow, G_MARK_YELLOW, kind[j])
             k = np.where(dash | park | stop, G_MARK_WHITE, k)
             kind[j] = np.where(zebra, G_CROSSWALK, k)
@@ -271,6 +271,15 @@ class City:
         kind[o] = np.where(west[o], G_WATER, G_GRASS)
         return kind.reshape(shape)
 
+
+
+def _mod_below(mask: np.ndarray, x: np.ndarray, period: float, limit: float, rows=None) -> np.ndarray:
+    """mask & (np.mod(x[rows], period) < limit) (rows: all of x if None), with the slow np.mod
+    evaluated only where mask holds (the same booleans)."""
+    i = np.flatnonzero(mask)
+    out = np.zeros(mask.shape, bool)
+    out[i] = np.mod(x[i if rows is None else rows[i]], period) < limit
+    return out
 
 
 def build_city(cfg: CityConfig) -> City:
