@@ -149,6 +149,33 @@ def _objects_at(parked: W.Objects, traffic: W.Traffic, t: float, ego_xy, radius:
     return W.Objects.concat(parked.take(idx), mov)
 
 
+class _Around:
+    """A scene's static walls and cylinders and its parked cars' walls and cylinders within MARGIN m
+    more than `R.scene_geometry`'s radii of a centre (a key frame's ego position), so that the
+    geometry of a viewpoint near the centre is searched for in them instead of in the whole city.
+
+    `geometry(t, xy)` gives the same rows in the same order as
+    `R.scene_geometry(city, _objects_at(parked, traffic, t, xy), xy)`: every test is per wall or
+    per cylinder, and a parked car with a wall within 70 m of xy lies within _objects_at's 110 m."""
+
+    MARGIN = 10.0
+
+    def __init__(self, city: W.City, parked: W.Objects, parked_geometry, traffic: W.Traffic, centre):
+        self.city, self.parked, self.traffic, self.centre = city, parked, traffic, np.asarray(centre)
+        m = self.MARGIN
+        self.walls = [city.walls.near(centre, 120 + m), parked_geometry[0].near(centre, 70 + m)]
+        self.cyl = [city.cylinders.near(centre, 70 + m), parked_geometry[1].near(centre, 70 + m)]
+
+    def geometry(self, t: float, xy) -> tuple[W.Walls, W.Cylinders]:
+        if np.hypot(*(np.asarray(xy) - self.centre)) > self.MARGIN - 1:
+            return R.scene_geometry(self.city, _objects_at(self.parked, self.traffic, t, xy), xy)
+        _, mov = _near_objects(self.parked, self.traffic, t, xy)
+        mw, mc = mov.geometry()
+        (cw, pw), (cc, pc) = self.walls, self.cyl
+        return (W.Walls.concat([cw.near(xy, 120), pw.near(xy, 70), mw.near(xy, 70)]),
+                W.Cylinders.concat([cc.near(xy, 70), pc.near(xy, 70), mc.near(xy, 70)]))
+
+
 def simulate_scene(job: SceneJob) -> list[SampleOut]:
     """All samples of one scene with their sensor data and annotations (no file I/O)."""
     plan = job.plan
@@ -171,10 +198,12 @@ def simulate_scene(job: SceneJob) -> list[SampleOut]:
         return traj.at(t_us / 1e6)
 
     # key frames: cameras and LiDAR
+    parked_geometry = parked.geometry()
     for i, t_us in enumerate(key_t):
         st = state_at(t_us)
         objs = _objects_at(parked, traffic, t_us / 1e6, st["xy"])
         walls, cyl = R.scene_geometry(city, objs, st["xy"])
+        around = _Around(city, parked, parked_geometry, traffic, st["xy"])
         lc = cal["LIDAR_TOP"]
         lxy, lh, lyaw = S.sensor_pose(st["xy"], st["yaw"], lc)
         pts, pobj = S.simulate_lidar(city, walls, cyl, lxy, lh, lyaw, job.lidar_azimuths, rng)
@@ -182,8 +211,7 @@ def simulate_scene(job: SceneJob) -> list[SampleOut]:
         for ch in S.CAMERAS:
             tc = int(t_us) + CAMERA_OFFSET_US[ch]
             sc = state_at(tc)
-            so = _objects_at(parked, traffic, tc / 1e6, sc["xy"])
-            w2, c2 = (walls, cyl) if tc == t_us else R.scene_geometry(city, so, sc["xy"])
+            w2, c2 = (walls, cyl) if tc == t_us else around.geometry(tc / 1e6, sc["xy"])
             c = cal[ch]
             cxy, ch_h, cyaw = S.sensor_pose(sc["xy"], sc["yaw"], c)
             img = R.render_camera(city, w2, c2, cxy, ch_h, cyaw, c.intrinsic, job.width, job.height, look,
