@@ -99,11 +99,12 @@ def _crossings(o: np.ndarray, angles, walls: W.Walls, max_range: float):
     a = walls.seg[:, :2] - o                                      # [S, 2]
     e = walls.seg[:, 2:] - walls.seg[:, :2]
     ri, wi = _candidate_pairs(d, a, walls.seg[:, 2:] - o)
-    den = d[ri, 0] * e[wi, 1] - d[ri, 1] * e[wi, 0]
+    dx, dy = d[:, 0].take(ri), d[:, 1].take(ri)                   # per pair (take: faster than d[ri, 0])
+    den = dx * e[:, 1].take(wi) - dy * e[:, 0].take(wi)
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / den
-        t = (a[:, 0] * e[:, 1] - a[:, 1] * e[:, 0])[wi] * inv
-        u = (a[wi, 0] * d[ri, 1] - a[wi, 1] * d[ri, 0]) * inv
+        t = (a[:, 0] * e[:, 1] - a[:, 1] * e[:, 0]).take(wi) * inv
+        u = (a[:, 0].take(wi) * dy - a[:, 1].take(wi) * dx) * inv
     ok = np.flatnonzero((t > 0.05) & (u >= 0) & (u <= 1) & (np.abs(den) > 1e-12) & (t < max_range))
     return t[ok], ri[ok], wi[ok], u[ok]
 
@@ -381,18 +382,38 @@ def _sky_clouds(look: Look, c: np.ndarray, sine, columns) -> np.ndarray:
 
 
 _SKY_IMAGES: dict = {}
+_GROUND_IMAGES: dict = {}
+
+
+def _kept(cache: dict, key, make, size: int = 8):
+    """cache[key], made by make() when absent; beyond `size` entries the oldest is dropped."""
+    if key not in cache:
+        if len(cache) >= size:
+            del cache[next(iter(cache))]
+        cache[key] = make()
+    return cache[key]
 
 
 def _sky_image(look: Look, fy: float, cy: float, cosf: np.ndarray, rows: int):
     """`_sky_elevation_terms` of every pixel of the top `rows` rows (flat, row-major) of a camera: they
     depend on the intrinsics and the scene's look only, so they are kept for the last few cameras."""
-    key = (fy, cy, cosf.tobytes(), rows, look.night, look.rain, look.cloud_phase)
-    if key not in _SKY_IMAGES:
-        if len(_SKY_IMAGES) >= 8:
-            del _SKY_IMAGES[next(iter(_SKY_IMAGES))]
+    def make():
         elev = (((cy - (np.arange(rows) + 0.5)) / fy)[:, None] * cosf[None, :]).ravel()
-        _SKY_IMAGES[key] = _sky_elevation_terms(look, np.arctan(elev))
-    return _SKY_IMAGES[key]
+        return _sky_elevation_terms(look, np.arctan(elev))
+    return _kept(_SKY_IMAGES, (fy, cy, cosf.tobytes(), rows, look.night, look.rain, look.cloud_phase), make)
+
+
+def _ground_image(fy: float, cy: float, cam_h: float, cosf: np.ndarray, r0: int, height: int, fog_d: float,
+                  fogc: np.ndarray):
+    """(distance dg, fog factor f float32 [N, 1], fog colour fogc (1 - f) [N, 3]) of every pixel of
+    rows r0.. (flat, row-major) of a level camera, were it ground: they depend on the intrinsics, the
+    camera height and the scene's fog only, so they are kept for the last few cameras."""
+    def make():
+        sg = fy * cam_h / (np.arange(r0, height) + 0.5 - cy)
+        dg = (sg[:, None] / cosf[None, :]).ravel()
+        f = np.exp(-dg / fog_d).astype(np.float32)[:, None]
+        return dg, f, fogc * (1 - f)
+    return _kept(_GROUND_IMAGES, (fy, cy, cam_h, cosf.tobytes(), r0, height, fog_d, fogc.tobytes()), make)
 
 
 # ------------------------------------------------------------------------------------ the camera
@@ -559,9 +580,8 @@ def render_camera(city: W.City, walls: W.Walls, cyl: W.Cylinders, cam_xy, cam_h:
         below = layer[r0:] < 0
         gmask = np.flatnonzero(below.ravel())
         if len(gmask):
-            gv_r = np.arange(r0, height)
-            sg = fy * cam_h / (gv_r + 0.5 - cy)
-            dg = (sg[:, None] / cosf[None, :]).ravel()[gmask]
+            dg_all, f_all, fog_all = _ground_image(fy, cy, cam_h, cosf, r0, height, fog_d, fogc)
+            dg = dg_all.take(gmask)
             gu = gmask % width
             gx = cam_xy[0] + dg * cos_a[gu]
             gy = cam_xy[1] + dg * sin_a[gu]
@@ -572,9 +592,8 @@ def render_camera(city: W.City, walls: W.Walls, cyl: W.Cylinders, cam_xy, cam_h:
                 col = col * (0.08 + 0.9 * _lamp_light(city, np.stack([gx, gy], 1)))[:, None] * LAMP_TINT
             else:
                 col = col * np.float32(_sun(look, None))
-            f = np.exp(-dg / fog_d).astype(np.float32)[:, None]
-            col *= f
-            col += fogc * (1 - f)
+            col *= f_all.take(gmask, axis=0)
+            col += fog_all.take(gmask, axis=0)
             _put_rows(out, r0 * width + gmask, col)
     # sky: above the horizon (rows 0..horizon_row), not covered by a wall
     r1 = min(max(r0, 0), height)

@@ -291,16 +291,17 @@ def simulate_radar(city: W.City, walls: W.Walls, objects: W.Objects | None, rada
     c, s = np.cos(radar_yaw), np.sin(radar_yaw)
     to_local = lambda v: np.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1]], 1)
     v_obj = to_local(vel_all)
-    v_sen = to_local(np.broadcast_to(np.asarray(sensor_vel, float), (n, 2)))
+    v_sen = to_local(np.asarray(sensor_vel, float)[None])         # [1, 2]: the same for every point
     rhat = np.stack([np.cos(a_m), np.sin(a_m)], 1)
     vr_noise = rng.normal(0, 0.08, n)
-    vr_comp = (v_obj * rhat).sum(1) + vr_noise
+    vr_obj = (v_obj * rhat).sum(1)
+    vr_comp = vr_obj + vr_noise
     vr_meas = vr_comp - (v_sen * rhat).sum(1)
     vcomp = vr_comp[:, None] * rhat
     vmeas = vr_meas[:, None] * rhat
     # dynamic property from the object's own motion relative to the line of sight
     speed = np.linalg.norm(v_obj, axis=1)
-    cosang = np.where(speed > 1e-6, (v_obj * rhat).sum(1) / np.maximum(speed, 1e-6), 0.0)
+    cosang = np.where(speed > 1e-6, vr_obj / np.maximum(speed, 1e-6), 0.0)
     dyn = np.where(speed < 0.5, np.where(rng.random(n) < 0.8, 1, 3),
                    np.where(np.abs(cosang) < 0.5, 6, np.where(cosang < 0, 2, 0)))
     dyn = np.where(kinds == 1, np.where(rng.random(n) < 0.5, 3, 4), dyn)
