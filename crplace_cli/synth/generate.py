@@ -203,7 +203,7 @@ def simulate_scene(job: SceneJob) -> list[SampleOut]:
         st = state_at(t_us)
         objs = _objects_at(parked, traffic, t_us / 1e6, st["xy"])
         around = _Around(city, parked, parked_geometry, traffic, st["xy"])
-        walls, cyl = around.geometry(t_us / 1e6, st["xy"])          # R.scene_geometry(city, objs, st["xy"])
+        walls, cyl = around.geometry(t_us / 1e6, st["xy"])          # = R.scene_geometry(city, objs, st["xy"])
         lc = cal["LIDAR_TOP"]
         lxy, lh, lyaw = S.sensor_pose(st["xy"], st["yaw"], lc)
         pts, pobj = S.simulate_lidar(city, walls, cyl, lxy, lh, lyaw, job.lidar_azimuths, rng)

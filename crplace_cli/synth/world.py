@@ -272,7 +272,6 @@ class City:
         return kind.reshape(shape)
 
 
-
 def _mod_below(mask: np.ndarray, x: np.ndarray, period: float, limit: float, rows=None) -> np.ndarray:
     """mask & (np.mod(x[rows], period) < limit) (rows: all of x if None), with the slow np.mod
     evaluated only where mask holds (the same booleans)."""
