@@ -47,6 +47,7 @@ RADAR_FOV = 60.0 * DEG          # half angle
 RADAR_RANGE = 100.0
 RADAR_PERIOD_US = 76_923        # ~13 Hz
 RADAR_MAX_POINTS = 125
+RADAR_BINS = np.linspace(-RADAR_FOV, RADAR_FOV, 121)    # azimuths of the radar's occlusion depth buffer
 LIDAR_BEAMS = np.linspace(10.67, -30.67, 32) * DEG
 LIDAR_RANGE = 70.0
 
@@ -251,10 +252,9 @@ def simulate_radar(city: W.City, walls: W.Walls, objects: W.Objects | None, rada
     inside = (np.abs(az) < RADAR_FOV) & (rng_ > 0.8) & (rng_ < RADAR_RANGE)
     cxy, crcs, cvel, cid, rng_, az = cxy[inside], crcs[inside], cvel[inside], cid[inside], rng_[inside], az[inside]
     # occlusion: a 1-D depth buffer over azimuth from the walls (structure and vehicles)
-    nb = 121
-    bins = np.linspace(-RADAR_FOV, RADAR_FOV, nb)
+    nb = len(RADAR_BINS)
     occ = _in_fan(W.Walls.concat([walls, parts.walls]), radar_xy, radar_yaw, RADAR_FOV + 1e-3).near(radar_xy, RADAR_RANGE)
-    depth = ray_depth(radar_xy, radar_yaw + bins, occ, max_range=RADAR_RANGE + 10)
+    depth = ray_depth(radar_xy, radar_yaw + RADAR_BINS, occ, max_range=RADAR_RANGE + 10)
     b = np.clip(np.rint((az + RADAR_FOV) / (2 * RADAR_FOV) * (nb - 1)).astype(int), 0, nb - 1)
     visible = rng_ <= depth[b] + 0.6
     # detection: stronger and nearer reflectors are found more often
@@ -291,16 +291,17 @@ def simulate_radar(city: W.City, walls: W.Walls, objects: W.Objects | None, rada
     c, s = np.cos(radar_yaw), np.sin(radar_yaw)
     to_local = lambda v: np.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1]], 1)
     v_obj = to_local(vel_all)
-    v_sen = to_local(np.broadcast_to(np.asarray(sensor_vel, float), (n, 2)))
+    v_sen = to_local(np.asarray(sensor_vel, float)[None])         # [1, 2]: the same for every point
     rhat = np.stack([np.cos(a_m), np.sin(a_m)], 1)
     vr_noise = rng.normal(0, 0.08, n)
-    vr_comp = (v_obj * rhat).sum(1) + vr_noise
+    vr_obj = (v_obj * rhat).sum(1)
+    vr_comp = vr_obj + vr_noise
     vr_meas = vr_comp - (v_sen * rhat).sum(1)
     vcomp = vr_comp[:, None] * rhat
     vmeas = vr_meas[:, None] * rhat
     # dynamic property from the object's own motion relative to the line of sight
     speed = np.linalg.norm(v_obj, axis=1)
-    cosang = np.where(speed > 1e-6, (v_obj * rhat).sum(1) / np.maximum(speed, 1e-6), 0.0)
+    cosang = np.where(speed > 1e-6, vr_obj / np.maximum(speed, 1e-6), 0.0)
     dyn = np.where(speed < 0.5, np.where(rng.random(n) < 0.8, 1, 3),
                    np.where(np.abs(cosang) < 0.5, 6, np.where(cosang < 0, 2, 0)))
     dyn = np.where(kinds == 1, np.where(rng.random(n) < 0.5, 3, 4), dyn)
