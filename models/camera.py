@@ -198,11 +198,12 @@ class CameraStream(nn.Module):
         density pattern into every sample's map, which the polar DFT head then describes.
         """
         prob = depth_logits.softmax(1)
-        pooled = lss_pool(prob, context, index, self.cfg.camera_grid, batch_size)
-        if self.cfg.camera_pool == "mean":
-            weight = lss_pool(prob, torch.ones_like(context[..., :1]), index, self.cfg.camera_grid, batch_size)
-            pooled = pooled / (weight + 1e-2)
-        return pooled
+        if self.cfg.camera_pool == "sum":
+            return lss_pool(prob, context, index, self.cfg.camera_grid, batch_size)
+        # one splat of [context, 1]: the last channel is the cell's summed depth probability
+        pooled = lss_pool(prob, torch.cat([context, torch.ones_like(context[..., :1])], -1), index,
+                          self.cfg.camera_grid, batch_size)
+        return pooled[:, :-1] / (pooled[:, -1:] + 1e-2)
 
     def downsample(self, bev: torch.Tensor) -> torch.Tensor:
         """Camera grid -> fused grid `cfg.grid`, `cfg.bev_channels` channels (contiguous NCHW)."""
