@@ -63,7 +63,7 @@ def register_train(group) -> None:
     @click.option("--epochs", default=10, show_default=True, type=click.IntRange(1))
     @click.option("--batch-size", default=4, show_default=True, type=click.IntRange(1), help="Tuples per step (paper: 4).")
     @click.option("--lr", default=1e-3, show_default=True, type=float)
-    @click.option("--mining", default="cached", show_default=True, type=click.Choice(["cached", "inbatch"]), help="cached = the paper's; inbatch = cheap.")
+    @click.option("--mining", default="cached", show_default=True, type=click.Choice(["cached", "inbatch", "grouped"]), help="cached = the paper's; inbatch = cheap; grouped = inbatch with batches of look-alike places.")
     @click.option("--negatives", default=10, show_default=True, type=click.IntRange(1), help="k negatives per query.")
     @click.option("--anchors", default="train", show_default=True, type=click.Choice(["train", "train+database"]), help="Anchor samples: the training queries (paper), or also the database frames.")
     @click.option("--cross-scene-positives", is_flag=True, help="Positives only from other scenes than the anchor (not in the paper; helps small datasets).")

@@ -10,7 +10,11 @@ queries against the database); `best.pt` keeps the best epoch.
 
 In-batch mode (`mining="inbatch"`): each step takes B queries and one random positive each; a
 query's negatives are the other tuples' samples beyond 18 m, the k hardest of them in the batch.
-No per-epoch database encoding, so it is much cheaper; the paper did not use it.
+No per-epoch database encoding, so it is much cheaper; the paper did not use it. Random batches
+rarely hold look-alike places, so their negatives are easy; `mining="grouped"` fills each batch
+with anchors whose positives looked alike at the last validation (its database descriptors, kept
+in last.pt) but lie beyond 18 m of each other, so the in-batch negatives are hard, at the same step
+cost (the first epoch, before any validation, is random).
 
 Small datasets (the synthetic demo): the AutoPlace split's training queries lie within 1 m of a
 database frame, often of the same drive, so their positives are near-duplicates and a model
@@ -57,7 +61,7 @@ class TrainConfig:
     negatives: int = 10            # k
     pos_radius: float = 9.0
     neg_radius: float = 18.0
-    mining: str = "cached"         # "cached" (paper) | "inbatch"
+    mining: str = "cached"         # "cached" (paper) | "inbatch" | "grouped" (inbatch, hard batches)
     negative_pool: int = 1000      # random negatives scored per query in cached mining
     max_queries: int | None = None  # cap on training queries per epoch (None: all)
     anchors: str = "train"         # "train" (paper) | "train+database": database frames as extra anchors
@@ -133,6 +137,31 @@ class TupleIndex:
         if not keep:
             raise CRPlaceError(f"{cache.path}: no training query has a database positive within {cfg.pos_radius} m and a negative beyond {cfg.neg_radius} m")
         return cls([q_tok[i] for i in keep], db_tok, [pos[i] for i in keep], [near[i] for i in keep], q_xy[keep], db_xy)
+
+
+def group_batches(desc: np.ndarray, xy: np.ndarray, batch_size: int, min_dist: float, rng) -> np.ndarray:
+    """An order of the rows in which each run of `batch_size` rows is a group of look-alike places:
+    a random seed row, then, nearest to it in descriptor space first, rows farther than `min_dist`
+    metres from every row already in the group (rows of NaN descriptors last, in random order).
+    In-batch mining then finds hard negatives without encoding anything more."""
+    n = len(desc)
+    known = ~np.isnan(desc).any(1) if n else np.zeros(0, bool)
+    left = [int(i) for i in rng.permutation(np.flatnonzero(known))]
+    out: list[int] = []
+    while left:
+        seed, rest = left[0], np.asarray(left[1:], np.int64)
+        group = [seed]
+        if len(rest):
+            for c in rest[np.argsort(((desc[rest] - desc[seed]) ** 2).sum(1), kind="stable")]:
+                if len(group) == batch_size:
+                    break
+                if (((xy[group] - xy[c]) ** 2).sum(1) > min_dist * min_dist).all():
+                    group.append(int(c))
+        taken = set(group)
+        out += group
+        left = [i for i in left if i not in taken]
+    out += [int(i) for i in rng.permutation(np.flatnonzero(~known))]
+    return np.asarray(out, np.int64)
 
 
 def negative_mask(near: np.ndarray, n: int) -> np.ndarray:
@@ -234,14 +263,18 @@ def validation_database(cache, cfg: TrainConfig) -> list:
     return [t for t, k in zip(db_tok, keep) if k]
 
 
-def validate(model, cache, device, cfg: TrainConfig, workers: int = 0) -> dict:
+def validate(model, cache, device, cfg: TrainConfig, workers: int = 0, keep: dict | None = None) -> dict:
     """Recall@1/5/10 (within `pos_radius`) of the validation queries against the database (or
-    the fixed subset `validation_database` picks)."""
+    the fixed subset `validation_database` picks). `keep`, a dict, receives the database
+    descriptors by token (grouped mining reuses them)."""
     from db.metrics import planar_distances, recall_at
 
     db_tok, val_tok = validation_database(cache, cfg), cache.tokens("val")
     db_desc = encode_tokens(model, cache, db_tok, device, cfg.eval_batch_size, cfg.amp, workers)
     val_desc = encode_tokens(model, cache, val_tok, device, cfg.eval_batch_size, cfg.amp, workers)
+    if keep is not None:
+        keep.clear()
+        keep.update(zip(db_tok, db_desc))
     d2 = ((val_desc[:, None, :] - db_desc[None, :, :]) ** 2).sum(-1)
     ranked = np.argsort(d2, axis=1, kind="stable")[:, :10]
     hits = planar_distances(cache.meta(val_tok)["xy"], cache.meta(db_tok)["xy"], ranked) <= cfg.pos_radius
@@ -355,8 +388,8 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
 
     cache = SampleCache(cache_path, keep_decoded=cfg.in_memory)
     check_training_cache(cache)
-    if cfg.mining not in ("cached", "inbatch"):
-        raise CRPlaceError(f"unknown mining mode {cfg.mining!r}; choose cached or inbatch")
+    if cfg.mining not in ("cached", "inbatch", "grouped"):
+        raise CRPlaceError(f"unknown mining mode {cfg.mining!r}; choose cached, inbatch or grouped")
     run = Path(run_dir)
     ws, rank, device = _init_distributed(cfg.device)
     workers = default_workers(device) if cfg.loader_workers is None else cfg.loader_workers
@@ -395,6 +428,9 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         sched.load_state_dict(extra["scheduler"])
 
     idx = TupleIndex.build(cache, cfg)
+    seen_db: dict = {}  # database descriptors of the last validation (grouped mining), kept in last.pt
+    if start_epoch and "grouping" in extra:
+        seen_db = dict(zip(extra["grouping"]["tokens"], np.asarray(extra["grouping"]["desc"])))
     aug = Augment.parse(cfg.augment)
     has_cam, has_radar = getattr(model, "has_camera", True), getattr(model, "radar", None) is not None
     step_count = start_epoch * math.ceil(min(len(idx.queries), cfg.max_queries or len(idx.queries)) / cfg.batch_size / ws)
@@ -425,6 +461,11 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         else:
             pos_i = np.array([rng.choice(idx.positives[i]) for i in order], np.int64)
             neg_i = None
+            if cfg.mining == "grouped" and seen_db:  # batches of look-alike places (last validation's descriptors)
+                dim = len(next(iter(seen_db.values())))
+                proxy = np.stack([seen_db.get(idx.database[j], np.full(dim, np.nan, np.float32)) for j in pos_i])
+                g = group_batches(proxy, idx.query_xy[order], cfg.batch_size, cfg.neg_radius, rng)
+                order, pos_i = order[g], pos_i[g]
         steps = math.ceil(len(order) / cfg.batch_size)
         # each rank takes every ws-th step; all ranks run the same count so DDP's collectives line up
         n_my = math.ceil(steps / ws)
@@ -473,14 +514,17 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         val, t_val = None, time.time()
         validating = (epoch + 1) % max(1, cfg.val_every) == 0 or epoch + 1 == cfg.epochs
         if is_main and validating:
-            val = validate(model, cache, device, cfg, workers)
+            val = validate(model, cache, device, cfg, workers, keep=seen_db)
         t_val = time.time() - t_val
         if ws > 1:
             import torch.distributed as dist
 
-            box = [val]
+            box = [val, seen_db if cfg.mining == "grouped" else None]  # every rank groups the same batches
             dist.broadcast_object_list(box, src=0)
             val = box[0]
+            if box[1] is not None and box[1] is not seen_db:
+                seen_db.clear()
+                seen_db.update(box[1])
         row = {"epoch": epoch + 1, "loss": loss_mean, "lr": opt.param_groups[0]["lr"], **(val or {}),
                "seconds": round(time.time() - t0, 2), "val_seconds": round(t_val, 2)}
         history.append(row)
@@ -489,6 +533,8 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
             best = {"epoch": epoch + 1, **val}
         if is_main:
             extra = {"train_config": dataclasses.asdict(cfg), "epoch": epoch, "best": best, "history": history, "optimizer": opt.state_dict(), "scheduler": sched.state_dict()}
+            if cfg.mining == "grouped" and seen_db:
+                extra["grouping"] = {"tokens": list(seen_db), "desc": np.stack(list(seen_db.values()))}
             models.save_checkpoint(last, model, **extra)
             if improved:
                 models.save_checkpoint(run / "best.pt", model, epoch=epoch, val=val, train_config=dataclasses.asdict(cfg))

@@ -18,7 +18,7 @@ from conftest_split import SceneSpec, make_dataset
 from crplace_cli.cli import cli
 from crplace_cli.errors import CRPlaceError
 from crplace_cli.preprocess import PreprocessConfig, preprocess
-from crplace_cli.train import TrainConfig, inbatch_triplet_loss, mine_cached, pairwise_within, train, triplet_loss
+from crplace_cli.train import TrainConfig, group_batches, inbatch_triplet_loss, mine_cached, pairwise_within, train, triplet_loss
 
 HW = (64, 160)
 # Two early drives (database + training queries) and two late ones (val/test), 25 m/s apart in x
@@ -154,6 +154,52 @@ def test_inbatch_mode_trains(cache, tmp_path):
     res = train(cache, tmp_path / "ib", _cfg(mining="inbatch", epochs=1, batch_size=8, max_queries=8, negatives=1,
                                              margin=100.0, neg_radius=1.0, depth_loss=False))
     assert abs(res["history"][0]["loss"] - 100.0) <= 2.0
+
+
+def test_group_batches_puts_lookalike_far_places_together():
+    """Four clusters of 8 look-alike descriptors, the rows 40 m apart on a grid, shuffled: each
+    batch of 8 is one cluster. Two rows of a cluster 5 m apart never share a batch; NaN rows come
+    last; every row appears once."""
+    rng = np.random.default_rng(0)
+    centres = np.eye(4, 16) * 10
+    desc = np.concatenate([c + 0.1 * rng.normal(size=(8, 16)) for c in centres])
+    xy = np.stack(np.meshgrid(np.arange(8) * 40.0, np.arange(4) * 40.0), -1).reshape(-1, 2)
+    perm = rng.permutation(32)
+    order = group_batches(desc[perm], xy[perm], 8, 18.0, np.random.default_rng(1))
+    assert sorted(order.tolist()) == list(range(32))
+    for b in range(4):
+        assert len({int(perm[i]) // 8 for i in order[b * 8:(b + 1) * 8]}) == 1
+    near = xy.copy()
+    near[1] = near[0] + [5.0, 0.0]                   # rows 0 and 1 (cluster 0) now 5 m apart
+    desc_nan = np.concatenate([desc, np.full((3, 16), np.nan)])
+    order = group_batches(desc_nan, np.concatenate([near, np.zeros((3, 2))]), 8, 18.0, np.random.default_rng(2))
+    assert sorted(order.tolist()) == list(range(35)) and set(order[-3:].tolist()) == {32, 33, 34}
+    batch_of = {int(r): i // 8 for i, r in enumerate(order)}
+    assert batch_of[0] != batch_of[1]
+
+
+def test_grouped_mining_trains_and_resume_equals_uninterrupted(cache, tmp_path):
+    """Grouped batches come from the last validation's database descriptors; last.pt keeps them,
+    so a run resumed after epoch 1 trains epoch 2 on the same batches as an uninterrupted run."""
+    from models.checkpoint import read_checkpoint
+
+    from crplace_cli.cache import SampleCache
+
+    cfg = dict(mining="grouped", batch_size=2, max_queries=6, depth_loss=False, neg_radius=10.0)
+    train(cache, tmp_path / "full", _cfg(epochs=2, **cfg))
+    train(cache, tmp_path / "part", _cfg(epochs=1, **cfg))
+    grouping = read_checkpoint(tmp_path / "part" / "last.pt")["extra"]["grouping"]
+    assert grouping["tokens"] == SampleCache(cache).tokens("database") and np.isfinite(np.asarray(grouping["desc"])).all()
+    train(cache, tmp_path / "part", _cfg(epochs=2, **cfg), resume=True)
+    a, b = _weights(tmp_path / "full" / "last.pt"), _weights(tmp_path / "part" / "last.pt")
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    train(cache, tmp_path / "random", _cfg(epochs=2, **{**cfg, "mining": "inbatch"}))  # same draws, random batches
+    c = _weights(tmp_path / "random" / "last.pt")
+    assert any(not torch.equal(a[k], c[k]) for k in a)
+    r = CliRunner().invoke(cli, ["train", str(cache), "-o", str(tmp_path / "cli"), "--preset", "tiny", "--mining", "grouped",
+                                 "--epochs", "1", "--batch-size", "2", "--max-queries", "2", "--no-depth-loss", "--json"])
+    assert r.exit_code == 0, r.output
 
 
 @pytest.mark.parametrize("model", ["autoplace", "vdisco"])
