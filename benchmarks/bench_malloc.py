@@ -1,0 +1,117 @@
+"""Where the demo's training memory beyond the model and one batch goes (issue 14 item 4): glibc
+keeping freed blocks. Peak memory and step time with glibc's default policy, with a fixed mmap
+threshold (every block of that size or more its own mapping, returned to the OS when freed; fixing
+it also stops glibc raising the threshold up to 32 MiB as large blocks are freed), and with
+malloc_trim after every step, side by side in one run.
+
+    .venv/bin/python benchmarks/bench_malloc.py --cache demo-work/cache [--steps 6 --rounds 2]
+    .venv/bin/python benchmarks/bench_malloc.py --cache demo-work/cache --modes default,trim,fixed --threshold 4194304
+
+Each setting runs in its own child process (a process's peak RSS is its own), alternating
+default, fixed, default, fixed, ... so that both see the same machine load. A child builds the
+small CRPlace model, keeps the decoded samples in memory and runs `--steps` training steps of the
+demo's shape (8 queries + 8 positives, forward + backward + SGD) and one encoding pass over 64
+database samples; it reports its peak RSS (getrusage) and the median step time. Printed: one row
+per child, then the medians per setting and each setting's ratios to the default.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+
+def child(cache_path: str, steps: int, mode: str, threads: int, threshold: int) -> dict:
+    import numpy as np
+    import torch
+
+    import models
+    from crplace_cli.cache import Needs, SampleCache, collate
+    from crplace_cli.demo import DemoConfig
+    from crplace_cli.train import TrainConfig, inbatch_triplet_loss, make_optimizer
+
+    import ctypes
+
+    libc = ctypes.CDLL(None)
+    applied = bool(libc.mallopt(-3, threshold)) if mode == "fixed" else mode == "trim"  # -3 = M_MMAP_THRESHOLD
+    trim = libc.malloc_trim if mode == "trim" else None
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    demo = DemoConfig()
+    cfg = TrainConfig(model=demo.model, preset=demo.preset, batch_size=demo.batch_size, lr=demo.lr)
+    cache = SampleCache(cache_path, keep_decoded=True)
+    model = models.build_model(cfg.model, preset=cfg.preset, image_size=tuple(cache.image_size), image_fit=cache.image_fit)
+    opt = make_optimizer(model, cfg)
+    needs = Needs.of(model, depth=False)
+    train_tok, db_tok = cache.tokens("train"), cache.tokens("database")
+    b = cfg.batch_size
+    times = []
+    for s in range(steps):
+        toks = [train_tok[(s * 2 * b + i) % len(train_tok)] for i in range(2 * b)]
+        batch = collate([cache.decode(t, needs) for t in toks])
+        xy = torch.as_tensor(np.asarray(cache.meta(toks)["xy"]), dtype=torch.float32)
+        t0 = time.perf_counter()
+        model.train()
+        out = model(batch)["descriptor"]
+        loss = inbatch_triplet_loss(out[:b], out[b:], xy[:b], xy[b:] + 100.0, cfg.negatives, cfg.margin, cfg.neg_radius)
+        opt.zero_grad(set_to_none=True)
+        (loss + 0.0 * out.sum()).backward()
+        opt.step()
+        del out, loss, batch
+        if trim is not None:
+            trim(0)
+        times.append(time.perf_counter() - t0)
+    model.eval()
+    with torch.inference_mode():
+        for s in range(0, 64, 16):
+            model(collate([cache.decode(t, needs) for t in db_tok[s:s + 16]]))
+    return {"mode": mode, "applied": applied, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "step_s": statistics.median(times[1:] or times)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--cache", required=True, help="a sample cache at the small preset's 64x192 (the demo's)")
+    ap.add_argument("--steps", type=int, default=6)
+    ap.add_argument("--rounds", type=int, default=2, help="default/fixed pairs")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--threshold", type=int, default=None, help="bytes for the fixed setting (default: 131072, glibc's initial value)")
+    ap.add_argument("--modes", default="default,fixed", help="comma-separated: default, fixed, trim (malloc_trim after each step)")
+    ap.add_argument("--child", choices=("default", "fixed", "trim"), help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    threshold = a.threshold or 128 * 1024  # glibc's initial threshold
+    if a.child:
+        print(json.dumps(child(a.cache, a.steps, a.child, a.threads, threshold)))
+        return 0
+    modes = a.modes.split(",")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    rows = []
+    for r in range(a.rounds):
+        for mode in modes:
+            out = subprocess.run([sys.executable, __file__, "--cache", a.cache, "--steps", str(a.steps), "--threads",
+                                  str(a.threads), "--threshold", str(threshold), "--child", mode], env=env, check=True, capture_output=True, text=True)
+            row = json.loads(out.stdout.strip().splitlines()[-1])
+            rows.append(row)
+            print(f"round {r + 1} {mode:7s}: peak {row['peak_mb']:.0f} MB, median step {row['step_s']:.2f} s"
+                  + ("" if mode == "default" or row["applied"] else "  (mallopt not applied)"), flush=True)
+    med = {m: {k: statistics.median(r[k] for r in rows if r["mode"] == m) for k in ("peak_mb", "step_s")} for m in modes}
+    print(f"fixed threshold: {threshold} bytes")
+    for m in modes:
+        print(f"{m:7s}: peak {med[m]['peak_mb']:.0f} MB, step {med[m]['step_s']:.2f} s (median of {a.rounds})")
+    for m in modes:
+        if m != "default" and "default" in med:
+            print(f"{m} / default: peak memory {med[m]['peak_mb'] / med['default']['peak_mb']:.2f}x, "
+                  f"step time {med[m]['step_s'] / med['default']['step_s']:.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
