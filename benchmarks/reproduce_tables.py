@@ -7,7 +7,7 @@
 What it measures: every variant of the network (`crplace`, `crplace-no-bamg`, `bamg-convfuser`,
 `bevfusion-cr`, `bevfusion-c`, `bevfusion-r`, `netvlad-front`) and CRPlace with the GeM and NetVLAD
 heads (`crplace-gem`, `crplace-netvlad`) is trained on the `demo` world's Boston-split training
-queries with one budget and one seed (`small` preset, in-batch mining unless told otherwise), its
+queries with one budget and one seed (`small` preset, the demo's grouped in-batch mining unless told otherwise), its
 best checkpoint encodes the database and the test queries, and the test queries are scored (Recall@1/5/10,
 max F1, AP; all queries and the rain / night / clear subsets). The two non-learned baselines of
 `benchmarks/synth_difficulty.py` are scored on the same split. The result is `docs/results.md`:
@@ -510,7 +510,7 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
     steps = -(-min(n_anchors, b.max_queries or n_anchors) // b.batch_size)
     L.append(f"Budget, the same for every variant: preset `{b.preset}`, {b.epochs} epochs × {steps} steps of "
              f"{b.batch_size} tuples (anchors: {counts['train']['n']} training queries{' + the database frames' if b.anchors == 'train+database' else ''}{'' if not b.max_queries else f', at most {b.max_queries} per epoch'}), "
-             f"`{b.mining}` mining ({'the paper' if b.mining == 'cached' else 'not the paper'}'s recipe; the paper mines "
+             f"`{b.mining}` mining{' (in-batch negatives, each batch filled with places that looked alike at the last validation)' if b.mining == 'grouped' else ''} ({'the paper' if b.mining == 'cached' else 'not the paper'}'s recipe; the paper mines "
              f"k = 10 hard negatives from cached descriptors), {b.optimizer.upper() if b.optimizer == 'sgd' else 'AdamW'} lr {b.lr}{f' with {b.warmup_steps} warm-up steps' if b.warmup_steps else ''}, augmentation {_augment_text(b.augment)}, depth loss {'on (weight 3)' if b.depth_loss else 'off'}, "
              f"anchors `{b.anchors}`{', positives from other scenes only' if b.cross_scene_positives else ''} "
              f"(the demo's budget, crplace_cli/demo.py), seed {b.seed}, device `{ctx['device']}`, "
@@ -630,7 +630,7 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated subset of {', '.join(VARIANTS)}")
     ap.add_argument("--epochs", type=int, default=Budget.epochs)
     ap.add_argument("--batch-size", type=int, default=Budget.batch_size)
-    ap.add_argument("--mining", choices=("inbatch", "cached"), default=Budget.mining)
+    ap.add_argument("--mining", choices=("grouped", "inbatch", "cached"), default=Budget.mining)
     ap.add_argument("--max-queries", type=int, default=Budget.max_queries, help="cap on training queries per epoch")
     ap.add_argument("--preset", default=Budget.preset)
     ap.add_argument("--seed", type=int, default=0)
