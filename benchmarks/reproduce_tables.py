@@ -7,7 +7,7 @@
 What it measures: every variant of the network (`crplace`, `crplace-no-bamg`, `bamg-convfuser`,
 `bevfusion-cr`, `bevfusion-c`, `bevfusion-r`, `netvlad-front`) and CRPlace with the GeM and NetVLAD
 heads (`crplace-gem`, `crplace-netvlad`) is trained on the `demo` world's Boston-split training
-queries with one budget and one seed (`small` preset, the demo's grouped in-batch mining unless told otherwise), its
+queries with one budget and one seed (`small` preset, in-batch mining unless told otherwise), its
 best checkpoint encodes the database and the test queries, and the test queries are scored (Recall@1/5/10,
 max F1, AP; all queries and the rain / night / clear subsets). The two non-learned baselines of
 `benchmarks/synth_difficulty.py` are scored on the same split. The result is `docs/results.md`:

@@ -21,11 +21,11 @@ class DemoConfig:
     synth_preset: str = "demo"
     model: str = "crplace"
     preset: str = "small"
-    # The CPU budget (a few minutes of training): in-batch mining over batches of look-alike
-    # places (mining="grouped": the last validation's database descriptors group each batch, so
-    # its negatives are hard, at no extra step cost; on the demo city's validation set it led
-    # random batches at the last epoch by 5.6 points of R@1 with two seeds, inside the noise of
-    # 71 queries), database frames as extra
+    # The CPU budget (a few minutes of training): in-batch mining over random batches (the
+    # grouped batches of `--mining grouped` led on crplace's validation curves by 1.5 points on
+    # average, inside the noise, but a full table with them, docs/results-grouped.md, had lower
+    # best validation R@1 for three of the fused models and bevfusion-cr's loss stayed near the
+    # k x margin plateau: not adopted), database frames as extra
     # anchors with positives from other runs, SGD lr 0.01, no depth loss, and augmentation
     # (photometric changes, blanked cameras, radar point dropout and jitter), which kept the
     # validation recall rising where the unaugmented model only fitted its anchors (docs/results.md).
@@ -34,7 +34,7 @@ class DemoConfig:
     # not learn.
     epochs: int = 4
     batch_size: int = 8
-    mining: str = "grouped"
+    mining: str = "inbatch"
     max_queries: int | None = 160
     lr: float = 0.01
     depth_loss: bool = False

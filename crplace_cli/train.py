@@ -514,7 +514,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         val, t_val = None, time.time()
         validating = (epoch + 1) % max(1, cfg.val_every) == 0 or epoch + 1 == cfg.epochs
         if is_main and validating:
-            val = validate(model, cache, device, cfg, workers, keep=seen_db)
+            val = validate(model, cache, device, cfg, workers, keep=seen_db if cfg.mining == "grouped" else None)
         t_val = time.time() - t_val
         if ws > 1:
             import torch.distributed as dist
