@@ -59,6 +59,43 @@ class Sampler:
         return peak, now
 
 
+def demo_model(cache):
+    """The demo's TrainConfig fields that a step uses, its small CRPlace model (seed 0), SGD, and
+    what the model reads from `cache`."""
+    import torch
+
+    import models
+    from crplace_cli.cache import Needs
+    from crplace_cli.demo import DemoConfig
+    from crplace_cli.train import TrainConfig, make_optimizer
+
+    demo = DemoConfig()
+    cfg = TrainConfig(model=demo.model, preset=demo.preset, batch_size=demo.batch_size, lr=demo.lr)
+    torch.manual_seed(0)
+    model = models.build_model(cfg.model, preset=cfg.preset, image_size=tuple(cache.image_size), image_fit=cache.image_fit)
+    return cfg, model, make_optimizer(model, cfg), Needs.of(model, depth=False)
+
+
+def demo_step(cfg, model, opt, cache, tokens, needs) -> None:
+    """One training step of the demo's shape on `tokens` (batch_size queries, then as many
+    positives): forward, in-batch triplet loss (every other sample a negative), backward, SGD."""
+    import numpy as np
+    import torch
+
+    from crplace_cli.cache import collate
+    from crplace_cli.train import inbatch_triplet_loss
+
+    b = cfg.batch_size
+    batch = collate([cache.decode(t, needs) for t in tokens])
+    xy = torch.as_tensor(np.asarray(cache.meta(tokens)["xy"]), dtype=torch.float32)
+    model.train()
+    out = model(batch)["descriptor"]
+    loss = inbatch_triplet_loss(out[:b], out[b:], xy[:b], xy[b:] + 100.0, cfg.negatives, cfg.margin, cfg.neg_radius)
+    opt.zero_grad(set_to_none=True)
+    (loss + 0.0 * out.sum()).backward()
+    opt.step()
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--cache", required=True, help="a sample cache at the small preset's 64x192 (the demo's)")
@@ -76,24 +113,18 @@ def main(argv=None) -> int:
     import numpy as np
     import torch
 
-    import models
-    from crplace_cli.cache import Needs, SampleCache, collate
+    from crplace_cli.cache import SampleCache, collate
     from crplace_cli.demo import DemoConfig
     from crplace_cli.demo import train_config as demo_train_config
-    from crplace_cli.train import TrainConfig, inbatch_triplet_loss, make_optimizer
 
     torch.set_num_threads(a.threads)
     phase("imports")
     demo = DemoConfig()
-    cfg = TrainConfig(model=demo.model, preset=demo.preset, batch_size=demo.batch_size, lr=demo.lr)
-    torch.manual_seed(0)
     cache = SampleCache(a.cache, keep_decoded=True)
-    model = models.build_model(cfg.model, preset=cfg.preset, image_size=tuple(cache.image_size), image_fit=cache.image_fit)
-    opt = make_optimizer(model, cfg)
+    cfg, model, opt, needs = demo_model(cache)
     params_mb = sum(p.numel() * p.element_size() for p in model.parameters()) / 2**20
     phase("model", f"{params_mb:.0f} MB of parameters")
 
-    needs = Needs.of(model, depth=False)
     tokens = [t for st in ("database", "train", "val") for t in cache.tokens(st)]
     held = 0
     for t in tokens:
@@ -102,16 +133,7 @@ def main(argv=None) -> int:
     phase("in-memory", f"{len(tokens)} samples, {held / 2**20:.0f} MB of arrays ({held / len(tokens) / 1024:.0f} KB each)")
 
     b = cfg.batch_size
-    train = cache.tokens("train")[: 2 * b]
-    batch = collate([cache.decode(t, needs) for t in train])
-    model.train()
-    out = model(batch)["descriptor"]
-    xy = torch.as_tensor(np.asarray(cache.meta(train)["xy"]), dtype=torch.float32)
-    loss = inbatch_triplet_loss(out[:b], out[b:], xy[:b], xy[b:] + 100.0, cfg.negatives, cfg.margin, cfg.neg_radius)
-    opt.zero_grad(set_to_none=True)
-    (loss + 0.0 * out.sum()).backward()
-    opt.step()
-    del out, loss
+    demo_step(cfg, model, opt, cache, cache.tokens("train")[: 2 * b], needs)
     opt.zero_grad(set_to_none=True)
     phase("step", f"{2 * b} samples, forward + backward + SGD step")
 
@@ -133,7 +155,7 @@ def main(argv=None) -> int:
 
     from crplace_cli.train import train
 
-    del model, opt, batch, index, cache
+    del model, opt, index, cache
     gc.collect()
     phase("released")
     full = dataclasses.replace(demo_train_config(demo), epochs=1, max_queries=demo.batch_size * a.steps)

@@ -30,42 +30,26 @@ sys.path.insert(0, ROOT)
 
 
 def child(cache_path: str, steps: int, mode: str, threads: int, threshold: int) -> dict:
-    import numpy as np
+    import ctypes
+
     import torch
 
-    import models
-    from crplace_cli.cache import Needs, SampleCache, collate
-    from crplace_cli.demo import DemoConfig
-    from crplace_cli.train import TrainConfig, inbatch_triplet_loss, make_optimizer
-
-    import ctypes
+    from bench_demo_memory import demo_model, demo_step  # this script's folder is on sys.path
+    from crplace_cli.cache import SampleCache, collate
 
     libc = ctypes.CDLL(None)
     applied = bool(libc.mallopt(-3, threshold)) if mode == "fixed" else mode == "trim"  # -3 = M_MMAP_THRESHOLD
     trim = libc.malloc_trim if mode == "trim" else None
     torch.set_num_threads(threads)
-    torch.manual_seed(0)
-    demo = DemoConfig()
-    cfg = TrainConfig(model=demo.model, preset=demo.preset, batch_size=demo.batch_size, lr=demo.lr)
     cache = SampleCache(cache_path, keep_decoded=True)
-    model = models.build_model(cfg.model, preset=cfg.preset, image_size=tuple(cache.image_size), image_fit=cache.image_fit)
-    opt = make_optimizer(model, cfg)
-    needs = Needs.of(model, depth=False)
+    cfg, model, opt, needs = demo_model(cache)
     train_tok, db_tok = cache.tokens("train"), cache.tokens("database")
     b = cfg.batch_size
     times = []
     for s in range(steps):
         toks = [train_tok[(s * 2 * b + i) % len(train_tok)] for i in range(2 * b)]
-        batch = collate([cache.decode(t, needs) for t in toks])
-        xy = torch.as_tensor(np.asarray(cache.meta(toks)["xy"]), dtype=torch.float32)
         t0 = time.perf_counter()
-        model.train()
-        out = model(batch)["descriptor"]
-        loss = inbatch_triplet_loss(out[:b], out[b:], xy[:b], xy[b:] + 100.0, cfg.negatives, cfg.margin, cfg.neg_radius)
-        opt.zero_grad(set_to_none=True)
-        (loss + 0.0 * out.sum()).backward()
-        opt.step()
-        del out, loss, batch
+        demo_step(cfg, model, opt, cache, toks, needs)
         if trim is not None:
             trim(0)
         times.append(time.perf_counter() - t0)

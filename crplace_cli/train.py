@@ -144,8 +144,7 @@ def group_batches(desc: np.ndarray, xy: np.ndarray, batch_size: int, min_dist: f
     a random seed row, then, nearest to it in descriptor space first, rows farther than `min_dist`
     metres from every row already in the group (rows of NaN descriptors last, in random order).
     In-batch mining then finds hard negatives without encoding anything more."""
-    n = len(desc)
-    known = ~np.isnan(desc).any(1) if n else np.zeros(0, bool)
+    known = ~np.isnan(desc).any(1)
     left = [int(i) for i in rng.permutation(np.flatnonzero(known))]
     out: list[int] = []
     while left:
@@ -519,12 +518,9 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         if ws > 1:
             import torch.distributed as dist
 
-            box = [val, seen_db if cfg.mining == "grouped" else None]  # every rank groups the same batches
+            box = [val, seen_db]  # every rank groups the same batches
             dist.broadcast_object_list(box, src=0)
-            val = box[0]
-            if box[1] is not None and box[1] is not seen_db:
-                seen_db.clear()
-                seen_db.update(box[1])
+            val, seen_db = box
         row = {"epoch": epoch + 1, "loss": loss_mean, "lr": opt.param_groups[0]["lr"], **(val or {}),
                "seconds": round(time.time() - t0, 2), "val_seconds": round(t_val, 2)}
         history.append(row)
