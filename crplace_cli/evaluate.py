@@ -206,7 +206,8 @@ def evaluate_files(map_path: str, queries_path: str, radius: float = 9.0, recall
     approx = is_approximate(iinfo.get("factory", ""))
     with _map_rows(map_path, approx or rerank is not None or report is not None) as f:
         # the report also wants metric distances and headings (yaw signatures of the matched rows)
-        extra = {} if report is None else {"query_xy": q.xy, "query_yaw": q.yaw_signatures,
+        # (the report shows the top-1 heading only: the other ranks' are not computed)
+        extra = {} if report is None else {"query_xy": q.xy, "query_yaw": q.yaw_signatures, "heading_ranks": 1,
                                            "map_yaw": _map_yaw(f, q.yaw_signatures, queries_path, map_path)}
         found = retrieve(index, m.xy, q.descriptors, _search_k(k, rerank, len(m)), params=iinfo["search"],
                          exact_rows=f["descriptors"] if approx else None, rerank=_reranker(rerank, map_path, q, f, k),

@@ -96,8 +96,12 @@ def relative_heading(sig_q: np.ndarray, sig_m: np.ndarray) -> np.ndarray:
 
 def retrieve(index, map_xy: np.ndarray, query_descriptors: np.ndarray, k: int, query_xy: np.ndarray | None = None,
              map_yaw: np.ndarray | None = None, query_yaw: np.ndarray | None = None, yaw_fn=None,
-             params: dict | None = None, exact_rows=None, rerank=None) -> Matches:
+             params: dict | None = None, exact_rows=None, rerank=None, heading_ranks: int | None = None) -> Matches:
     """Search `index` and attach metric distances (query poses known) and headings (signatures).
+
+    `heading_ranks`: headings of the first this many ranks only (the rest NaN); None: all k. A
+    heading is a phase correlation over the whole signature, so a report that shows only the top-1
+    heading of a k = 25 retrieval saves 24 of 25 of that work.
 
     `exact_rows`: the map's descriptors (array or h5py dataset) to replace approximate index
     distances with exact L2 (see `rerank_exact`). `rerank(dist, idx) -> (dist, idx)`: a query-time
@@ -125,7 +129,7 @@ def retrieve(index, map_xy: np.ndarray, query_descriptors: np.ndarray, k: int, q
             fn = yaw_fn or relative_heading
             qy = np.asarray(query_yaw)
             heading = np.full(idx.shape, np.nan)
-            for j in range(idx.shape[1]):
+            for j in range(idx.shape[1] if heading_ranks is None else min(heading_ranks, idx.shape[1])):
                 ok = valid[:, j]
                 if ok.any():
                     heading[ok, j] = np.asarray(fn(qy[ok], block[pos[ok, j]]), np.float64)

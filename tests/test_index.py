@@ -109,6 +109,9 @@ def test_retrieve_metric_distance_and_heading():
     np.testing.assert_allclose(res.metric[[0, 1, 3, 4]], want[[0, 1, 3, 4]])
     assert np.isnan(res.metric[2]).all()
     assert res.heading.shape == (5, 3)
+    top1 = retrieve(build_index(x), mxy, q, 3, map_yaw=myaw, query_yaw=np.roll(myaw[:5], 3, axis=-1), heading_ranks=1)
+    np.testing.assert_array_equal(top1.heading[:, 0], res.heading[:, 0])
+    assert np.isnan(top1.heading[:, 1:]).all()
 
 
 @pytest.mark.parametrize("shift", [0, 1, 5, 12, 17, 23])
