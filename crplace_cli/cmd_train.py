@@ -77,7 +77,7 @@ def register_train(group) -> None:
                        "photometric=P (brightness/contrast/fog/blur/noise, probability per sample), camera_dropout=P (blank the "
                        "cameras of fusion models), radar_dropout=F (fraction of radar points), radar_jitter=M (metres).")
     @click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda"]))
-    @click.option("--no-amp", is_flag=True, help="Disable mixed precision on CUDA.")
+    @click.option("--no-amp", is_flag=True, help="Train and validate in fp32: no bf16 mixed precision (on by default on CUDA and on CPUs with native bf16, AMX or AVX512-BF16, where a step of the demo runs ~2x faster; fp32 on other CPUs either way).")
     @click.option("--workers", default=0, show_default=True, type=click.IntRange(0), help="torch intra-op threads (0: torch default).")
     @click.option("--loader-workers", default=None, type=click.IntRange(0),
                   help="Processes that read and decode samples ahead of the model (not --workers); 0 = in this process. Only what the model uses is read (no JPEGs for bevfusion-r, no radar for bevfusion-c). [default: on CUDA one per two CPU cores, at most 8; on CPU 0]")
@@ -157,7 +157,7 @@ def print_baseline_comparison(ev: dict, baseline: dict, model: str) -> None:
 def register_demo(group) -> None:
     @command(group, "demo", help="Run the whole pipeline on the synthetic demo city on the CPU; it prints the time of each step.\n\n"
              "Generates the `demo` city (crplace synth), preprocesses it, trains the small CRPlace model "
-             "(a CPU budget: in-batch mining, database anchors, lr 0.01, no depth loss, photometric / camera-dropout / radar augmentation; `crplace train` defaults to the paper recipe), builds the map database from the database set, encodes the "
+             "(a CPU budget: in-batch mining, database anchors, lr 0.01, no depth loss, photometric / camera-dropout / radar augmentation, validation after every second epoch; bf16 on CPUs with native bf16 as in `crplace train`; `crplace train` defaults to the paper recipe), builds the map database from the database set, encodes the "
              "test queries, prints a few query results, the evaluation table with clear, rain and night rows and the "
              "trained model's R@1 beside a non-learned camera baseline on the same queries. "
              "Leaves DIR/map.h5, DIR/queries.h5, DIR/run/best.pt (and run/curves.png), DIR/eval.json (the `crplace eval --json` "

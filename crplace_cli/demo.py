@@ -45,6 +45,10 @@ class DemoConfig:
     augment: dict = field(default_factory=lambda: {"photometric": 0.5, "camera_dropout": 0.2,
                                                    "radar_dropout": 0.1, "radar_jitter": 0.1})
     in_memory: bool = True         # decoded samples stay in memory (the demo cache is ~250 MB decoded)
+    # Validation re-encodes the 495-frame database (~20 s of a ~55 s epoch on a 2-core Xeon):
+    # the demo validates after epochs 2 and 4 only (best.pt is the better of the two). The tables
+    # (benchmarks/reproduce_tables.py) validate every epoch for their learning curves.
+    val_every: int = 2
     workers: int = 2
     device: str = "auto"
     show_queries: int = 5
@@ -134,7 +138,8 @@ def train_config(cfg: DemoConfig):
                        batch_size=cfg.batch_size, mining=cfg.mining, max_queries=cfg.max_queries, seed=cfg.seed,
                        device=cfg.device, lr=cfg.lr, depth_loss=cfg.depth_loss, anchors=cfg.anchors,
                        cross_scene_positives=cfg.cross_scene_positives, optimizer=cfg.optimizer,
-                       warmup_steps=cfg.warmup_steps, augment=dict(cfg.augment), in_memory=cfg.in_memory)
+                       warmup_steps=cfg.warmup_steps, augment=dict(cfg.augment), in_memory=cfg.in_memory,
+                       val_every=cfg.val_every)
 
 
 def peak_rss_mb() -> dict:

@@ -69,7 +69,7 @@ class TrainConfig:
     depth_loss: bool = True        # use LiDAR depth supervision when the cache has it
     seed: int = 0
     device: str = "auto"
-    amp: bool = True               # mixed precision (CUDA only)
+    amp: bool = True               # bf16 mixed precision on CUDA and on CPUs with native bf16 (_autocast)
     eval_batch_size: int = 16
     optimizer: str = "sgd"         # "sgd" (paper) | "adamw"
     warmup_steps: int = 0          # linear lr warm-up over the first optimiser steps
@@ -314,13 +314,27 @@ def _warmup(opt, step: int, warmup_steps: int):
             g["lr"] = lr
 
 
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bf16 matrix products in hardware (AMX tiles or AVX512-BF16:
+    Intel Xeon since Cooper Lake / Sapphire Rapids, AMD Zen 4), where oneDNN runs bf16
+    convolutions faster than fp32; elsewhere bf16 is emulated and slower."""
+    import torch
+
+    probes = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
+    return any(bool(getattr(torch.cpu, p, lambda: False)()) for p in probes)
+
+
 def _autocast(device, amp: bool):
+    """bf16 mixed precision: on CUDA, and on CPUs with native bf16 (a training step of the demo
+    ~2x faster on a 2-core Xeon with AMX, benchmarks/bench_amp.py); fp32 elsewhere."""
     import contextlib
 
     import torch
 
     if amp and device.type == "cuda":
         return torch.autocast("cuda", dtype=torch.bfloat16)
+    if amp and device.type == "cpu" and cpu_has_native_bf16():
+        return torch.autocast("cpu", dtype=torch.bfloat16)
     return contextlib.nullcontext()
 
 

@@ -297,3 +297,28 @@ def test_database_anchors_and_cross_scene_positives(cache):
 def test_cli_missing_cache_is_exit_1_like_the_other_commands(tmp_path):
     r = CliRunner().invoke(cli, ["train", str(tmp_path / "nowhere"), "-o", str(tmp_path / "r")])
     assert r.exit_code == 1 and "no such cache directory" in r.output
+
+
+def test_cpu_bf16_autocast_only_where_the_cpu_has_native_bf16(monkeypatch):
+    """_autocast turns bf16 on for the CPU only with amp and native bf16; a conv then runs in bf16."""
+    from crplace_cli import train as T
+
+    conv, x, cpu = torch.nn.Conv2d(3, 4, 3), torch.randn(1, 3, 8, 8), torch.device("cpu")
+    for native, amp, want in ((True, True, torch.bfloat16), (True, False, torch.float32), (False, True, torch.float32)):
+        monkeypatch.setattr(T, "cpu_has_native_bf16", lambda: native)
+        with T._autocast(cpu, amp):
+            assert conv(x).dtype == want, (native, amp)
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_train_in_bf16_on_cpu_with_native_bf16(cache, tmp_path, monkeypatch, native):
+    """With native bf16 (faked) a training epoch runs in bf16: its loss differs from --no-amp's,
+    stays finite; without native bf16 amp changes nothing."""
+    from crplace_cli import train as T
+
+    monkeypatch.setattr(T, "cpu_has_native_bf16", lambda: native)
+    runs = {amp: train(cache, tmp_path / f"amp{amp}", _cfg(epochs=1, depth_loss=False, amp=amp, device="cpu"))
+            for amp in (True, False)}
+    loss = {amp: r["history"][0]["loss"] for amp, r in runs.items()}
+    assert all(np.isfinite(v) for v in loss.values())
+    assert (loss[True] != loss[False]) == native, loss
