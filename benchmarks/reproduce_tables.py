@@ -131,6 +131,24 @@ class Budget:
     device: str = "auto"
 
 
+def cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo (runs on different CPUs train differently)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), platform.processor() or "CPU")
+    except OSError:
+        return platform.processor() or "CPU"
+
+
+def precision(device) -> str:
+    """What `crplace train`'s default amp gives on `device` (crplace_cli/train.py _autocast)."""
+    from crplace_cli.train import cpu_has_native_bf16
+
+    if device.type == "cuda" or (device.type == "cpu" and cpu_has_native_bf16()):
+        return "bf16 mixed precision, torch.autocast" + ("; the CPU has native bf16" if device.type == "cpu" else "")
+    return "fp32"
+
+
 def log(msg: str) -> None:
     print(msg, flush=True)
 
@@ -513,7 +531,7 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
              f"`{b.mining}` mining{' (in-batch negatives, each batch filled with places that looked alike at the last validation)' if b.mining == 'grouped' else ''} ({'the paper' if b.mining == 'cached' else 'not the paper'}'s recipe; the paper mines "
              f"k = 10 hard negatives from cached descriptors), {b.optimizer.upper() if b.optimizer == 'sgd' else 'AdamW'} lr {b.lr}{f' with {b.warmup_steps} warm-up steps' if b.warmup_steps else ''}, augmentation {_augment_text(b.augment)}, depth loss {'on (weight 3)' if b.depth_loss else 'off'}, "
              f"anchors `{b.anchors}`{', positives from other scenes only' if b.cross_scene_positives else ''} "
-             f"(the demo's budget, crplace_cli/demo.py), seed {b.seed}, device `{ctx['device']}`, "
+             f"(the demo's budget, crplace_cli/demo.py), seed {b.seed}, device `{ctx['device']}` ({ctx.get('precision', 'fp32')}), "
              f"torch threads {ctx['threads']}. The best epoch by validation R@1 is the one evaluated.\n")
     L.append("Metrics (DESIGN §8): a retrieval is correct when the database frame lies within 9 m; R@N in %, "
              "max F1 and AP from the top-1 PR curve. Paper: nuScenes Boston test set (3696 queries); ours: "
@@ -706,8 +724,8 @@ def main(argv=None) -> int:
     ctx = {"budget": budget, "counts": counts, "smoke": " ".join(smoke), "missing": missing,
            "command": ".venv/bin/python benchmarks/reproduce_tables.py " + shlex.join(sys.argv[1:] if argv is None else argv),
            "commit": commit, "when": time.strftime("%Y-%m-%d %H:%M %Z"),
-           "machine": f"{platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}",
-           "device": str(resolve_device(args.device)), "threads": torch.get_num_threads(), "prep_seconds": prep,
+           "machine": f"{cpu_model()}, {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}",
+           "device": str(resolve_device(args.device)), "precision": precision(resolve_device(args.device)), "threads": torch.get_num_threads(), "prep_seconds": prep,
            "baseline_seconds": t_bl, "invocation_seconds": time.time() - t_start, "load": (load0, os.getloadavg()[0]),
            "tables_dir": str(tables), "jobs": args.jobs}
     text = render(results, baselines, goals, ctx)
