@@ -61,6 +61,9 @@ def rerank_exact(map_descriptors, query_descriptors: np.ndarray, dist: np.ndarra
     return np.take_along_axis(exact, order, 1), np.take_along_axis(idx, order, 1)
 
 
+HEADING_BLOCK = 32  # queries per relative_heading call in retrieve (bounds its memory)
+
+
 def relative_heading(sig_q: np.ndarray, sig_m: np.ndarray) -> np.ndarray:
     """Heading of the query relative to the matched sample (degrees, in [-180, 180)).
 
@@ -130,9 +133,11 @@ def retrieve(index, map_xy: np.ndarray, query_descriptors: np.ndarray, k: int, q
             qy = np.asarray(query_yaw)
             heading = np.full(idx.shape, np.nan)
             for j in range(idx.shape[1] if heading_ranks is None else min(heading_ranks, idx.shape[1])):
-                ok = valid[:, j]
-                if ok.any():
-                    heading[ok, j] = np.asarray(fn(qy[ok], block[pos[ok, j]]), np.float64)
+                rows = np.flatnonzero(valid[:, j])
+                # in blocks of queries: a block's spectra are complex128 [rows, C x rings, S]
+                # (285 demo queries of 768 x 60 would be ~0.2 GB per array, ~1 GB at the peak)
+                for r in np.array_split(rows, -(-len(rows) // HEADING_BLOCK)) if len(rows) else ():
+                    heading[r, j] = np.asarray(fn(qy[r], block[pos[r, j]]), np.float64)
     return Matches(indices=idx, distances=dist, metric=metric, heading=heading)
 
 

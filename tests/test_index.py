@@ -95,7 +95,7 @@ def test_index_stored_in_file_and_rebuilt_when_stale(tmp_path):
         assert f["index"].attrs["factory"] == "Flat" and "bytes" not in f["index"]
 
 
-def test_retrieve_metric_distance_and_heading():
+def test_retrieve_metric_distance_and_heading(monkeypatch):
     x, q = _data(n=50, q=5)
     mxy = np.c_[np.arange(50.0), np.zeros(50)]
     qxy = np.array([[0.0, 3.0], [1.0, 0.0], [np.nan, np.nan], [4.0, 4.0], [5.0, 0.0]])
@@ -109,6 +109,11 @@ def test_retrieve_metric_distance_and_heading():
     np.testing.assert_allclose(res.metric[[0, 1, 3, 4]], want[[0, 1, 3, 4]])
     assert np.isnan(res.metric[2]).all()
     assert res.heading.shape == (5, 3)
+    import db.retrieval as R
+
+    monkeypatch.setattr(R, "HEADING_BLOCK", 2)  # blocks of 2, 2 and 1 queries: the same headings
+    blocks = retrieve(build_index(x), mxy, q, 3, query_xy=qxy, map_yaw=myaw, query_yaw=np.roll(myaw[:5], 3, axis=-1))
+    np.testing.assert_array_equal(blocks.heading, res.heading)
     top1 = retrieve(build_index(x), mxy, q, 3, map_yaw=myaw, query_yaw=np.roll(myaw[:5], 3, axis=-1), heading_ranks=1)
     np.testing.assert_array_equal(top1.heading[:, 0], res.heading[:, 0])
     assert np.isnan(top1.heading[:, 1:]).all()
