@@ -132,13 +132,17 @@ def main(argv=None) -> int:
         held += sum(v.nbytes for v in d.values() if isinstance(v, np.ndarray))
     phase("in-memory", f"{len(tokens)} samples, {held / 2**20:.0f} MB of arrays ({held / len(tokens) / 1024:.0f} KB each)")
 
+    from crplace_cli.train import _autocast, cpu_has_native_bf16
+
     b = cfg.batch_size
-    demo_step(cfg, model, opt, cache, cache.tokens("train")[: 2 * b], needs)
+    with _autocast(torch.device("cpu"), cfg.amp):  # as train() does: bf16 where the CPU has it
+        demo_step(cfg, model, opt, cache, cache.tokens("train")[: 2 * b], needs)
     opt.zero_grad(set_to_none=True)
-    phase("step", f"{2 * b} samples, forward + backward + SGD step")
+    bf16 = cfg.amp and cpu_has_native_bf16()
+    phase("step", f"{2 * b} samples, forward + backward + SGD step, {'bf16 autocast' if bf16 else 'fp32'}")
 
     model.eval()
-    with torch.inference_mode():
+    with torch.inference_mode(), _autocast(torch.device("cpu"), cfg.amp):
         model(collate([cache.decode(t, needs) for t in cache.tokens("val")[:16]]))
     phase("validation", "16 samples, no graph")
 
