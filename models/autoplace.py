@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .bev_pool import flat_cell_index
+from .descriptor import full_precision
 from .errors import ModelError
 from .grid import BEVGrid
 
@@ -140,12 +141,13 @@ class AutoPlace(nn.Module):
         b = batch.batch_size
         current = self.encoder(radar_image(batch.radar_points, batch.radar_batch, b, self.cfg))  # [B, C, s, s]
         if self.lstm is None:
-            return F.normalize(current.flatten(1), dim=1)
+            return F.normalize(current.flatten(1).float(), dim=1)
         past = self.past_images(batch)
         if past is None:  # no history: a scene's first frame, every step is the current frame
             seq = current[:, None].expand(b, self.steps, *current.shape[1:])
         else:
             seq = torch.cat([self.encoder(past.flatten(0, 1)).view(b, self.steps - 1, *current.shape[1:]),
                              current[:, None]], dim=1)
-        out, _ = self.lstm(F.normalize(seq, dim=2).flatten(2))
-        return F.normalize(out[:, -1], dim=1)
+        with full_precision(seq):  # the LSTM's state and the descriptor in fp32 under mixed precision
+            out, _ = self.lstm(F.normalize(seq.float(), dim=2).flatten(2))
+            return F.normalize(out[:, -1], dim=1)

@@ -30,6 +30,14 @@ from torch import nn
 from .errors import ModelError
 
 
+def full_precision(x: torch.Tensor):
+    """Context with autocast off, for the descriptor stage (heads, AutoPlace's LSTM), run on
+    `x.float()`: under bf16 mixed precision the features before it may be bf16, but a descriptor
+    rounded to bf16's 8-bit mantissa loses the small differences retrieval ranks by (a trained
+    AutoPlace validated at R@1 .394 in fp32 and .183 with its LSTM in bf16)."""
+    return torch.autocast(x.device.type, enabled=False)
+
+
 def polar_sampling_grid(rings: int, sectors: int) -> torch.Tensor:
     """[1, rings, sectors, 2] grid_sample coordinates of the polar samples on a [NX, NY] map.
 

@@ -27,7 +27,7 @@ from .bamg import BAMG
 from .batch import Batch
 from .bsf import BSF
 from .config import ModelConfig
-from .descriptor import NetVLADHead, build_head
+from .descriptor import NetVLADHead, build_head, full_precision
 from .fusers import ConvFuser
 from .radar import RadarStream
 
@@ -70,7 +70,9 @@ class FrontCameraNetVLAD(nn.Module):
         self.image_norm = ImageNorm(cfg.image_norm)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.head(self.backbone(self.image_norm(images[:, 0]))[-1], with_signature=False)[0]
+        feats = self.backbone(self.image_norm(images[:, 0]))[-1]
+        with full_precision(feats):
+            return self.head(feats.float(), with_signature=False)[0]
 
 
 class CRPlaceNet(nn.Module):
@@ -152,5 +154,6 @@ class CRPlaceNet(nn.Module):
         bev = self.fuse(cam, radar, mask)
         if self.bev_encoder is not None:
             bev = self.bev_encoder(bev)
-        descriptor, signature = self.head(bev)
+        with full_precision(bev):
+            descriptor, signature = self.head(bev.float())
         return {"descriptor": descriptor, "yaw_signature": signature, "depth": depth, "mask": mask, "bev": bev}

@@ -98,3 +98,21 @@ def test_paper_preset_forward_once():
     assert out["bev"].shape == (1, 80, 128, 128) and out["mask"].shape == (1, 1, 128, 128)
     assert out["depth"].shape == (6, 118, 32, 88)
     assert torch.isfinite(out["descriptor"]).all()
+
+
+@pytest.mark.parametrize("variant", ["crplace", "netvlad-front", "autoplace"])
+def test_descriptor_stage_runs_in_fp32_under_bf16_autocast(variant):
+    """Mixed precision (crplace_cli/train.py _autocast) leaves the descriptor stage in fp32: the
+    descriptor is float32, and for CRPlace it equals the head applied in fp32 to the (bf16-made)
+    BEV; a bf16 head would round it to an 8-bit mantissa."""
+    torch.manual_seed(0)
+    cfg = models.config_for("autoplace", "tiny") if variant == "autoplace" else TINY
+    net = models.build_model(variant, cfg).eval()
+    b = models.example_batch(net.config, batch_size=2, seed=0)
+    with torch.no_grad():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = net(b)
+        assert out["descriptor"].dtype == torch.float32
+        if variant == "crplace":
+            assert out["bev"].dtype == torch.bfloat16  # the BEV stages did run in bf16
+            torch.testing.assert_close(out["descriptor"], net.head(out["bev"].float())[0], rtol=0, atol=0)
