@@ -28,7 +28,7 @@ class DemoConfig:
     # k x margin plateau: not adopted), database frames as extra
     # anchors with positives from other runs, SGD lr 0.01, no depth loss, and augmentation
     # (photometric changes, blanked cameras, radar point dropout and jitter), which kept the
-    # validation recall rising where the unaugmented model only fitted its anchors (docs/results.md).
+    # validation recall rising where the unaugmented model only fitted its anchors (docs/results-fp32.md).
     # The paper's recipe is `crplace train` without options (cached mining, lr 0.001, depth loss
     # weight 3, no augmentation); at this budget the depth loss dominates and the descriptor does
     # not learn.
