@@ -50,8 +50,7 @@ class DemoConfig:
     # best.pt is the last epoch. Its 4-epoch budget was chosen on the validation curves of the
     # tables (benchmarks/reproduce_tables.py, which validate every epoch); in the demo runs of
     # the closing notes the last epoch had the best val R@1 but once (epoch 2 of a grouped-mining
-    # trial). Validating after epoch 2 as well cost 36 s of the demo's 560 s on the EPYC.
-    # None: validate after the last epoch only; N: every N epochs and after the last.
+    # trial). None: validate after the last epoch only; N: every N epochs and after the last.
     val_every: int | None = None
     workers: int = 2
     device: str = "auto"

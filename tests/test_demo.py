@@ -63,6 +63,7 @@ def test_baseline_comparison_table_shows_both_rows(capsys):
     assert "crplace (trained)" in out and "thumbnail" in out
     assert "50.0" in out and "75.0" in out and "25.0" in out and "40.0" in out and "12.5" in out
 
+
 def test_demo_validates_after_its_last_epoch_only():
     from crplace_cli.demo import train_config
 
