@@ -13,7 +13,7 @@ from .guards import CACHE_FILES, DATA_FOLDERS, check_outputs
 PREPROCESS_EPILOG = """\b
 Examples:
   crplace preprocess /data/nuscenes --version v1.0-trainval --version v1.0-test -o cache
-  crplace preprocess city --version v1.0-mini -o cache --workers 2 --skip-bad --json
+  crplace preprocess city -o cache --workers 2 --skip-bad --json   # city's only version folder
   crplace preprocess /data/nuscenes --version v1.0-trainval -o cache-sg --location singapore-onenorth
 
 \b
@@ -26,6 +26,19 @@ Examples:
   crplace info cache             # a sample cache made by preprocess
   crplace info map.h5 --json     # a descriptor file made by build-db
 """
+
+
+def default_version(dataroot: str) -> tuple[str]:
+    """The dataroot's one version folder (with scene.json), for a preprocess without --version."""
+    from .dataroot import versions_of
+
+    if not os.path.isdir(dataroot):
+        raise CRPlaceError(f"{dataroot}: dataset folder not found")
+    found = versions_of(dataroot, None)
+    if len(found) > 1:
+        raise CRPlaceError(f"{dataroot}: {len(found)} version folders ({', '.join(found)}); "
+                           f"name them with --version, trainval first")
+    return tuple(found)
 
 
 def _image_size(ctx, param, value):
@@ -44,8 +57,9 @@ def register(group) -> None:
     @command(group, "preprocess", help="Make the Boston split and the sample cache from a nuScenes-format dataset.",
              epilog=PREPROCESS_EPILOG)
     @click.argument("dataroot", type=click.Path(file_okay=False))
-    @click.option("--version", "versions", multiple=True, required=True, metavar="V",
-                  help="Dataset version folder (repeatable: trainval first, then test).")
+    @click.option("--version", "versions", multiple=True, metavar="V",
+                  help="Dataset version folder (repeatable: trainval first, then test). Default: the "
+                       "dataroot's only version folder (an error names them when there are several).")
     @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Cache directory to write.")
     @click.option("--sweeps", default=6, show_default=True, type=click.IntRange(1, 50), help="Radar sweeps per radar.")
     @click.option("--image-size", default="256x704", show_default=True, callback=_image_size, help="Model input HxW.")
@@ -62,6 +76,7 @@ def register(group) -> None:
         from .preprocess import PreprocessConfig, preprocess
         from .split import SplitParams
 
+        versions = versions or default_version(dataroot)
         check_outputs([os.path.join(out_dir, n) for n in CACHE_FILES],
                       [os.path.join(dataroot, d) for d in (*versions, *DATA_FOLDERS)])
         check_writable(os.path.join(out_dir, "samples.h5"), "cache")

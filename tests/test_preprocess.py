@@ -281,6 +281,24 @@ def test_two_versions_and_location(dataset, tmp_path):
     assert res["processed"] == 6
 
 
+def test_version_defaults_to_the_only_version_folder(dataset, cache, tmp_path):
+    src, _ = cache
+    out = tmp_path / "c"
+    r = CliRunner().invoke(cli, ["preprocess", str(dataset.root), "-o", str(out), "--sweeps", str(SWEEPS),
+                                 "--image-size", "x".join(map(str, HW))])
+    assert r.exit_code == 0, r.output
+    assert SampleCache(out).split == SampleCache(src).split
+    # two version folders: which goes first is the user's call, so a one-line error names both
+    root = tmp_path / "two"
+    shutil.copytree(dataset.root, root)
+    shutil.copytree(root / "v1.0-mini", root / "v1.0-trainval")
+    r = CliRunner().invoke(cli, ["preprocess", str(root), "-o", str(tmp_path / "c2")])
+    assert r.exit_code == 1
+    assert r.stderr.strip() == f"crplace: error: {root}: 2 version folders (v1.0-mini, v1.0-trainval); " \
+                               "name them with --version, trainval first"
+    assert not (tmp_path / "c2").exists()
+
+
 def test_info_command(cache, tmp_path):
     out, _ = cache
     r = CliRunner().invoke(cli, ["info", str(out), "--json"])
