@@ -22,7 +22,8 @@ from torch import nn
 from .errors import ModelError
 
 # Output channels at strides 8 / 16 / 32.
-CHANNELS = {"resnet18": (128, 256, 512), "resnet50": (512, 1024, 2048), "swin_t": (192, 384, 768)}
+CHANNELS = {"resnet10": (128, 256, 512), "resnet18": (128, 256, 512), "resnet50": (512, 1024, 2048),
+            "swin_t": (192, 384, 768)}
 # torchvision's ImageNet weights for `backbone_weights="imagenet"` (torchvision.models.get_weight names).
 IMAGENET_WEIGHTS = {"resnet18": "ResNet18_Weights.IMAGENET1K_V1", "resnet50": "ResNet50_Weights.IMAGENET1K_V1",
                     "swin_t": "Swin_T_Weights.IMAGENET1K_V1"}
@@ -30,12 +31,22 @@ IMAGENET_WEIGHTS = {"resnet18": "ResNet18_Weights.IMAGENET1K_V1", "resnet50": "R
 _IGNORED_PREFIXES = ("fc.", "head.")
 
 
+def _resnet(name: str) -> nn.Module:
+    """torchvision's ResNet `name`; resnet10 is ResNet-18 with one BasicBlock per stage instead of
+    two (torchvision's ResNet class, no published weights): ~half the stride-4..32 cost."""
+    if name == "resnet10":
+        from torchvision.models.resnet import BasicBlock, ResNet
+
+        return ResNet(BasicBlock, [1, 1, 1, 1])
+    return getattr(torchvision.models, name)(weights=None)
+
+
 class ResNetBackbone(nn.Module):
     """torchvision ResNet without its classifier; returns layer2, layer3, layer4 outputs."""
 
     def __init__(self, name: str):
         super().__init__()
-        net = getattr(torchvision.models, name)(weights=None)
+        net = _resnet(name)
         for key in ("conv1", "bn1", "relu", "maxpool", "layer1", "layer2", "layer3", "layer4"):
             setattr(self, key, getattr(net, key))
         self.out_channels = CHANNELS[name]
@@ -104,6 +115,9 @@ def build_backbone(name: str, weights: str | None = None) -> nn.Module:
 
 def imagenet_weights_path(name: str) -> tuple[str, str]:
     """(cache file, URL) of torchvision's ImageNet weights for backbone `name`."""
+    if name not in IMAGENET_WEIGHTS:
+        raise ModelError(f"torchvision publishes no ImageNet weights for {name}; train it from scratch or "
+                         f"name a state-dict file in backbone_weights")
     url = torchvision.models.get_weight(IMAGENET_WEIGHTS[name]).url
     return os.path.join(torch.hub.get_dir(), "checkpoints", os.path.basename(url)), url
 

@@ -16,7 +16,7 @@ from .grid import BEVGrid
 VARIANTS = ("crplace", "crplace-no-bamg", "bamg-convfuser", "bevfusion-cr", "bevfusion-c", "bevfusion-r", "netvlad-front",
             "autoplace", "vdisco")
 AGGREGATORS = ("dft", "gem", "netvlad")
-BACKBONES = ("swin_t", "resnet18", "resnet50")
+BACKBONES = ("swin_t", "resnet10", "resnet18", "resnet50")
 
 
 @dataclass

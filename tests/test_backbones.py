@@ -68,3 +68,19 @@ def test_a_path_still_works(tmp_path):
     torch.save(ref.state_dict(), p)
     net = build_backbone("resnet18", str(p))
     assert torch.equal(net.layer4[1].conv2.weight, ref.layer4[1].conv2.weight)
+
+
+def test_resnet10_is_resnet18_with_one_block_per_stage(tmp_path):
+    ten, eighteen = build_backbone("resnet10"), build_backbone("resnet18")
+    assert [n for n, _ in ten.blocks()] == ["layer1.0", "layer2.0", "layer3.0", "layer4.0"]
+    assert set(ten.state_dict()) < set(eighteen.state_dict())  # the same names, the second blocks gone
+    x = torch.randn(1, 3, 64, 192)
+    assert [t.shape for t in ten(x)] == [t.shape for t in eighteen(x)]
+    with pytest.raises(ModelError, match="no ImageNet weights for resnet10"):
+        build_backbone("resnet10", "imagenet")
+    # weights a user trained still load by path
+    p = tmp_path / "r10.pth"
+    torch.save(ten.state_dict(), p)
+    again = build_backbone("resnet10", str(p))
+    for k, v in ten.state_dict().items():
+        assert torch.equal(v, again.state_dict()[k]), k

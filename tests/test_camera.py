@@ -146,6 +146,7 @@ def test_stream_geometry_is_frustum_to_lidar_and_splat_hits_that_cell():
 
 
 @pytest.mark.parametrize("backbone,image_size,cameras", [("resnet18", None, CAMERAS[:3]),
+                                                         ("resnet10", None, CAMERAS[:2]),
                                                          ("swin_t", (32, 96), CAMERAS[:2])])
 def test_forward_backward_shapes(backbone, image_size, cameras):
     torch.manual_seed(0)
