@@ -59,6 +59,7 @@ class ModelConfig:
     polar_supersample: int = 1              # polar samples per sector/ring side, averaged
     dft_channels: int = 1                   # polar maps made by the head's conv (1: the paper's)
     dft_axes: str = "2d"                    # 2d (paper: FFT over rings and sectors) | sector (per ring)
+    dft_phase: str = "none"                 # none (paper: |F|) | relative (+ each map's phase relative to their mean)
     gem_p: float = 3.0
     netvlad_clusters: int = 64
     # --- AutoPlace (variant autoplace, models/autoplace.py) ---

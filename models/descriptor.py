@@ -79,12 +79,30 @@ def centre_crop(x: torch.Tensor, size: int) -> torch.Tensor:
     return x[..., top:top + size, left:left + size]
 
 
-def dft_magnitude(pm: torch.Tensor, axes: str) -> torch.Tensor:
-    """|DFT| of polar maps [..., rings, S] as the DFT head takes it: "2d" the 2-D magnitude with
-    the zero frequency centred, "sector" per ring the magnitude over the sectors (all S)."""
+def dft_spectrum(pm: torch.Tensor, axes: str) -> torch.Tensor:
+    """Complex DFT of polar maps [..., rings, S] as the DFT head takes it: "2d" the 2-D DFT with
+    the zero frequency centred, "sector" per ring the DFT over the sectors (all S)."""
     if axes == "2d":
-        return torch.fft.fftshift(torch.fft.fft2(pm, norm="ortho").abs(), dim=(-2, -1))
-    return torch.fft.fft(pm, dim=-1, norm="ortho").abs()
+        return torch.fft.fftshift(torch.fft.fft2(pm, norm="ortho"), dim=(-2, -1))
+    return torch.fft.fft(pm, dim=-1, norm="ortho")
+
+
+def dft_magnitude(pm: torch.Tensor, axes: str) -> torch.Tensor:
+    """|DFT| of polar maps (`dft_spectrum`): the paper's rotation-invariant descriptor."""
+    return dft_spectrum(pm, axes).abs()
+
+
+def relative_phase(spec: torch.Tensor) -> torch.Tensor:
+    """Spectra [B, n, ...] of n maps -> F_i * conj(F_ref) / |F_ref| as (real, imag) [B, 2n, ...],
+    F_ref the n spectra's mean. A rotation (circular sector shift by k) multiplies every F_i and
+    F_ref by the same phase factor exp(-2 pi i v k / S), which cancels here: still exactly
+    rotation invariant. |result| = |F_i|, so it holds the magnitude descriptor and in addition
+    each map's phase relative to the others, i.e. how the maps' structures lie relative to each
+    other, which |F_i| alone discards. The denominator is regularised where F_ref is ~0."""
+    ref = spec.mean(1, keepdim=True)
+    scale = ref.abs().square().mean(dim=tuple(range(2, ref.dim())), keepdim=True)
+    rel = spec * ref.conj() / torch.sqrt(ref.abs().square() + 1e-4 * scale + 1e-12)
+    return torch.cat([rel.real, rel.imag], 1)
 
 
 POLAR_NORMS = ("none", "center")
@@ -106,6 +124,7 @@ def normalise_polar_map(pm: torch.Tensor, mode: str) -> torch.Tensor:
 
 
 DFT_AXES = ("2d", "sector")
+DFT_PHASES = ("none", "relative")
 
 
 class DFTHead(nn.Module):
@@ -124,8 +143,11 @@ class DFTHead(nn.Module):
       the magnitudes of the first `dft_crop` angular frequencies of every ring are kept. The 2-D
       magnitude is also invariant to a circular shift along the rings, i.e. it throws away where
       along the radius a structure lies; the per-ring spectrum keeps it.
-    Dimension: n * crop^2 ("2d") or n * rings * crop ("sector"). The yaw signature stacks the n
-    maps along the ring axis, so `estimate_yaw` reads it unchanged.
+    - `dft_phase` = "relative" (n > 1): besides each map's magnitude, its phase relative to the
+      maps' mean spectrum (`relative_phase`), twice the dimension; the magnitude alone discards
+      how the n maps' structures lie relative to each other.
+    Dimension: n * crop^2 ("2d") or n * rings * crop ("sector"), x 2 with relative phase. The yaw
+    signature stacks the n maps along the ring axis, so `estimate_yaw` reads it unchanged.
     """
 
     def __init__(self, cfg):
@@ -138,11 +160,16 @@ class DFTHead(nn.Module):
             raise ModelError(f"unknown dft_axes {cfg.dft_axes!r}; choose one of {', '.join(DFT_AXES)}")
         if cfg.dft_channels < 1:
             raise ModelError(f"dft_channels must be >= 1, got {cfg.dft_channels}")
+        if cfg.dft_phase not in DFT_PHASES:
+            raise ModelError(f"unknown dft_phase {cfg.dft_phase!r}; choose one of {', '.join(DFT_PHASES)}")
+        if cfg.dft_phase == "relative" and cfg.dft_channels < 2:
+            raise ModelError("dft_phase relative needs dft_channels >= 2 (one map has no phase relative to others)")
         if cfg.dft_axes == "sector" and cfg.dft_crop > cfg.polar_sectors // 2 + 1:
             raise ModelError(f"dft_crop {cfg.dft_crop} exceeds the {cfg.polar_sectors // 2 + 1} distinct angular frequencies")
         self.crop = cfg.dft_crop
         self.norm = cfg.polar_norm
         self.axes = cfg.dft_axes
+        self.phase = cfg.dft_phase
         self.channels = int(cfg.dft_channels)
         self.rings = cfg.polar_rings
         self.supersample = int(cfg.polar_supersample)
@@ -155,7 +182,7 @@ class DFTHead(nn.Module):
     @property
     def dim(self) -> int:
         per_map = self.crop * self.crop if self.axes == "2d" else self.rings * self.crop
-        return self.channels * per_map
+        return self.channels * per_map * (2 if self.phase == "relative" else 1)
 
     def polar_map(self, bev: torch.Tensor) -> torch.Tensor:
         """Polar maps [B, n * rings, S] (n = dft_channels, stacked along the rings); circular
@@ -169,8 +196,9 @@ class DFTHead(nn.Module):
         b, _, s = pm.shape
         pm = pm.float().reshape(b, self.channels, self.rings, s)  # float32: no FFT in bf16 (autocast)
         pm = normalise_polar_map(pm, self.norm)
-        spec = dft_magnitude(pm, self.axes)
+        spec = dft_spectrum(pm, self.axes)
         spec = centre_crop(spec, self.crop) if self.axes == "2d" else spec[..., :self.crop]
+        spec = relative_phase(spec) if self.phase == "relative" else spec.abs()
         return F.normalize(spec.flatten(1), dim=1)
 
     def forward(self, bev: torch.Tensor):

@@ -153,13 +153,14 @@ def test_supersampling_averages_finer_polar_samples():
         DFTHead(CFG.replace(polar_norm="bogus"))
 
 
-@pytest.mark.parametrize("axes,channels", [("2d", 3), ("sector", 1), ("sector", 3)])
-def test_multi_channel_and_sector_heads_keep_rot90_invariance_and_yaw(axes, channels):
+@pytest.mark.parametrize("axes,channels,phase", [("2d", 3, "none"), ("sector", 1, "none"), ("sector", 3, "none"),
+                                                ("2d", 3, "relative"), ("sector", 3, "relative")])
+def test_multi_channel_and_sector_heads_keep_rot90_invariance_and_yaw(axes, channels, phase):
     torch.manual_seed(7)
-    cfg = CFG.replace(dft_axes=axes, dft_channels=channels, dft_crop=5, polar_norm="center")
+    cfg = CFG.replace(dft_axes=axes, dft_channels=channels, dft_crop=5, polar_norm="center", dft_phase=phase)
     head = DFTHead(cfg).eval()
     bev = torch.rand(2, cfg.bev_channels, cfg.grid.size, cfg.grid.size)
-    per_map = 5 * 5 if axes == "2d" else cfg.polar_rings * 5
+    per_map = (5 * 5 if axes == "2d" else cfg.polar_rings * 5) * (2 if phase == "relative" else 1)
     with torch.no_grad():
         d0, s0 = head(bev)
         assert d0.shape == (2, channels * per_map) == (2, head.dim)
@@ -197,7 +198,26 @@ def test_sector_head_is_one_fft_per_ring_and_channel_and_sees_radial_position():
     assert not torch.allclose(head.from_polar_map(ring_shift), head.from_polar_map(pm.float()), atol=1e-3)
 
 
+@pytest.mark.parametrize("axes", ["2d", "sector"])
+def test_relative_phase_sees_how_maps_lie_relative_to_each_other(axes):
+    """Turning one map against the other leaves every |F_i| (the paper's descriptor) unchanged,
+    but not the relative-phase descriptor; turning both together changes neither."""
+    cfg = CFG.replace(dft_axes=axes, dft_channels=2, dft_crop=5, polar_norm="center")
+    mag, rel = DFTHead(cfg).eval(), DFTHead(cfg.replace(dft_phase="relative")).eval()
+    pm = torch.randn(1, 2, cfg.polar_rings, cfg.polar_sectors)
+    apart = torch.stack([pm[:, 0], torch.roll(pm[:, 1], 5, dims=-1)], 1).flatten(1, 2)
+    together = torch.roll(pm, 5, dims=-1).flatten(1, 2)
+    pm = pm.flatten(1, 2)
+    torch.testing.assert_close(mag.from_polar_map(apart), mag.from_polar_map(pm), atol=1e-5, rtol=0)
+    assert (rel.from_polar_map(apart) - rel.from_polar_map(pm)).abs().max() > 0.05
+    torch.testing.assert_close(rel.from_polar_map(together), rel.from_polar_map(pm), atol=1e-5, rtol=0)
+    # its magnitude part: |F_i conj(F_ref)| / |F_ref| = |F_i|, up to the regulariser (where F_ref ~ 0)
+    d = rel.from_polar_map(pm).view(1, 2, 2, -1)
+    torch.testing.assert_close(torch.linalg.vector_norm(d, dim=1).flatten(1), mag.from_polar_map(pm), atol=5e-3, rtol=0)
+
+
 def test_dft_head_options_are_checked():
-    for bad in (dict(dft_axes="polar"), dict(dft_channels=0), dict(dft_axes="sector", dft_crop=CFG.polar_sectors)):
+    for bad in (dict(dft_axes="polar"), dict(dft_channels=0), dict(dft_axes="sector", dft_crop=CFG.polar_sectors),
+                dict(dft_phase="absolute"), dict(dft_phase="relative", dft_channels=1)):
         with pytest.raises(models.ModelError):
             DFTHead(CFG.replace(**bad))
