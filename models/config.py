@@ -27,7 +27,7 @@ class ModelConfig:
     image_size: tuple = (256, 704)          # model input H, W
     image_fit: str = "crop"                 # how a frame becomes H x W: crop | full (crplace_cli/nuscenes/images.py)
     cameras: int = 6
-    backbone: str = "swin_t"
+    backbone: str = "swin_t"                # swin_t | resnet18 | resnet50 | resnet10 (no published weights)
     backbone_weights: str | None = None     # "imagenet" (torchvision's, TORCH_HOME cache) or a state-dict path
     fpn_channels: int = 256
     feature_stride: int = 8                 # FPN output stride

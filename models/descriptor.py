@@ -145,7 +145,9 @@ class DFTHead(nn.Module):
       along the radius a structure lies; the per-ring spectrum keeps it.
     - `dft_phase` = "relative" (n > 1): besides each map's magnitude, its phase relative to the
       maps' mean spectrum (`relative_phase`), twice the dimension; the magnitude alone discards
-      how the n maps' structures lie relative to each other.
+      how the n maps' structures lie relative to each other. Measured on the synthetic demo city
+      (crplace, small preset, the demo recipe, seed 0): trained with it, val R@1 .225/.154/.141 at
+      epochs 2/4/6 against .310/.282/.324 with |F| alone; not used by any preset.
     Dimension: n * crop^2 ("2d") or n * rings * crop ("sector"), x 2 with relative phase. The yaw
     signature stacks the n maps along the ring axis, so `estimate_yaw` reads it unchanged.
     """
