@@ -33,7 +33,10 @@ _IGNORED_PREFIXES = ("fc.", "head.")
 
 def _resnet(name: str) -> nn.Module:
     """torchvision's ResNet `name`; resnet10 is ResNet-18 with one BasicBlock per stage instead of
-    two (torchvision's ResNet class, no published weights): ~half the stride-4..32 cost."""
+    two (torchvision's ResNet class, no published weights). On a 2-core AMD EPYC its forward +
+    backward of 48 images at 64x192 took 7.3 s against ResNet-18's 12.6 s (1 thread, side by side),
+    but trained from scratch as CRPlace's small-preset backbone on the demo city it validated
+    worse (mean val R@1 over epochs 2-8 .257 vs .335, seed 0): not used by any preset."""
     if name == "resnet10":
         from torchvision.models.resnet import BasicBlock, ResNet
 
