@@ -13,36 +13,22 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def recall(model, cache, aug) -> dict:
+    """Val R@1/5/10 as `crplace train` validates (whole database, its pos_radius), each loaded
+    batch passed through the augmentation `aug` (None: as is) before it is encoded."""
     import torch
 
     from crplace_cli.augment import augment_batch
-    from crplace_cli.cache import Needs
-    from crplace_cli.encode import encode_batch
-    from crplace_cli.loader import iter_batches
-    from db.metrics import planar_distances, recall_at
+    from crplace_cli.train import TrainConfig, validate
 
-    def encode(tokens):
-        groups = [tokens[s:s + 16] for s in range(0, len(tokens), 16)]
-        out = []
-        with torch.no_grad():
-            for b in iter_batches(cache, groups, Needs.of(model)):
-                if aug is not None:
-                    b = augment_batch(b, aug, torch.Generator().manual_seed(0))
-                out.append(encode_batch(model, b, torch.device("cpu"))[0])
-        return np.concatenate(out)
+    def transform(b):
+        return augment_batch(b, aug, torch.Generator().manual_seed(0))
 
-    db, val = cache.tokens("database"), cache.tokens("val")
-    d, q = encode(db), encode(val)
-    d2 = (q ** 2).sum(1)[:, None] - 2 * q @ d.T + (d ** 2).sum(1)[None]
-    ranked = np.argsort(d2, axis=1, kind="stable")[:, :10]
-    hits = planar_distances(cache.meta(val)["xy"], cache.meta(db)["xy"], ranked) <= 9.0
-    return {f"r{n}": float(v) for n, v in recall_at(hits, (1, 5, 10)).items()}
+    r = validate(model, cache, torch.device("cpu"), TrainConfig(), transform=None if aug is None else transform)
+    return {k[len("val_"):]: float(v) for k, v in r.items()}
 
 
 def main() -> None:

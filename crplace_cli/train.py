@@ -225,9 +225,11 @@ def inbatch_triplet_loss(q, p, q_xy, p_xy, k: int, margin: float, neg_radius: fl
 # --------------------------------------------------------------------------- encoding and validation
 
 
-def encode_tokens(model, cache, tokens, device, batch_size: int = 16, amp: bool = False, workers: int = 0) -> np.ndarray:
+def encode_tokens(model, cache, tokens, device, batch_size: int = 16, amp: bool = False, workers: int = 0,
+                  transform=None) -> np.ndarray:
     """Descriptors [N, D] float32 of `tokens`, model in eval mode, no gradients; the batches come
-    from the loader (`workers` decoding processes), reading only what the model uses."""
+    from the loader (`workers` decoding processes), reading only what the model uses.
+    `transform`, if given, maps each loaded batch to the one encoded (e.g. a modality removed)."""
     from .cache import Needs
     from .encode import encode_batch
     from .loader import iter_batches
@@ -239,7 +241,8 @@ def encode_tokens(model, cache, tokens, device, batch_size: int = 16, amp: bool 
     groups = [tokens[s:s + batch_size] for s in range(0, len(tokens), batch_size)]
     with _autocast(device, amp):
         for toks, b in zip(groups, iter_batches(cache, groups, Needs.of(model), workers=workers, device=device)):
-            out.append(encode_batch(model, add_history(cache, b, toks, model.config), device)[0])
+            b = add_history(cache, b, toks, model.config)
+            out.append(encode_batch(model, b if transform is None else transform(b), device)[0])
     model.train(was_training)
     return np.concatenate(out, 0) if out else np.zeros((0, 0), np.float32)
 
@@ -262,22 +265,30 @@ def validation_database(cache, cfg: TrainConfig) -> list:
     return [t for t, k in zip(db_tok, keep) if k]
 
 
-def validate(model, cache, device, cfg: TrainConfig, workers: int = 0, keep: dict | None = None) -> dict:
-    """Recall@1/5/10 (within `pos_radius`) of the validation queries against the database (or
-    the fixed subset `validation_database` picks). `keep`, a dict, receives the database
-    descriptors by token (grouped mining reuses them)."""
+def recall_of(query_desc, db_desc, query_xy, db_xy, radius: float) -> dict:
+    """Recall@1/5/10 of exact L2 nearest neighbours: a query counts at N when one of its N
+    nearest database descriptors lies within `radius` metres (DESIGN §8)."""
     from db.metrics import planar_distances, recall_at
 
+    d2 = ((query_desc[:, None, :] - db_desc[None, :, :]) ** 2).sum(-1)
+    ranked = np.argsort(d2, axis=1, kind="stable")[:, :10]
+    hits = planar_distances(query_xy, db_xy, ranked) <= radius
+    return {f"r{n}": v for n, v in recall_at(hits, (1, 5, 10)).items()}
+
+
+def validate(model, cache, device, cfg: TrainConfig, workers: int = 0, keep: dict | None = None,
+             transform=None) -> dict:
+    """Recall@1/5/10 (within `pos_radius`) of the validation queries against the database (or
+    the fixed subset `validation_database` picks). `keep`, a dict, receives the database
+    descriptors by token (grouped mining reuses them); `transform` goes to encode_tokens."""
     db_tok, val_tok = validation_database(cache, cfg), cache.tokens("val")
-    db_desc = encode_tokens(model, cache, db_tok, device, cfg.eval_batch_size, cfg.amp, workers)
-    val_desc = encode_tokens(model, cache, val_tok, device, cfg.eval_batch_size, cfg.amp, workers)
+    db_desc = encode_tokens(model, cache, db_tok, device, cfg.eval_batch_size, cfg.amp, workers, transform)
+    val_desc = encode_tokens(model, cache, val_tok, device, cfg.eval_batch_size, cfg.amp, workers, transform)
     if keep is not None:
         keep.clear()
         keep.update(zip(db_tok, db_desc))
-    d2 = ((val_desc[:, None, :] - db_desc[None, :, :]) ** 2).sum(-1)
-    ranked = np.argsort(d2, axis=1, kind="stable")[:, :10]
-    hits = planar_distances(cache.meta(val_tok)["xy"], cache.meta(db_tok)["xy"], ranked) <= cfg.pos_radius
-    return {f"val_r{n}": v for n, v in recall_at(hits, (1, 5, 10)).items()}
+    r = recall_of(val_desc, db_desc, cache.meta(val_tok)["xy"], cache.meta(db_tok)["xy"], cfg.pos_radius)
+    return {f"val_{k}": v for k, v in r.items()}
 
 
 def make_optimizer(model, cfg: TrainConfig):

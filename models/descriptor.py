@@ -100,8 +100,9 @@ def relative_phase(spec: torch.Tensor) -> torch.Tensor:
     each map's phase relative to the others, i.e. how the maps' structures lie relative to each
     other, which |F_i| alone discards. The denominator is regularised where F_ref is ~0."""
     ref = spec.mean(1, keepdim=True)
-    scale = ref.abs().square().mean(dim=tuple(range(2, ref.dim())), keepdim=True)
-    rel = spec * ref.conj() / torch.sqrt(ref.abs().square() + 1e-4 * scale + 1e-12)
+    power = ref.abs().square()
+    scale = power.mean(dim=tuple(range(2, ref.dim())), keepdim=True)
+    rel = spec * ref.conj() / torch.sqrt(power + 1e-4 * scale + 1e-12)
     return torch.cat([rel.real, rel.imag], 1)
 
 

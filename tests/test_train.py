@@ -140,6 +140,38 @@ def _assert_val_r1_by_brute_force(cache, checkpoint, val_r1):
     assert val_r1 == pytest.approx(hits / len(val))
 
 
+def test_recall_of_counts_a_query_at_the_first_rank_within_the_radius():
+    from crplace_cli.train import recall_of
+
+    db_d = np.array([[0.0, 0.0], [1.0, 0.0], [5.0, 0.0]], np.float32)
+    db_xy = np.array([[0.0, 0.0], [100.0, 0.0], [3.0, 0.0]])
+    q_d = np.array([[0.9, 0.0], [0.1, 0.0]], np.float32)  # nearest: db 1 (100 m off), db 0 (on the spot)
+    q_xy = np.array([[0.0, 0.0], [0.0, 0.0]])
+    r = recall_of(q_d, db_d, q_xy, db_xy, 9.0)
+    assert r["r1"] == 0.5 and r["r5"] == 1.0 and r["r10"] == 1.0
+    assert recall_of(q_d, db_d, q_xy, db_xy, 2.0)["r1"] == 0.5  # db 2 (3 m) does not count at 2 m
+
+
+def test_encode_tokens_passes_each_batch_through_the_transform(cache):
+    """The hook modality_ablation.py removes a modality with: blanking the images changes a fusion
+    model's descriptors, an identity transform does not."""
+    import models
+    from crplace_cli.augment import Augment, augment_batch
+    from crplace_cli.cache import SampleCache
+    from crplace_cli.train import encode_tokens
+
+    torch.manual_seed(0)
+    c, model = SampleCache(cache), models.build_model("crplace", "tiny", image_size=HW)
+    tok, cpu = c.tokens("val")[:4], torch.device("cpu")
+
+    def blank(b):
+        return augment_batch(b, Augment(camera_dropout=1.0), torch.Generator().manual_seed(0))
+
+    plain = encode_tokens(model, c, tok, cpu)
+    assert np.array_equal(encode_tokens(model, c, tok, cpu, transform=lambda b: b), plain)
+    assert not np.allclose(encode_tokens(model, c, tok, cpu, transform=blank), plain)
+
+
 def test_inbatch_mode_trains(cache, tmp_path):
     """One step of 8 queries, k = 1, margin 100, negatives beyond 1 m: the training queries lie
     more than 1 m apart (checked below from the positions), so every query of the step has a
@@ -198,8 +230,9 @@ def test_grouped_mining_trains_and_resume_equals_uninterrupted(cache, tmp_path):
     c = _weights(tmp_path / "random" / "last.pt")
     assert any(not torch.equal(a[k], c[k]) for k in a)
     r = CliRunner().invoke(cli, ["train", str(cache), "-o", str(tmp_path / "cli"), "--preset", "tiny", "--mining", "grouped",
-                                 "--epochs", "1", "--batch-size", "2", "--max-queries", "2", "--no-depth-loss", "--json"])
+                                 "--epochs", "1", "--batch-size", "2", "--max-queries", "2", "--no-depth-loss", "--margin", "0.25", "--json"])
     assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "cli" / "config.json").read_text())["train"]["margin"] == 0.25
 
 
 @pytest.mark.parametrize("model", ["autoplace", "vdisco"])
