@@ -88,7 +88,7 @@ def register_train(group) -> None:
                   help="GradCache: encode a step's samples (tuples x (2 + k)) without a graph, take the triplet loss's gradient with respect to the descriptors, then re-encode CHUNK samples at a time with a graph; memory is one chunk's. Gradients equal the unchunked step's, except that BatchNorm in training mode normalises by each chunk's statistics (its running statistics move once per chunk). [default: --preset paper: 12 on CPU and on an 80 GB GPU, scaled down with the GPU's memory; small/tiny: the whole step, no chunking]")
     @click.option("--checkpointing", default=None, type=click.Choice(["backbone", "all"]),
                   help="Activation checkpointing: keep only the inputs of each unit and recompute its activations in the backward, one unit at a time. backbone: every block of the image backbone (Swin-T: patch embedding, its 12 transformer blocks and 3 patch mergings; ResNet: its residual blocks). all: those, plus the FPN neck, the camera view transform (depth net, frustum cells, the softmax-depth x context lift and the BEV pooling, the BEV downsample convs) and every BSF block. Same gradients and BatchNorm statistics, less memory, about one more forward of those layers.")
-    @click.option("--val-every", default=1, show_default=True, type=click.IntRange(1), help="Validate every N epochs (and after the last); best.pt is chosen among validated epochs. Paper: 1.")
+    @click.option("--val-every", default=1, show_default=True, type=click.IntRange(0), help="Validate every N epochs (and after the last); best.pt is chosen among validated epochs. 0: never validate, best.pt is the last epoch (saves re-encoding the database). Paper: 1.")
     @click.option("--val-database", default=None, type=click.IntRange(1),
                   help="Validate against a fixed subset of this many database samples (every database positive of a validation query, then a fixed random draw) instead of the whole database (the paper's); recall on a subset reads higher, it is a cheap proxy for picking best.pt.")
     @click.option("--seed", default=0, show_default=True, type=int)
@@ -119,7 +119,10 @@ def register_train(group) -> None:
             emit_json(summary)
         else:
             b = summary["best"]
-            click.echo(f"best epoch {b['epoch']}: val R@1 {b['val_r1']:.3f}  R@5 {b['val_r5']:.3f}  R@10 {b['val_r10']:.3f}  -> {summary['best_checkpoint']}")
+            if "val_r1" not in b:
+                click.echo(f"last epoch {b['epoch']} (not validated) -> {summary['best_checkpoint']}")
+            else:
+                click.echo(f"best epoch {b['epoch']}: val R@1 {b['val_r1']:.3f}  R@5 {b['val_r5']:.3f}  R@10 {b['val_r10']:.3f}  -> {summary['best_checkpoint']}")
 
 
 DEMO_EPILOG = """\b

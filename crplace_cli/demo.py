@@ -46,11 +46,12 @@ class DemoConfig:
                                                    "radar_dropout": 0.1, "radar_jitter": 0.1})
     in_memory: bool = True         # decoded samples stay in memory (the demo cache is ~250 MB decoded)
     # Validation re-encodes the 495-frame database (~20 s of a ~55 s epoch on a 2-core Intel Xeon,
-    # 30-36 s of ~105 s on a 2-core AMD EPYC): the demo validates after its last epoch only, so
-    # best.pt is the last epoch. Its 4-epoch budget was chosen on the validation curves of the
-    # tables (benchmarks/reproduce_tables.py, which validate every epoch); in the demo runs of
-    # the closing notes the last epoch had the best val R@1 but once (epoch 2 of a grouped-mining
-    # trial). None: validate after the last epoch only; N: every N epochs and after the last.
+    # 30-36 s of ~105 s on a 2-core AMD EPYC). The demo does not validate (val_every 0): best.pt is
+    # the last epoch, which a validation after it would not change, and the test table that
+    # follows scores that model anyway. Its 4-epoch budget was chosen on the validation curves of
+    # the tables (benchmarks/reproduce_tables.py, which validate every epoch); in the demo runs
+    # of the closing notes the last epoch had the best val R@1 but once (epoch 2 of a
+    # grouped-mining trial). None: no validation; N: every N epochs and after the last.
     val_every: int | None = None
     workers: int = 2
     device: str = "auto"
@@ -142,7 +143,7 @@ def train_config(cfg: DemoConfig):
                        device=cfg.device, lr=cfg.lr, depth_loss=cfg.depth_loss, anchors=cfg.anchors,
                        cross_scene_positives=cfg.cross_scene_positives, optimizer=cfg.optimizer,
                        warmup_steps=cfg.warmup_steps, augment=dict(cfg.augment), in_memory=cfg.in_memory,
-                       val_every=cfg.val_every or cfg.epochs)
+                       val_every=cfg.val_every or 0)
 
 
 def peak_rss_mb() -> dict:

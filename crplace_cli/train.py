@@ -79,7 +79,7 @@ class TrainConfig:
     in_memory: bool = False        # keep decoded samples in memory (caches that fit)
     chunk: int | None = None       # GradCache chunk in samples (None: gradcache.default_chunk)
     checkpointing: str | None = None   # activation checkpointing: None | "backbone" | "all"
-    val_every: int = 1             # validate every N epochs (and after the last)
+    val_every: int = 1             # validate every N epochs (and after the last); 0: never (best.pt = last epoch)
     val_database: int | None = None    # validate against a fixed subset of the database (None: all)
 
 
@@ -536,7 +536,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         sched.step()
         loss_mean = float(np.mean(_gather_rows(np.array(losses, np.float64), ws))) if losses else float("nan")
         val, t_val = None, time.time()
-        validating = (epoch + 1) % max(1, cfg.val_every) == 0 or epoch + 1 == cfg.epochs
+        validating = cfg.val_every > 0 and ((epoch + 1) % cfg.val_every == 0 or epoch + 1 == cfg.epochs)
         if is_main and validating:
             val = validate(model, cache, device, cfg, workers, keep=seen_db if cfg.mining == "grouped" else None)
         t_val = time.time() - t_val
@@ -549,9 +549,12 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         row = {"epoch": epoch + 1, "loss": loss_mean, "lr": opt.param_groups[0]["lr"], **(val or {}),
                "seconds": round(time.time() - t0, 2), "val_seconds": round(t_val, 2)}
         history.append(row)
-        improved = val is not None and val["val_r1"] > best["val_r1"]
-        if improved:
-            best = {"epoch": epoch + 1, **val}
+        if cfg.val_every == 0:  # nothing to choose by: the latest epoch is the one kept
+            improved, best = True, {"epoch": epoch + 1}
+        else:
+            improved = val is not None and val["val_r1"] > best["val_r1"]
+            if improved:
+                best = {"epoch": epoch + 1, **val}
         if is_main:
             extra = {"train_config": dataclasses.asdict(cfg), "epoch": epoch, "best": best, "history": history, "optimizer": opt.state_dict(), "scheduler": sched.state_dict()}
             if cfg.mining == "grouped" and seen_db:

@@ -64,9 +64,9 @@ def test_baseline_comparison_table_shows_both_rows(capsys):
     assert "50.0" in out and "75.0" in out and "25.0" in out and "40.0" in out and "12.5" in out
 
 
-def test_demo_validates_after_its_last_epoch_only():
+def test_demo_does_not_validate_unless_asked():
     from crplace_cli.demo import train_config
 
-    assert train_config(DemoConfig()).val_every == DemoConfig().epochs    # default: the last epoch only
-    assert train_config(DemoConfig(epochs=7)).val_every == 7
+    assert train_config(DemoConfig()).val_every == 0                       # default: best.pt = last epoch
+    assert train_config(DemoConfig(epochs=7)).val_every == 0
     assert train_config(DemoConfig(epochs=6, val_every=2)).val_every == 2  # an explicit choice is kept

@@ -140,6 +140,25 @@ def _assert_val_r1_by_brute_force(cache, checkpoint, val_r1):
     assert val_r1 == pytest.approx(hits / len(val))
 
 
+def test_val_every_0_never_validates_and_keeps_the_last_epoch(cache, tmp_path, monkeypatch):
+    import crplace_cli.train as T
+
+    def no_validation(*a, **k):
+        raise AssertionError("validated with val_every=0")
+
+    monkeypatch.setattr(T, "validate", no_validation)
+    res = train(cache, tmp_path / "r", _cfg(epochs=2, mining="inbatch", val_every=0))
+    assert res["best"] == {"epoch": 2}
+    rows = list(csv.DictReader(open(tmp_path / "r" / "metrics.csv")))
+    assert [r["epoch"] for r in rows] == ["1", "2"] and all(r["val_r1"] == "" for r in rows)
+    a, b = _weights(tmp_path / "r" / "last.pt"), _weights(tmp_path / "r" / "best.pt")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    r = CliRunner().invoke(cli, ["train", str(cache), "-o", str(tmp_path / "c"), "--preset", "tiny", "--mining", "inbatch",
+                                 "--epochs", "1", "--batch-size", "2", "--max-queries", "2", "--no-depth-loss", "--val-every", "0"])
+    assert r.exit_code == 0, r.output
+    assert "last epoch 1 (not validated)" in r.output
+
+
 def test_recall_of_counts_a_query_at_the_first_rank_within_the_radius():
     from crplace_cli.train import recall_of
 
