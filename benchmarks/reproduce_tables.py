@@ -206,16 +206,25 @@ def train_config(name: str, budget: Budget):
                        lr=budget.lr, seed=budget.seed, device=budget.device, depth_loss=budget.depth_loss,
                        anchors=budget.anchors, cross_scene_positives=budget.cross_scene_positives,
                        optimizer=budget.optimizer, warmup_steps=budget.warmup_steps, augment=dict(budget.augment),
-                       in_memory=budget.in_memory)
+                       in_memory=budget.in_memory, val_initial=True)
 
 
-def epochs_done(run: Path) -> list[dict]:
-    """The rows of `run/metrics.csv` (one per finished epoch), [] without a run."""
+def _metrics_rows(run: Path) -> list[dict]:
     path = run / "metrics.csv"
     if not (path.exists() and (run / "last.pt").exists() and (run / "best.pt").exists()):
         return []
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
+
+
+def epochs_done(run: Path) -> list[dict]:
+    """The rows of `run/metrics.csv`, one per finished (trained) epoch, [] without a run."""
+    return [r for r in _metrics_rows(run) if int(r["epoch"]) >= 1]
+
+
+def untrained_row(run: Path) -> dict | None:
+    """The epoch-0 row of `run/metrics.csv` (validation of the untrained network), if any."""
+    return next((r for r in _metrics_rows(run) if int(r["epoch"]) == 0), None)
 
 
 def check_run_matches(run: Path, cfg) -> None:
@@ -243,12 +252,12 @@ def train_variant(name: str, cache: Path, run: Path, budget: Budget) -> dict:
         raise SystemExit(f"{run}: run has {len(rows)} epochs, more than --epochs {budget.epochs}; use another --workdir")
     if len(rows) == budget.epochs:
         log(f"[{name}] training complete ({len(rows)} epochs), reusing {run}")
-        return {"trained_now": False, "history": rows}
+        return {"trained_now": False, "history": rows, "untrained": untrained_row(run)}
     resume = bool(rows)
     log(f"[{name}] training {cfg.model}/{cfg.preset}{' ' + json.dumps(cfg.overrides) if cfg.overrides else ''} for {budget.epochs} epoch(s)"
         + (f" (resuming after epoch {len(rows)})" if resume else ""))
     train(str(cache), str(run), cfg, resume=resume, progress=progress, log=lambda m: log(f"[{name}] {m}"))
-    return {"trained_now": True, "history": epochs_done(run)}
+    return {"trained_now": True, "history": epochs_done(run), "untrained": untrained_row(run)}
 
 
 def run_units(names: list[str], args, workdir: Path) -> None:
@@ -594,11 +603,20 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
         t = t_train + res["seconds"]["encode"] + res["seconds"]["eval"]
         total += t
         best = max(hist, key=lambda h: float(h["val_r1"]))
+        u = res.get("untrained")
+        if u and name not in SAME_RUN:
+            t_train += float(u["val_seconds"])
+            t += float(u["val_seconds"])
+            total += float(u["val_seconds"])
         rows.append([f"`{name}`", res.get("dim", "?"), len(hist), f"{t_train:.0f}", f"{t_train / max(len(hist), 1):.1f}",
                      f"{res['seconds']['encode'] + res['seconds']['eval']:.0f}", f"{t:.0f}",
+                     _pct(float(u["val_r1"])) if u else "not run",
                      f"{best['epoch']} ({_pct(float(best['val_r1']))})", f"{float(hist[-1]['loss']):.3f}"])
-    L.append(_table(["variant", "descriptor dim", "epochs", "train + val s", "s / epoch", "encode + eval s", "total s", "best epoch (val R@1)",
-                     "last loss"], rows) + "\n")
+    L.append(_table(["variant", "descriptor dim", "epochs", "train + val s", "s / epoch", "encode + eval s", "total s",
+                     "val R@1 untrained", "best epoch (val R@1)", "last loss"], rows) + "\n")
+    L.append("`val R@1 untrained`: the freshly initialised network (seed of the budget) validated before its first step "
+             "(`crplace train --val-initial`); a trained variant that does not beat it learned nothing its random "
+             "features did not already hold. It is never the evaluated model.\n")
     prep = ctx["prep_seconds"]
     L.append(f"Variants together: {total:.0f} s ({total / 60:.1f} min); data (synth {prep['synth']} s, preprocess "
              f"{prep['preprocess']} s, 0 when reused), non-learned baselines {ctx['baseline_seconds']} s; this "
@@ -701,7 +719,7 @@ def main(argv=None) -> int:
         run = tables / SAME_RUN.get(name, name)
         tr = train_variant(SAME_RUN.get(name, name), cache, run, budget)
         res = evaluate_variant(name, cache, run, args.threads, args.device, out=tables / name)
-        res["history"] = tr["history"]
+        res["history"], res["untrained"] = tr["history"], tr.get("untrained")
         results[name] = res
 
     goals = check_goals(results, baselines, counts)
@@ -720,7 +738,8 @@ def main(argv=None) -> int:
     if results:
         from crplace_cli.viz import plot_learning_curves
 
-        plot_learning_curves({n: r["history"] for n, r in results.items()}, curves_png)
+        # each curve starts at the untrained network's validation (epoch 0), where recorded
+        plot_learning_curves({n: ([r["untrained"]] if r.get("untrained") else []) + r["history"] for n, r in results.items()}, curves_png)
     ctx = {"budget": budget, "counts": counts, "smoke": " ".join(smoke), "missing": missing,
            "command": ".venv/bin/python benchmarks/reproduce_tables.py " + shlex.join(sys.argv[1:] if argv is None else argv),
            "commit": commit, "when": time.strftime("%Y-%m-%d %H:%M %Z"),

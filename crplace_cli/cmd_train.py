@@ -91,11 +91,13 @@ def register_train(group) -> None:
     @click.option("--val-every", default=1, show_default=True, type=click.IntRange(0), help="Validate every N epochs (and after the last); best.pt is chosen among validated epochs. 0: never validate, best.pt is the last epoch (saves re-encoding the database). Paper: 1.")
     @click.option("--val-database", default=None, type=click.IntRange(1),
                   help="Validate against a fixed subset of this many database samples (every database positive of a validation query, then a fixed random draw) instead of the whole database (the paper's); recall on a subset reads higher, it is a cheap proxy for picking best.pt.")
+    @click.option("--val-initial", is_flag=True,
+                  help="Also validate the untrained network first (epoch 0 in metrics.csv and curves.png), to see whether training improves on its random features; best.pt is chosen among trained epochs only.")
     @click.option("--seed", default=0, show_default=True, type=int)
     @click.option("--resume", is_flag=True, help="Continue from RUN/last.pt.")
     @click.option("--json", "as_json", is_flag=True, help="Print the training summary as JSON.")
     def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, mining, negatives, margin, anchors, cross_scene_positives, max_queries, no_depth_loss, optimizer, warmup_steps, augment, device, no_amp, workers,
-                  loader_workers, in_memory, chunk, checkpointing, val_every, val_database, seed, resume, as_json):
+                  loader_workers, in_memory, chunk, checkpointing, val_every, val_database, val_initial, seed, resume, as_json):
         from . import train as T
         from .augment import Augment
 
@@ -113,7 +115,7 @@ def register_train(group) -> None:
                             mining=mining, negatives=negatives, margin=margin, anchors=anchors, cross_scene_positives=cross_scene_positives, max_queries=max_queries, depth_loss=not no_depth_loss,
                             seed=seed, device=device, amp=not no_amp, optimizer=optimizer, warmup_steps=warmup_steps, augment=augment,
                             loader_workers=loader_workers, in_memory=in_memory,
-                            chunk=chunk, checkpointing=checkpointing, val_every=val_every, val_database=val_database)
+                            chunk=chunk, checkpointing=checkpointing, val_every=val_every, val_database=val_database, val_initial=val_initial)
         summary = T.train(cache, run_dir, cfg, resume=resume, progress=progress, log=info)
         if as_json:
             emit_json(summary)
@@ -170,6 +172,8 @@ def register_demo(group) -> None:
     @click.option("--workdir", default="demo-work", show_default=True, type=click.Path(file_okay=False), help="Where everything goes.")
     @click.option("--epochs", default=None, type=click.IntRange(1), help="Training epochs (default: the demo's budget).")
     @click.option("--model", default="crplace", show_default=True, help="Variant to train.")
+    @click.option("--val-initial", is_flag=True,
+                  help="Also validate the untrained network first (epoch 0 in metrics.csv and curves.png), to see whether training improves on its random features; best.pt is chosen among trained epochs only.")
     @click.option("--seed", default=0, show_default=True, type=int)
     @click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda"]))
     @click.option("--json", "as_json", is_flag=True, help="Print the summary (paths, metrics, timings) as JSON.")

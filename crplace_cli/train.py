@@ -80,6 +80,7 @@ class TrainConfig:
     chunk: int | None = None       # GradCache chunk in samples (None: gradcache.default_chunk)
     checkpointing: str | None = None   # activation checkpointing: None | "backbone" | "all"
     val_every: int = 1             # validate every N epochs (and after the last); 0: never (best.pt = last epoch)
+    val_initial: bool = False      # also validate the untrained model (epoch 0 of metrics.csv; never best.pt)
     val_database: int | None = None    # validate against a fixed subset of the database (None: all)
 
 
@@ -469,6 +470,23 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         run.mkdir(parents=True, exist_ok=True)
         (run / "config.json").write_text(json.dumps({"train": dataclasses.asdict(cfg), "model": mcfg.to_dict(), "cache": str(cache_path)}, indent=2, default=str))
         log(f"training {cfg.model}/{cfg.preset} on {len(idx.queries)} queries, {len(idx.database)} database samples, {cfg.mining} mining, device {device}, world size {ws}")
+
+    if cfg.val_initial and start_epoch == 0:
+        # the untrained network's recall: whether training improved on its random features
+        t_val = time.time()
+        val0 = validate(model, cache, device, cfg, workers, keep=seen_db if cfg.mining == "grouped" else None) if is_main else None
+        if ws > 1:
+            import torch.distributed as dist
+
+            box = [val0, seen_db]
+            dist.broadcast_object_list(box, src=0)
+            val0, seen_db = box
+        history.append({"epoch": 0, "loss": None, "lr": opt.param_groups[0]["lr"], **val0,
+                        "seconds": 0.0, "val_seconds": round(time.time() - t_val, 2)})
+        if is_main:
+            _write_metrics(run / "metrics.csv", history)
+            log(f"epoch 0 (untrained): val R@1 {val0['val_r1']:.3f}  R@5 {val0['val_r5']:.3f}  R@10 {val0['val_r10']:.3f}"
+                f"  (validation {history[-1]['val_seconds']} s)")
 
     for epoch in range(start_epoch, cfg.epochs):
         t0 = time.time()

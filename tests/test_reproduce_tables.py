@@ -75,9 +75,12 @@ def test_jobs_train_side_by_side_and_the_tables_reuse_them(tmp_path, capsys):
     assert "[bevfusion-r] training complete" in out and "[autoplace] training complete" in out
     text = (tmp_path / "r.md").read_text()
     with open(work / "tables" / "bevfusion-r" / "metrics.csv") as f:
-        h = next(csv.DictReader(f))
-    want = float(h["seconds"])   # an epoch's seconds include its validation (train.py)
-    line = next(ln for ln in text.splitlines() if ln.startswith("| `bevfusion-r` |") and "train" not in ln and ln.count("|") == 10)
+        h0, h1 = list(csv.DictReader(f))   # epoch 0: the untrained network's validation; epoch 1
+    assert (h0["epoch"], h0["loss"], h1["epoch"]) == ("0", "", "1")
+    # an epoch's seconds include its validation (train.py); the untrained validation is counted too
+    want = float(h1["seconds"]) + float(h0["val_seconds"])
+    line = next(ln for ln in text.splitlines() if ln.startswith("| `bevfusion-r` |") and "train" not in ln and ln.count("|") == 11)
     assert line.split("|")[4].strip() == f"{want:.0f}"
+    assert line.split("|")[8].strip() == rt._pct(float(h0["val_r1"]))
     assert "2 variant(s) at a time" in text
     assert "**Smoke run" in text and f"Only 3 of the {len(rt.VARIANTS)} variants" in text and "Partial run" not in text

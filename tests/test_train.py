@@ -159,6 +159,37 @@ def test_val_every_0_never_validates_and_keeps_the_last_epoch(cache, tmp_path, m
     assert "last epoch 1 (not validated)" in r.output
 
 
+def test_val_initial_validates_the_untrained_network_first_and_never_keeps_it(cache, tmp_path, monkeypatch):
+    import models
+
+    import crplace_cli.train as T
+
+    built, seen = {}, []
+    real_build, real_validate = models.build_model, T.validate
+
+    def build_spy(*a, **k):
+        net = real_build(*a, **k)
+        built.update({n: p.detach().clone() for n, p in net.named_parameters()})
+        return net
+
+    def validate_spy(model, *a, **k):
+        seen.append({n: p.detach().clone() for n, p in model.named_parameters()})
+        return real_validate(model, *a, **k)
+
+    monkeypatch.setattr(models, "build_model", build_spy)
+    monkeypatch.setattr(T, "validate", validate_spy)
+    res = train(cache, tmp_path / "r", _cfg(epochs=1, mining="inbatch", val_initial=True))
+    rows = list(csv.DictReader(open(tmp_path / "r" / "metrics.csv")))
+    assert [r["epoch"] for r in rows] == ["0", "1"] and rows[0]["loss"] == "" and 0 <= float(rows[0]["val_r1"]) <= 1
+    assert len(seen) == 2 and all(torch.equal(seen[0][n], built[n]) for n in built)   # the untrained weights
+    assert any(not torch.equal(seen[1][n], built[n]) for n in built)                   # then the trained ones
+    assert res["best"]["epoch"] == 1  # epoch 0 is never best.pt, even were its recall higher
+    seen.clear()
+    train(cache, tmp_path / "r", _cfg(epochs=2, mining="inbatch", val_initial=True), resume=True)
+    rows = list(csv.DictReader(open(tmp_path / "r" / "metrics.csv")))
+    assert [r["epoch"] for r in rows] == ["0", "1", "2"] and len(seen) == 1  # not validated again on resume
+
+
 def test_recall_of_counts_a_query_at_the_first_rank_within_the_radius():
     from crplace_cli.train import recall_of
 
