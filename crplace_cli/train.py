@@ -457,7 +457,9 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     if start_epoch and "grouping" in extra:
         seen_db = dict(zip(extra["grouping"]["tokens"], np.asarray(extra["grouping"]["desc"])))
     aug = Augment.parse(cfg.augment)
-    has_cam, has_radar = getattr(model, "has_camera", True), getattr(model, "radar", None) is not None
+    # augmentation: images of every model that reads them (the LSS stream, vDiSCO's BEVFormer,
+    # NetVLAD's front camera); radar of the fusion and radar models
+    has_cam, has_radar = model.needs["cameras"] > 0, getattr(model, "radar", None) is not None
     step_count = start_epoch * math.ceil(min(len(idx.queries), cfg.max_queries or len(idx.queries)) / cfg.batch_size / ws)
     use_depth = cfg.depth_loss and cache.has_depth and getattr(model, "has_camera", True)
     train_needs = Needs.of(model, depth=use_depth)

@@ -190,6 +190,24 @@ def test_val_initial_validates_the_untrained_network_first_and_never_keeps_it(ca
     assert [r["epoch"] for r in rows] == ["0", "1", "2"] and len(seen) == 1  # not validated again on resume
 
 
+@pytest.mark.parametrize("model,camera", [("vdisco", True), ("netvlad-front", True), ("bevfusion-c", True), ("bevfusion-r", False)])
+def test_augmentation_reaches_the_images_of_every_model_that_reads_them(cache, tmp_path, monkeypatch, model, camera):
+    """vDiSCO (BEVFormer camera stream) and NetVLAD (front camera) read images without the LSS
+    stream's has_camera flag; their training batches must still get the photometric changes."""
+    import crplace_cli.train as T
+
+    flags, real = [], T.augment_batch
+
+    def spy(batch, aug, gen, **kw):
+        flags.append(kw["has_camera"])
+        return real(batch, aug, gen, **kw)
+
+    monkeypatch.setattr(T, "augment_batch", spy)
+    train(cache, tmp_path / "r", _cfg(model=model, epochs=1, mining="inbatch", max_queries=2, val_every=0,
+                                      augment={"photometric": 1.0}))
+    assert flags and all(f is camera for f in flags)
+
+
 def test_recall_of_counts_a_query_at_the_first_rank_within_the_radius():
     from crplace_cli.train import recall_of
 
