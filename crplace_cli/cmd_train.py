@@ -172,8 +172,6 @@ def register_demo(group) -> None:
     @click.option("--workdir", default="demo-work", show_default=True, type=click.Path(file_okay=False), help="Where everything goes.")
     @click.option("--epochs", default=None, type=click.IntRange(1), help="Training epochs (default: the demo's budget).")
     @click.option("--model", default="crplace", show_default=True, help="Variant to train.")
-    @click.option("--val-initial", is_flag=True,
-                  help="Also validate the untrained network first (epoch 0 in metrics.csv and curves.png), to see whether training improves on its random features; best.pt is chosen among trained epochs only.")
     @click.option("--seed", default=0, show_default=True, type=int)
     @click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda"]))
     @click.option("--json", "as_json", is_flag=True, help="Print the summary (paths, metrics, timings) as JSON.")

@@ -70,3 +70,26 @@ def test_demo_does_not_validate_unless_asked():
     assert train_config(DemoConfig()).val_every == 0                       # default: best.pt = last epoch
     assert train_config(DemoConfig(epochs=7)).val_every == 0
     assert train_config(DemoConfig(epochs=6, val_every=2)).val_every == 2  # an explicit choice is kept
+
+
+def test_demo_command_passes_its_options_to_the_demo(monkeypatch):
+    """The click command itself (the orchestration is stubbed): every option it declares reaches
+    its function and the DemoConfig; a stray option shared with `crplace train` breaks this."""
+    from click.testing import CliRunner
+
+    import crplace_cli.demo as D
+    from crplace_cli.cli import cli
+
+    seen = {}
+
+    def fake_run_demo(cfg, progress=None, log=None):
+        seen["cfg"] = cfg
+        return {"stub": True}
+
+    monkeypatch.setattr(D, "run_demo", fake_run_demo)
+    r = CliRunner().invoke(cli, ["demo", "--workdir", "w", "--epochs", "2", "--model", "bevfusion-r", "--seed", "3",
+                                 "--device", "cpu", "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output.strip().splitlines()[-1]) == {"stub": True}
+    c = seen["cfg"]
+    assert (c.workdir, c.epochs, c.model, c.seed, c.device) == ("w", 2, "bevfusion-r", 3, "cpu")
