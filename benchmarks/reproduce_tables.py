@@ -209,22 +209,15 @@ def train_config(name: str, budget: Budget):
                        in_memory=budget.in_memory, val_initial=True)
 
 
-def _metrics_rows(run: Path) -> list[dict]:
+def read_metrics(run: Path) -> tuple[dict | None, list[dict]]:
+    """(the epoch-0 row of `run/metrics.csv` — the untrained network's validation — or None, the
+    rows of the finished trained epochs); (None, []) without a run."""
     path = run / "metrics.csv"
     if not (path.exists() and (run / "last.pt").exists() and (run / "best.pt").exists()):
-        return []
+        return None, []
     with open(path, newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def epochs_done(run: Path) -> list[dict]:
-    """The rows of `run/metrics.csv`, one per finished (trained) epoch, [] without a run."""
-    return [r for r in _metrics_rows(run) if int(r["epoch"]) >= 1]
-
-
-def untrained_row(run: Path) -> dict | None:
-    """The epoch-0 row of `run/metrics.csv` (validation of the untrained network), if any."""
-    return next((r for r in _metrics_rows(run) if int(r["epoch"]) == 0), None)
+        rows = list(csv.DictReader(f))
+    return next((r for r in rows if int(r["epoch"]) == 0), None), [r for r in rows if int(r["epoch"]) >= 1]
 
 
 def check_run_matches(run: Path, cfg) -> None:
@@ -247,17 +240,18 @@ def train_variant(name: str, cache: Path, run: Path, budget: Budget) -> dict:
 
     cfg = train_config(name, budget)
     check_run_matches(run, cfg)
-    rows = epochs_done(run)
+    untrained, rows = read_metrics(run)
     if len(rows) > budget.epochs:
         raise SystemExit(f"{run}: run has {len(rows)} epochs, more than --epochs {budget.epochs}; use another --workdir")
     if len(rows) == budget.epochs:
         log(f"[{name}] training complete ({len(rows)} epochs), reusing {run}")
-        return {"trained_now": False, "history": rows, "untrained": untrained_row(run)}
+        return {"trained_now": False, "history": rows, "untrained": untrained}
     resume = bool(rows)
     log(f"[{name}] training {cfg.model}/{cfg.preset}{' ' + json.dumps(cfg.overrides) if cfg.overrides else ''} for {budget.epochs} epoch(s)"
         + (f" (resuming after epoch {len(rows)})" if resume else ""))
     train(str(cache), str(run), cfg, resume=resume, progress=progress, log=lambda m: log(f"[{name}] {m}"))
-    return {"trained_now": True, "history": epochs_done(run), "untrained": untrained_row(run)}
+    untrained, rows = read_metrics(run)
+    return {"trained_now": True, "history": rows, "untrained": untrained}
 
 
 def run_units(names: list[str], args, workdir: Path) -> None:
@@ -598,16 +592,13 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
         if res is None:
             continue
         hist = res["history"]
-        # an epoch's seconds in metrics.csv include its validation pass; 0 for a row re-ranking another's run
-        t_train = 0.0 if name in SAME_RUN else sum(float(h["seconds"]) for h in hist)
+        u = res.get("untrained")
+        # an epoch's seconds in metrics.csv include its validation pass, and the untrained
+        # network's validation counts too; 0 for a row re-ranking another's run
+        t_train = 0.0 if name in SAME_RUN else sum(float(h["seconds"]) for h in hist) + (float(u["val_seconds"]) if u else 0.0)
         t = t_train + res["seconds"]["encode"] + res["seconds"]["eval"]
         total += t
         best = max(hist, key=lambda h: float(h["val_r1"]))
-        u = res.get("untrained")
-        if u and name not in SAME_RUN:
-            t_train += float(u["val_seconds"])
-            t += float(u["val_seconds"])
-            total += float(u["val_seconds"])
         rows.append([f"`{name}`", res.get("dim", "?"), len(hist), f"{t_train:.0f}", f"{t_train / max(len(hist), 1):.1f}",
                      f"{res['seconds']['encode'] + res['seconds']['eval']:.0f}", f"{t:.0f}",
                      _pct(float(u["val_r1"])) if u else "not run",

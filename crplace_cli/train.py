@@ -473,16 +473,22 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         (run / "config.json").write_text(json.dumps({"train": dataclasses.asdict(cfg), "model": mcfg.to_dict(), "cache": str(cache_path)}, indent=2, default=str))
         log(f"training {cfg.model}/{cfg.preset} on {len(idx.queries)} queries, {len(idx.database)} database samples, {cfg.mining} mining, device {device}, world size {ws}")
 
-    if cfg.val_initial and start_epoch == 0:
-        # the untrained network's recall: whether training improved on its random features
-        t_val = time.time()
-        val0 = validate(model, cache, device, cfg, workers, keep=seen_db if cfg.mining == "grouped" else None) if is_main else None
+    def validate_and_share(seen_db):
+        """(validation recall, database descriptors for grouped mining): computed on the main rank,
+        then sent to every rank, so that all ranks group the same batches."""
+        val = validate(model, cache, device, cfg, workers, keep=seen_db if cfg.mining == "grouped" else None) if is_main else None
         if ws > 1:
             import torch.distributed as dist
 
-            box = [val0, seen_db]
+            box = [val, seen_db]
             dist.broadcast_object_list(box, src=0)
-            val0, seen_db = box
+            val, seen_db = box
+        return val, seen_db
+
+    if cfg.val_initial and start_epoch == 0:
+        # the untrained network's recall: whether training improved on its random features
+        t_val = time.time()
+        val0, seen_db = validate_and_share(seen_db)
         history.append({"epoch": 0, "loss": None, "lr": opt.param_groups[0]["lr"], **val0,
                         "seconds": 0.0, "val_seconds": round(time.time() - t_val, 2)})
         if is_main:
@@ -557,15 +563,9 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         loss_mean = float(np.mean(_gather_rows(np.array(losses, np.float64), ws))) if losses else float("nan")
         val, t_val = None, time.time()
         validating = cfg.val_every > 0 and ((epoch + 1) % cfg.val_every == 0 or epoch + 1 == cfg.epochs)
-        if is_main and validating:
-            val = validate(model, cache, device, cfg, workers, keep=seen_db if cfg.mining == "grouped" else None)
+        if validating:
+            val, seen_db = validate_and_share(seen_db)
         t_val = time.time() - t_val
-        if ws > 1:
-            import torch.distributed as dist
-
-            box = [val, seen_db]  # every rank groups the same batches
-            dist.broadcast_object_list(box, src=0)
-            val, seen_db = box
         row = {"epoch": epoch + 1, "loss": loss_mean, "lr": opt.param_groups[0]["lr"], **(val or {}),
                "seconds": round(time.time() - t0, 2), "val_seconds": round(t_val, 2)}
         history.append(row)
