@@ -18,6 +18,8 @@ Examples:
   torchrun --nproc_per_node 4 -m crplace_cli.cli train cache -o run --preset paper
   crplace train cache -o run --preset paper --set backbone_weights=imagenet --chunk 12 --checkpointing all
   crplace train cache -o run --val-every 2 --val-database 500 --loader-workers 2 --in-memory
+  crplace train cache -o run --val-initial --margin 0.2       # epoch 0 = the untrained network
+  crplace train cache -o run --val-every 0 --epochs 4         # no validation: best.pt = last epoch
 """
 
 
