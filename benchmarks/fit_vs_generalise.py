@@ -1,0 +1,100 @@
+"""Does training fit its own queries while it loses the val queries? R@1 on both, side by side.
+
+    .venv/bin/python benchmarks/fit_vs_generalise.py CACHE CKPT_OR_MODEL... [--threads 1] [--json]
+
+Each argument after the cache is a checkpoint (`RUN/best.pt`, `RUN/last.pt`) or a model name
+(`crplace`, `vdisco`, ...: the untrained network, seed 0, preset small, as `crplace train`
+builds it). For each, the training queries and the val queries are encoded, with the database,
+and scored as `crplace train` validates (exact L2, a hit within the 9 m radius), the val queries
+also by condition. Training rises while val falls: the network memorises its anchors (more data
+or invariance is the lever); both fall: the loss or its positives teach the wrong thing.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def subsets(meta) -> dict:
+    """Index arrays of the clear / rain / night queries of one set (condition bit flags; a rain +
+    night query counts as night, as in condition_pairs.py)."""
+    import numpy as np
+
+    from crplace_cli.cache import COND_NIGHT, COND_RAIN
+
+    c = meta["conditions"]
+    rain, night = (c & COND_RAIN) > 0, (c & COND_NIGHT) > 0
+    return {"clear": np.flatnonzero(~rain & ~night), "rain": np.flatnonzero(rain & ~night), "night": np.flatnonzero(night)}
+
+
+def scores(model, cache, cfg) -> dict:
+    """R@1 of the training queries and of the val queries (all and by condition), and their counts."""
+    import torch
+
+    from crplace_cli.train import encode_tokens, recall_of, validation_database
+
+    cpu = torch.device("cpu")
+    db_tok = validation_database(cache, cfg)
+    db = encode_tokens(model, cache, db_tok, cpu, cfg.eval_batch_size)
+    db_xy = cache.meta(db_tok)["xy"]
+    out = {}
+    for name in ("train", "val"):
+        tok = cache.tokens(name)
+        meta = cache.meta(tok)
+        q = encode_tokens(model, cache, tok, cpu, cfg.eval_batch_size)
+        out[name] = {"n": len(tok), "r1": recall_of(q, db, meta["xy"], db_xy, cfg.pos_radius)["r1"]}
+        if name == "val":
+            for cond, ix in subsets(meta).items():
+                if len(ix):
+                    out[f"val {cond}"] = {"n": int(len(ix)),
+                                          "r1": recall_of(q[ix], db, meta["xy"][ix], db_xy, cfg.pos_radius)["r1"]}
+    return out
+
+
+def build(spec: str, preset: str):
+    """(label, model in eval mode) from a checkpoint path or a model name."""
+    import torch
+
+    import models
+
+    if Path(spec).is_file():
+        return spec, models.load_checkpoint(spec).eval()
+    torch.manual_seed(0)
+    return f"{spec} (untrained)", models.build_model(spec, preset).eval()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("cache")
+    ap.add_argument("nets", nargs="+", help="checkpoints or model names (untrained)")
+    ap.add_argument("--preset", default="small", help="preset of the untrained networks")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    import torch
+
+    from crplace_cli.cache import SampleCache
+    from crplace_cli.train import TrainConfig
+
+    torch.set_num_threads(a.threads)
+    cache = SampleCache(a.cache, keep_decoded=True)
+    rows = []
+    for spec in a.nets:
+        label, model = build(spec, a.preset)
+        cfg = TrainConfig(model=model.config.variant, preset=a.preset)
+        with torch.no_grad():
+            rows.append({"net": label, **scores(model, cache, cfg)})
+        if not a.json:
+            r = rows[-1]
+            cols = "  ".join(f"{k} {v['r1']:.3f} (n={v['n']})" for k, v in r.items() if k != "net")
+            print(f"{label}: R@1 {cols}", flush=True)
+    if a.json:
+        print(json.dumps(rows))
+
+
+if __name__ == "__main__":
+    main()
