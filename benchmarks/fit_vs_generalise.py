@@ -6,7 +6,9 @@ Each argument after the cache is a checkpoint (`RUN/best.pt`, `RUN/last.pt`) or 
 (`crplace`, `vdisco`, ...: the untrained network, seed 0, preset small, as `crplace train`
 builds it). For each, the training queries and the val queries are encoded, with the database,
 and scored as `crplace train` validates (exact L2, a hit within the 9 m radius), the val queries
-also by condition. Training rises while val falls: the network memorises its anchors (more data
+also by condition and by place: "seen" val queries lie within 9 m of a training anchor (the
+demo's anchors: training queries + database frames with a positive in another scene), "unseen"
+ones do not. Training rises while val falls: the network memorises its anchors (more data
 or invariance is the lever); both fall: the loss or its positives teach the wrong thing.
 """
 from __future__ import annotations
@@ -31,11 +33,22 @@ def subsets(meta) -> dict:
     return {"clear": np.flatnonzero(~rain & ~night), "rain": np.flatnonzero(rain & ~night), "night": np.flatnonzero(night)}
 
 
+def seen_places(query_xy, anchor_xy, radius: float):
+    """Boolean [N]: query i lies within `radius` of some anchor (a place training saw)."""
+    import numpy as np
+
+    from crplace_cli.train import pairwise_within
+
+    return np.array([len(p) > 0 for p in pairwise_within(query_xy, anchor_xy, radius)], bool)
+
+
 def scores(model, cache, cfg) -> dict:
-    """R@1 of the training queries and of the val queries (all and by condition), and their counts."""
+    """R@1 of the training queries and of the val queries (all, by condition, at seen and unseen
+    places), and their counts."""
+    import numpy as np
     import torch
 
-    from crplace_cli.train import encode_tokens, recall_of, validation_database
+    from crplace_cli.train import TupleIndex, encode_tokens, recall_of, validation_database
 
     cpu = torch.device("cpu")
     db_tok = validation_database(cache, cfg)
@@ -48,7 +61,10 @@ def scores(model, cache, cfg) -> dict:
         q = encode_tokens(model, cache, tok, cpu, cfg.eval_batch_size)
         out[name] = {"n": len(tok), "r1": recall_of(q, db, meta["xy"], db_xy, cfg.pos_radius)["r1"]}
         if name == "val":
-            for cond, ix in subsets(meta).items():
+            anchors = TupleIndex.build(cache, cfg).query_xy
+            seen = seen_places(meta["xy"], anchors, cfg.pos_radius)
+            parts = {**subsets(meta), "seen": np.flatnonzero(seen), "unseen": np.flatnonzero(~seen)}
+            for cond, ix in parts.items():
                 if len(ix):
                     out[f"val {cond}"] = {"n": int(len(ix)),
                                           "r1": recall_of(q[ix], db, meta["xy"][ix], db_xy, cfg.pos_radius)["r1"]}
@@ -85,7 +101,7 @@ def main() -> None:
     rows = []
     for spec in a.nets:
         label, model = build(spec, a.preset)
-        cfg = TrainConfig(model=model.config.variant, preset=a.preset)
+        cfg = TrainConfig(model=model.config.variant, preset=a.preset, anchors="train+database", cross_scene_positives=True)
         with torch.no_grad():
             rows.append({"net": label, **scores(model, cache, cfg)})
         if not a.json:

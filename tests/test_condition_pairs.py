@@ -27,3 +27,11 @@ def test_subsets_split_queries_by_condition_without_overlap():
     c = np.array([0, COND_RAIN, COND_NIGHT, 0, COND_RAIN, COND_RAIN | COND_NIGHT], np.uint8)
     s = subsets({"conditions": c})
     assert s["clear"].tolist() == [0, 3] and s["rain"].tolist() == [1, 4] and s["night"].tolist() == [2, 5]
+
+
+def test_seen_places_marks_queries_within_the_radius_of_an_anchor():
+    from fit_vs_generalise import seen_places
+
+    anchors = np.array([[0.0, 0.0], [100.0, 0.0]])
+    q = np.array([[5.0, 0.0], [9.0, 0.0], [9.5, 0.0], [50.0, 0.0], [100.0, 8.0]])
+    assert seen_places(q, anchors, 9.0).tolist() == [True, True, False, False, True]
