@@ -6,7 +6,7 @@ Each argument after the cache is a checkpoint (`RUN/best.pt`, `RUN/last.pt`) or 
 (`crplace`, `vdisco`, ...: the untrained network, seed 0, preset small, as `crplace train`
 builds it). For each, the training queries and the val queries are encoded, with the database,
 and scored as `crplace train` validates (exact L2, a hit within the 9 m radius), the val queries
-also by condition and by place: "seen" val queries lie within 9 m of a training anchor (the
+also by condition (as the tables count them: a rain + night query is in both) and by place: "seen" val queries lie within 9 m of a training anchor (the
 demo's anchors: training queries + database frames with a positive in another scene), "unseen"
 ones do not. Training rises while val falls: the network memorises its anchors (more data
 or invariance is the lever); both fall: the loss or its positives teach the wrong thing.
@@ -21,18 +21,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def subsets(meta) -> dict:
-    """Index arrays of the clear / rain / night queries of one set (condition bit flags; a rain +
-    night query counts as night, as in condition_pairs.py)."""
-    import numpy as np
-
-    from crplace_cli.cache import COND_NIGHT, COND_RAIN
-
-    c = meta["conditions"]
-    rain, night = (c & COND_RAIN) > 0, (c & COND_NIGHT) > 0
-    return {"clear": np.flatnonzero(~rain & ~night), "rain": np.flatnonzero(rain & ~night), "night": np.flatnonzero(night)}
-
-
 def seen_places(query_xy, anchor_xy, radius: float):
     """Boolean [N]: query i lies within `radius` of some anchor (a place training saw)."""
     import numpy as np
@@ -42,13 +30,14 @@ def seen_places(query_xy, anchor_xy, radius: float):
     return np.array([len(p) > 0 for p in pairwise_within(query_xy, anchor_xy, radius)], bool)
 
 
-def scores(model, cache, cfg) -> dict:
-    """R@1 of the training queries and of the val queries (all, by condition, at seen and unseen
-    places), and their counts."""
-    import numpy as np
+def scores(model, cache, cfg, anchor_xy) -> dict:
+    """R@1 of the training queries and of the val queries (all; clear / rain / night with the
+    masks of db.metrics / baselines.by_condition, so a rain + night query is in both; at places
+    within pos_radius of `anchor_xy` and elsewhere), with their counts."""
     import torch
 
-    from crplace_cli.train import TupleIndex, encode_tokens, recall_of, validation_database
+    from crplace_cli.cache import COND_NIGHT, COND_RAIN
+    from crplace_cli.train import encode_tokens, ranked_hits, validation_database
 
     cpu = torch.device("cpu")
     db_tok = validation_database(cache, cfg)
@@ -59,15 +48,16 @@ def scores(model, cache, cfg) -> dict:
         tok = cache.tokens(name)
         meta = cache.meta(tok)
         q = encode_tokens(model, cache, tok, cpu, cfg.eval_batch_size)
-        out[name] = {"n": len(tok), "r1": recall_of(q, db, meta["xy"], db_xy, cfg.pos_radius)["r1"]}
+        hit = ranked_hits(q, db, meta["xy"], db_xy, cfg.pos_radius, k=1)[:, 0]
+        out[name] = {"n": len(tok), "r1": float(hit.mean())}
         if name == "val":
-            anchors = TupleIndex.build(cache, cfg).query_xy
-            seen = seen_places(meta["xy"], anchors, cfg.pos_radius)
-            parts = {**subsets(meta), "seen": np.flatnonzero(seen), "unseen": np.flatnonzero(~seen)}
-            for cond, ix in parts.items():
-                if len(ix):
-                    out[f"val {cond}"] = {"n": int(len(ix)),
-                                          "r1": recall_of(q[ix], db, meta["xy"][ix], db_xy, cfg.pos_radius)["r1"]}
+            c = meta["conditions"]
+            rain, night = (c & COND_RAIN) > 0, (c & COND_NIGHT) > 0
+            seen = seen_places(meta["xy"], anchor_xy, cfg.pos_radius)
+            masks = {"clear": ~rain & ~night, "rain": rain, "night": night, "seen": seen, "unseen": ~seen}
+            for part, m in masks.items():
+                if m.any():
+                    out[f"val {part}"] = {"n": int(m.sum()), "r1": float(hit[m].mean())}
     return out
 
 
@@ -94,16 +84,17 @@ def main() -> None:
     import torch
 
     from crplace_cli.cache import SampleCache
-    from crplace_cli.train import TrainConfig
+    from crplace_cli.train import TrainConfig, TupleIndex
 
     torch.set_num_threads(a.threads)
     cache = SampleCache(a.cache, keep_decoded=True)
+    cfg = TrainConfig(preset=a.preset, anchors="train+database", cross_scene_positives=True)
+    anchor_xy = TupleIndex.build(cache, cfg).query_xy  # the same for every net: geometry only
     rows = []
     for spec in a.nets:
         label, model = build(spec, a.preset)
-        cfg = TrainConfig(model=model.config.variant, preset=a.preset, anchors="train+database", cross_scene_positives=True)
         with torch.no_grad():
-            rows.append({"net": label, **scores(model, cache, cfg)})
+            rows.append({"net": label, **scores(model, cache, cfg, anchor_xy)})
         if not a.json:
             r = rows[-1]
             cols = "  ".join(f"{k} {v['r1']:.3f} (n={v['n']})" for k, v in r.items() if k != "net")

@@ -266,14 +266,22 @@ def validation_database(cache, cfg: TrainConfig) -> list:
     return [t for t, k in zip(db_tok, keep) if k]
 
 
+def ranked_hits(query_desc, db_desc, query_xy, db_xy, radius: float, k: int = 10) -> np.ndarray:
+    """Bool [Q, k]: does the query's n-th nearest database descriptor (exact L2) lie within
+    `radius` metres?"""
+    from db.metrics import planar_distances
+
+    d2 = ((query_desc[:, None, :] - db_desc[None, :, :]) ** 2).sum(-1)
+    ranked = np.argsort(d2, axis=1, kind="stable")[:, :k]
+    return planar_distances(query_xy, db_xy, ranked) <= radius
+
+
 def recall_of(query_desc, db_desc, query_xy, db_xy, radius: float) -> dict:
     """Recall@1/5/10 of exact L2 nearest neighbours: a query counts at N when one of its N
     nearest database descriptors lies within `radius` metres (DESIGN §8)."""
-    from db.metrics import planar_distances, recall_at
+    from db.metrics import recall_at
 
-    d2 = ((query_desc[:, None, :] - db_desc[None, :, :]) ** 2).sum(-1)
-    ranked = np.argsort(d2, axis=1, kind="stable")[:, :10]
-    hits = planar_distances(query_xy, db_xy, ranked) <= radius
+    hits = ranked_hits(query_desc, db_desc, query_xy, db_xy, radius)
     return {f"r{n}": v for n, v in recall_at(hits, (1, 5, 10)).items()}
 
 

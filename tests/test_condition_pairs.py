@@ -1,4 +1,4 @@
-"""benchmarks/condition_pairs.py and fit_vs_generalise.py: the condition bookkeeping they report."""
+"""benchmarks/condition_pairs.py and fit_vs_generalise.py: the condition and place bookkeeping they report."""
 import sys
 from pathlib import Path
 
@@ -7,7 +7,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 from condition_pairs import condition_name, condition_table  # noqa: E402
-from fit_vs_generalise import subsets  # noqa: E402
+from fit_vs_generalise import seen_places  # noqa: E402
 
 from crplace_cli.cache import COND_NIGHT, COND_RAIN  # noqa: E402
 
@@ -23,15 +23,7 @@ def test_condition_table_counts_the_positives_of_each_query_condition_and_skips_
     assert condition_name(COND_RAIN | COND_NIGHT) == "night"
 
 
-def test_subsets_split_queries_by_condition_without_overlap():
-    c = np.array([0, COND_RAIN, COND_NIGHT, 0, COND_RAIN, COND_RAIN | COND_NIGHT], np.uint8)
-    s = subsets({"conditions": c})
-    assert s["clear"].tolist() == [0, 3] and s["rain"].tolist() == [1, 4] and s["night"].tolist() == [2, 5]
-
-
 def test_seen_places_marks_queries_within_the_radius_of_an_anchor():
-    from fit_vs_generalise import seen_places
-
     anchors = np.array([[0.0, 0.0], [100.0, 0.0]])
     q = np.array([[5.0, 0.0], [9.0, 0.0], [9.5, 0.0], [50.0, 0.0], [100.0, 8.0]])
     assert seen_places(q, anchors, 9.0).tolist() == [True, True, False, False, True]

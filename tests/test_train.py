@@ -423,3 +423,13 @@ def test_train_in_bf16_on_cpu_with_native_bf16(cache, tmp_path, monkeypatch, nat
     loss = {amp: r["history"][0]["loss"] for amp, r in runs.items()}
     assert all(np.isfinite(v) for v in loss.values())
     assert (loss[True] != loss[False]) == native, loss
+
+
+def test_ranked_hits_marks_each_rank_within_the_radius():
+    from crplace_cli.train import ranked_hits
+
+    db_d = np.array([[0.0, 0.0], [1.0, 0.0], [5.0, 0.0]], np.float32)
+    db_xy = np.array([[0.0, 0.0], [20.0, 0.0], [3.0, 0.0]])
+    q_d = np.array([[0.9, 0.0]], np.float32)   # nearest descriptors: db 1, then db 0, then db 2
+    hits = ranked_hits(q_d, db_d, np.zeros((1, 2)), db_xy, 9.0, k=3)
+    assert hits.tolist() == [[False, True, True]]
