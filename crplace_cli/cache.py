@@ -267,6 +267,82 @@ class SampleCache:
         }
 
 
+EXTRA_OFFSET_M = 100_000.0  # x shift of extra cache k's positions (k * 100 km): no pair crosses caches
+
+
+class CacheUnion:
+    """A training view of a main cache plus extra caches (`crplace train --extra-anchors`): their
+    train and database samples become the sets `extra_train` and `extra_database`, anchors and
+    positives only; validation and test stay the main cache's. Positions of extra cache k are shifted
+    by k * EXTRA_OFFSET_M in x and its scene names prefixed `k:`, so a positive or an in-batch
+    non-negative never pairs samples of two caches (caches of one map share its coordinates)."""
+
+    def __init__(self, main: SampleCache, extras: list):
+        self.main, self.caches = main, [main, *extras]
+        for c in extras:
+            check_training_cache(c, sets=("database", "train"))
+            check_images_match(c, main.image_size, main.image_fit, who=f"the main cache {main.path}")
+            if c.radar_fields != main.radar_fields or c.cameras != main.cameras:
+                raise CRPlaceError(f"{c.path}: other cameras or radar fields than the main cache {main.path}")
+        self.split = {s: list(v) for s, v in main.split.items()}
+        self.split["extra_train"], self.split["extra_database"] = [], []
+        self._owner = {t: 0 for s in main.split.values() for t in s}
+        for k, c in enumerate(extras, 1):
+            for s in ("train", "database"):
+                for t in c.split[s]:
+                    if t in self._owner:
+                        raise CRPlaceError(f"{c.path}: sample {t} is also in {self.caches[self._owner[t]].path}; pass each cache once")
+                    self._owner[t] = k
+                    self.split["extra_" + s].append(t)
+        for a in ("path", "h5_path", "image_size", "image_fit", "radar_fields", "cameras", "params", "counts", "attrs"):
+            setattr(self, a, getattr(main, a))
+        self.has_depth = all(c.has_depth for c in self.caches)
+
+    @property
+    def _decoded(self):  # in-memory mode is the main cache's (train opens every cache alike)
+        return self.main._decoded
+
+    def tokens(self, set_name: str) -> list:
+        if set_name.startswith("extra_"):
+            return list(self.split[set_name])
+        return self.main.tokens(set_name)
+
+    def _cache_of(self, token):
+        try:
+            return self.caches[self._owner[token]]
+        except KeyError:
+            raise CRPlaceError(f"{self.main.h5_path}: no sample {token!r} in the cache or its extra caches") from None
+
+    def meta(self, tokens) -> dict:
+        tokens = list(tokens)
+        k = np.array([self._owner.get(t, 0) for t in tokens], np.int64)
+        parts = [(i, self.caches[i].meta([t for t, ki in zip(tokens, k) if ki == i])) for i in np.unique(k)]
+        out = {"tokens": tokens}
+        for key in ("poses", "lidar_poses", "timestamps", "conditions"):
+            ref = parts[0][1][key]
+            arr = np.empty((len(tokens), *ref.shape[1:]), ref.dtype)
+            for i, m in parts:
+                arr[k == i] = m[key]
+            out[key] = arr
+        names = np.empty(len(tokens), object)
+        for i, m in parts:
+            names[k == i] = [n if i == 0 else f"{i}:{n}" for n in m["scene_names"]]
+        out["scene_names"] = list(names)
+        for key in ("poses", "lidar_poses"):
+            out[key][:, 0] += k * EXTRA_OFFSET_M
+        out["xy"] = out["poses"][:, :2].copy()
+        return out
+
+    def decode(self, token: str, needs: Needs = Needs()) -> dict:
+        return self._cache_of(token).decode(token, needs)
+
+    batch = SampleCache.batch  # the same collation, over this decode()
+
+    def close(self) -> None:
+        for c in self.caches:
+            c.close()
+
+
 def decode_images(jpegs, hw, where: str) -> np.ndarray:
     """The cache's JPEG bytes (one per camera) -> uint8 [N_cam, H, W, 3]; `where` names the sample in errors."""
     from PIL import Image

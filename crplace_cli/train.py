@@ -82,6 +82,7 @@ class TrainConfig:
     val_every: int = 1             # validate every N epochs (and after the last); 0: never (best.pt = last epoch)
     val_initial: bool = False      # also validate the untrained model (epoch 0 of metrics.csv; never best.pt)
     val_database: int | None = None    # validate against a fixed subset of the database (None: all)
+    extra_anchors: list = field(default_factory=list)  # other caches whose train + database samples are extra anchors
 
 
 # --------------------------------------------------------------------------- geometry of tuples
@@ -112,11 +113,12 @@ class TupleIndex:
     @classmethod
     def build(cls, cache, cfg: TrainConfig) -> "TupleIndex":
         """Anchors are the training queries (paper) or, with `anchors="train+database"`, the
-        database frames too (a database anchor is never its own positive). With
+        database frames too (a database anchor is never its own positive); with extra caches
+        (`cache.CacheUnion`) their training queries (and database frames) as well. With
         `cross_scene_positives`, positives from the anchor's own scene are dropped (anchors left
         without positives are dropped): the model must then match across runs."""
-        db_tok = cache.tokens("database")
-        q_tok = list(cache.tokens("train"))
+        db_tok = cache.tokens("database") + list(cache.split.get("extra_database", []))
+        q_tok = list(cache.tokens("train")) + list(cache.split.get("extra_train", []))
         if cfg.anchors == "train+database":
             q_tok += db_tok
         elif cfg.anchors != "train":
@@ -412,7 +414,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     from models.checkpoint import read_checkpoint
     from models.depth import depth_loss, depth_targets
 
-    from .cache import SampleCache, check_images_match, check_training_cache
+    from .cache import CacheUnion, SampleCache, check_images_match, check_training_cache
     from .sequence import add_history
 
     from .cache import Needs
@@ -421,6 +423,8 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
 
     cache = SampleCache(cache_path, keep_decoded=cfg.in_memory)
     check_training_cache(cache)
+    if cfg.extra_anchors:  # more places to train on; validation stays on cache_path
+        cache = CacheUnion(cache, [SampleCache(p, keep_decoded=cfg.in_memory) for p in cfg.extra_anchors])
     if cfg.mining not in ("cached", "inbatch", "grouped"):
         raise CRPlaceError(f"unknown mining mode {cfg.mining!r}; choose cached, inbatch or grouped")
     run = Path(run_dir)

@@ -433,3 +433,73 @@ def test_ranked_hits_marks_each_rank_within_the_radius():
     q_d = np.array([[0.9, 0.0]], np.float32)   # nearest descriptors: db 1, then db 0, then db 2
     hits = ranked_hits(q_d, db_d, np.zeros((1, 2)), db_xy, 9.0, k=3)
     assert hits.tolist() == [[False, True, True]]
+
+
+@pytest.fixture(scope="module")
+def extra_cache(tmp_path_factory):
+    """The same drives under another version name: other tokens, the same positions as `cache`."""
+    root = tmp_path_factory.mktemp("nus-extra")
+    make_dataset(root, version="v1.0-trainval", scenes=SCENES, lidar_points=200, seed=1)
+    out = tmp_path_factory.mktemp("cache-extra") / "c"
+    preprocess(root, ["v1.0-trainval"], out, PreprocessConfig(sweeps=2, image_size=HW))
+    return out
+
+
+def test_extra_anchors_pair_only_within_their_own_cache(cache, extra_cache):
+    """--extra-anchors: the other cache's train + database samples become anchors whose positives
+    are its own database frames, although its drives lie on the very positions of the main cache's;
+    validation keeps the main cache's val queries and database."""
+    from crplace_cli.cache import CacheUnion, SampleCache
+    from crplace_cli.train import TupleIndex, validation_database
+
+    main, extra = SampleCache(cache), SampleCache(extra_cache)
+    union = CacheUnion(SampleCache(cache), [SampleCache(extra_cache)])
+    cfg = _cfg(anchors="train+database", cross_scene_positives=True)
+    alone, idx = TupleIndex.build(main, cfg), TupleIndex.build(union, cfg)
+    owner = {t: 0 for s in ("train", "database") for t in main.tokens(s)}
+    owner.update({t: 1 for s in ("train", "database") for t in extra.tokens(s)})
+    from_extra = [q for q in idx.queries if owner[q] == 1]
+    # an anchor needs a negative beyond 18 m: the other cache's frames (100 km away) can be one
+    assert from_extra and set(alone.queries) <= set(idx.queries) - set(from_extra)
+    assert set(idx.database) == set(main.tokens("database")) | set(extra.tokens("database"))
+    for q, p in zip(idx.queries, idx.positives):
+        assert len(p) and all(owner[idx.database[i]] == owner[q] for i in p), q
+    # the extra cache's anchors have the same positives as in a training run on that cache alone
+    by_token = dict(zip(idx.queries, idx.positives))
+    own = TupleIndex.build(extra, cfg)
+    assert set(own.queries) <= set(from_extra)
+    for q, p in zip(own.queries + alone.queries, own.positives + alone.positives):
+        ref = own.database if owner[q] else alone.database
+        assert sorted(idx.database[i] for i in by_token[q]) == sorted(ref[i] for i in p)
+    assert union.tokens("val") == main.tokens("val")
+    assert validation_database(union, cfg) == validation_database(main, cfg)
+    assert union.meta(from_extra[:1])["scene_names"][0].startswith("1:")
+
+
+def test_extra_anchors_refuse_a_cache_twice_or_other_images(cache, extra_cache, tmp_path):
+    from crplace_cli.cache import CacheUnion, SampleCache
+
+    with pytest.raises(CRPlaceError, match="pass each cache once"):
+        CacheUnion(SampleCache(cache), [SampleCache(extra_cache), SampleCache(extra_cache)])
+    with pytest.raises(CRPlaceError, match="pass each cache once"):
+        CacheUnion(SampleCache(cache), [SampleCache(cache)])
+    root = tmp_path / "nus"
+    make_dataset(root, version="v1.0-test", scenes=SCENES[:2], lidar_points=50)
+    preprocess(root, ["v1.0-test"], tmp_path / "small", PreprocessConfig(sweeps=1, image_size=(32, 96)))
+    with pytest.raises(CRPlaceError, match=r"small: cache images are 32x96 .* the main cache"):
+        CacheUnion(SampleCache(cache), [SampleCache(tmp_path / "small")])
+
+
+def test_train_with_extra_anchors_cli(cache, extra_cache, tmp_path):
+    """A short run through the CLI: more anchors, the option in config.json, validation unchanged."""
+    args = ["train", str(cache), "--model", "bevfusion-r", "--preset", "tiny", "--epochs", "1", "--batch-size", "2",
+            "--mining", "inbatch", "--anchors", "train+database", "--cross-scene-positives", "--max-queries", "4", "--json"]
+    one = CliRunner().invoke(cli, args + ["-o", str(tmp_path / "one")])
+    two = CliRunner().invoke(cli, args + ["-o", str(tmp_path / "two"), "--extra-anchors", str(extra_cache)])
+    assert one.exit_code == 0 and two.exit_code == 0, (one.output, two.output)
+    n = [int(r.output.split(" on ")[1].split()[0]) for r in (one, two)]
+    assert n[1] > n[0]
+    cfg = json.loads((tmp_path / "two" / "config.json").read_text())
+    assert cfg["train"]["extra_anchors"] == [str(extra_cache)]
+    bad = CliRunner().invoke(cli, args + ["-o", str(tmp_path / "bad"), "--extra-anchors", str(tmp_path / "nowhere")])
+    assert bad.exit_code == 1 and "nowhere: no such cache directory" in bad.output and not (tmp_path / "bad" / "last.pt").exists()
