@@ -315,6 +315,8 @@ class CacheUnion:
 
     def meta(self, tokens) -> dict:
         tokens = list(tokens)
+        if not tokens:
+            return self.main.meta(tokens)
         k = np.array([self._owner.get(t, 0) for t in tokens], np.int64)
         parts = [(i, self.caches[i].meta([t for t, ki in zip(tokens, k) if ki == i])) for i in np.unique(k)]
         out = {"tokens": tokens}

@@ -474,6 +474,10 @@ def test_extra_anchors_pair_only_within_their_own_cache(cache, extra_cache):
     assert union.tokens("val") == main.tokens("val")
     assert validation_database(union, cfg) == validation_database(main, cfg)
     assert union.meta(from_extra[:1])["scene_names"][0].startswith("1:")
+    assert len(union.meta([])["xy"]) == 0
+    mixed = union.meta([from_extra[0], alone.queries[0]])   # rows keep the order asked for
+    np.testing.assert_allclose(mixed["xy"][1], main.meta(alone.queries[:1])["xy"][0])
+    np.testing.assert_allclose(mixed["xy"][0], extra.meta(from_extra[:1])["xy"][0] + [1e5, 0])
 
 
 def test_extra_anchors_refuse_a_cache_twice_or_other_images(cache, extra_cache, tmp_path):
