@@ -294,17 +294,14 @@ class CacheUnion:
                         raise CRPlaceError(f"{c.path}: sample {t} is also in {self.caches[self._owner[t]].path}; pass each cache once")
                     self._owner[t] = k
                     self.split["extra_" + s].append(t)
-        for a in ("path", "h5_path", "image_size", "image_fit", "radar_fields", "cameras", "params", "counts", "attrs"):
-            setattr(self, a, getattr(main, a))
-        self.has_depth = all(c.has_depth for c in self.caches)
+        for a in ("path", "h5_path", "image_size", "image_fit", "radar_fields", "cameras", "params", "counts", "attrs", "has_depth"):
+            setattr(self, a, getattr(main, a))  # every extra has depth too: check_training_cache above
 
     @property
     def _decoded(self):  # in-memory mode is the main cache's (train opens every cache alike)
         return self.main._decoded
 
-    def tokens(self, set_name: str) -> list:
-        if set_name.startswith("extra_"):
-            return list(self.split[set_name])
+    def tokens(self, set_name: str) -> list:  # the main cache's sets (TupleIndex reads the extra ones from split)
         return self.main.tokens(set_name)
 
     def _cache_of(self, token):
