@@ -20,6 +20,8 @@ Examples:
   crplace train cache -o run --val-every 2 --val-database 500 --loader-workers 2 --in-memory
   crplace train cache -o run --val-initial --margin 0.2       # epoch 0 = the untrained network
   crplace train cache -o run --val-every 0 --epochs 4         # no validation: best.pt = last epoch
+  crplace train cache -o run --extra-anchors ../city2/cache   # train on the places of a second map too
+  crplace train cache -o run --epochs 24 --lr-step 8          # a longer run, lr halved every 8 epochs
 """
 
 
@@ -65,6 +67,8 @@ def register_train(group) -> None:
     @click.option("--epochs", default=10, show_default=True, type=click.IntRange(1))
     @click.option("--batch-size", default=4, show_default=True, type=click.IntRange(1), help="Tuples per step (paper: 4).")
     @click.option("--lr", default=1e-3, show_default=True, type=float)
+    @click.option("--lr-step", default=5, show_default=True, type=click.IntRange(1), help="Multiply the lr by --lr-gamma every this many epochs (paper: 5).")
+    @click.option("--lr-gamma", default=0.5, show_default=True, type=click.FloatRange(0, 1, min_open=True), help="Factor of the step lr schedule (paper: 0.5; 1 keeps the lr constant).")
     @click.option("--mining", default="cached", show_default=True, type=click.Choice(["cached", "inbatch", "grouped"]), help="cached = the paper's; inbatch = cheap; grouped = inbatch with batches of look-alike places.")
     @click.option("--negatives", default=10, show_default=True, type=click.IntRange(1), help="k negatives per query.")
     @click.option("--margin", default=0.1, show_default=True, type=click.FloatRange(0, min_open=True),
@@ -100,7 +104,7 @@ def register_train(group) -> None:
     @click.option("--seed", default=0, show_default=True, type=int)
     @click.option("--resume", is_flag=True, help="Continue from RUN/last.pt.")
     @click.option("--json", "as_json", is_flag=True, help="Print the training summary as JSON.")
-    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, mining, negatives, margin, anchors, cross_scene_positives, extra_anchors, max_queries, no_depth_loss, optimizer, warmup_steps, augment, device, no_amp, workers,
+    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, lr_step, lr_gamma, mining, negatives, margin, anchors, cross_scene_positives, extra_anchors, max_queries, no_depth_loss, optimizer, warmup_steps, augment, device, no_amp, workers,
                   loader_workers, in_memory, chunk, checkpointing, val_every, val_database, val_initial, seed, resume, as_json):
         from . import train as T
         from .augment import Augment
@@ -115,7 +119,7 @@ def register_train(group) -> None:
             overrides["aggregator"] = aggregator
         check_outputs([os.path.join(run_dir, n) for n in ("config.json", "last.pt", "best.pt", "metrics.csv")],
                       [cache, *extra_anchors, overrides.get("backbone_weights")])
-        cfg = T.TrainConfig(model=model, preset=preset, overrides=overrides, epochs=epochs, batch_size=batch_size, lr=lr,
+        cfg = T.TrainConfig(model=model, preset=preset, overrides=overrides, epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step, lr_gamma=lr_gamma,
                             mining=mining, negatives=negatives, margin=margin, anchors=anchors, cross_scene_positives=cross_scene_positives, extra_anchors=list(extra_anchors), max_queries=max_queries, depth_loss=not no_depth_loss,
                             seed=seed, device=device, amp=not no_amp, optimizer=optimizer, warmup_steps=warmup_steps, augment=augment,
                             loader_workers=loader_workers, in_memory=in_memory,

@@ -159,6 +159,21 @@ def test_val_every_0_never_validates_and_keeps_the_last_epoch(cache, tmp_path, m
     assert "last epoch 1 (not validated)" in r.output
 
 
+def test_cli_lr_step_and_gamma_set_the_schedule(cache, tmp_path):
+    base = ["train", str(cache), "--preset", "tiny", "--mining", "inbatch", "--epochs", "2", "--batch-size", "2",
+            "--max-queries", "2", "--no-depth-loss", "--val-every", "0", "--lr", "0.01"]
+    r = CliRunner().invoke(cli, base + ["-o", str(tmp_path / "s"), "--lr-step", "1", "--lr-gamma", "0.1"])
+    assert r.exit_code == 0, r.output
+    lrs = [float(row["lr"]) for row in csv.DictReader(open(tmp_path / "s" / "metrics.csv"))]
+    assert lrs == pytest.approx([1e-3, 1e-4])  # the lr after each epoch's scheduler step
+    assert json.loads((tmp_path / "s" / "config.json").read_text())["train"]["lr_step"] == 1
+    r = CliRunner().invoke(cli, base + ["-o", str(tmp_path / "d")])  # default: x0.5 every 5 epochs
+    assert r.exit_code == 0, r.output
+    assert [float(row["lr"]) for row in csv.DictReader(open(tmp_path / "d" / "metrics.csv"))] == pytest.approx([0.01, 0.01])
+    r = CliRunner().invoke(cli, base + ["-o", str(tmp_path / "b"), "--lr-gamma", "0"])
+    assert r.exit_code == 2 and "--lr-gamma" in r.output
+
+
 def test_val_initial_validates_the_untrained_network_first_and_never_keeps_it(cache, tmp_path, monkeypatch):
     import models
 
