@@ -129,6 +129,10 @@ class Budget:
     in_memory: bool = _DEMO.in_memory
     seed: int = 0
     device: str = "auto"
+    val_every: int = 1             # validate every N epochs (and after the last); best.pt among those
+    lr_step: int = 5               # lr x0.5 every lr_step epochs (the paper's 5)
+    extra_cities: int = 0          # other demo cities (seeds seed+1 ...) whose samples are extra anchors
+    extra_anchors: tuple = ()      # their caches (set by main)
 
 
 def cpu_model() -> str:
@@ -180,6 +184,23 @@ def prepare_data(city: Path, cache: Path, seed: int, workers: int, image_size: t
     return times
 
 
+def prepare_extra_cities(workdir: Path, seed: int, n: int, workers: int, image_size: tuple, image_fit: str = "crop") -> tuple[list[Path], float]:
+    """The caches of `n` more `demo` cities (seeds seed+1 ... seed+n), training anchors only
+    (`crplace train --extra-anchors`): generated and preprocessed unless complete, each city
+    deleted once its cache is written (only the cache is read). Returns (caches, seconds)."""
+    import shutil
+
+    t0, caches = time.time(), []
+    for k in range(1, n + 1):
+        root = workdir / "extra-cities" / f"seed{seed + k}"
+        cache = root / "cache"
+        if not (cache / "split.json").exists():
+            prepare_data(root / "city", cache, seed + k, workers, image_size, image_fit)
+        shutil.rmtree(root / "city", ignore_errors=True)
+        caches.append(cache)
+    return caches, round(time.time() - t0, 1)
+
+
 def split_counts(cache: Path) -> dict:
     """Samples per split set, with their rain / night counts (from the cache index)."""
     from crplace_cli.cache import COND_NIGHT, COND_RAIN, SampleCache
@@ -206,7 +227,8 @@ def train_config(name: str, budget: Budget):
                        lr=budget.lr, seed=budget.seed, device=budget.device, depth_loss=budget.depth_loss,
                        anchors=budget.anchors, cross_scene_positives=budget.cross_scene_positives,
                        optimizer=budget.optimizer, warmup_steps=budget.warmup_steps, augment=dict(budget.augment),
-                       in_memory=budget.in_memory, val_initial=True)
+                       in_memory=budget.in_memory, val_initial=True, val_every=budget.val_every, lr_step=budget.lr_step,
+                       extra_anchors=[str(Path(c).resolve()) for c in budget.extra_anchors])
 
 
 def read_metrics(run: Path) -> tuple[dict | None, list[dict]]:
@@ -218,6 +240,13 @@ def read_metrics(run: Path) -> tuple[dict | None, list[dict]]:
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     return next((r for r in rows if int(r["epoch"]) == 0), None), [r for r in rows if int(r["epoch"]) >= 1]
+
+
+def best_row(history: list[dict]) -> dict:
+    """The validated epoch `crplace train` kept as best.pt: the first with the highest val R@1
+    (epochs that were not validated, with `--val-every N`, have an empty val_r1)."""
+    validated = [h for h in history if h.get("val_r1") not in ("", None)]
+    return max(validated, key=lambda h: float(h["val_r1"]))
 
 
 def check_run_matches(run: Path, cfg) -> None:
@@ -268,6 +297,8 @@ def run_units(names: list[str], args, workdir: Path) -> None:
               "--mining", args.mining, "--preset", args.preset, "--seed", str(args.seed), "--device", args.device,
               "--threads", str(threads), "--workers", "1", "--no-baselines", "--jobs", "1"]
     common += ["--max-queries", str(args.max_queries)] if args.max_queries else []
+    common += ["--val-every", str(args.val_every), "--lr-step", str(args.lr_step), "--extra-cities", str(args.extra_cities)]
+    common += [a for c in args.extra_cache for a in ("--extra-cache", c)]
     common += ["--city", args.city] if args.city else []
     common += ["--cache", args.cache] if args.cache else []
     queue, running, failed = list(units.items()), {}, []
@@ -528,14 +559,24 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
                     [[s, counts[s]["n"], counts[s]["rain"], counts[s]["night"], counts[s]["clear"]]
                      for s in ("database", "train", "val", "test")]) + "\n")
     n_anchors = counts["train"]["n"] + (counts["database"]["n"] if b.anchors == "train+database" else 0)
+    extra = counts.get("extra", [])
+    n_extra = sum(c["train"]["n"] + (c["database"]["n"] if b.anchors == "train+database" else 0) for c in extra)
+    n_anchors += n_extra
+    cities = f"other demo cities (seeds {b.seed + 1}-{b.seed + b.extra_cities})" if b.extra_cities else ""
+    if len(extra) > b.extra_cities:
+        cities += (" and " if cities else "") + ", ".join(f"`{c}`" for c in b.extra_anchors[b.extra_cities:])
+    extra_text = (f" + {n_extra} training and database samples of {len(extra)} other cache(s) ({cities}; "
+                  "`crplace train --extra-anchors`: positives inside each cache, validation and test on this city)") if extra else ""
+    not_demo = [t for t, differs in (("the extra anchors", bool(extra)), (f"lr step {b.lr_step}", b.lr_step != 5),
+                                     (f"validation every {b.val_every} epochs", b.val_every != 1)) if differs]
     steps = -(-min(n_anchors, b.max_queries or n_anchors) // b.batch_size)
     L.append(f"Budget, the same for every variant: preset `{b.preset}`, {b.epochs} epochs × {steps} steps of "
-             f"{b.batch_size} tuples (anchors: {counts['train']['n']} training queries{' + the database frames' if b.anchors == 'train+database' else ''}{'' if not b.max_queries else f', at most {b.max_queries} per epoch'}), "
+             f"{b.batch_size} tuples (anchors: {counts['train']['n']} training queries{' + the database frames' if b.anchors == 'train+database' else ''}{extra_text}{'' if not b.max_queries else f', at most {b.max_queries} per epoch'}), "
              f"`{b.mining}` mining{' (in-batch negatives, each batch filled with places that looked alike at the last validation)' if b.mining == 'grouped' else ''} ({'the paper' if b.mining == 'cached' else 'not the paper'}'s recipe; the paper mines "
-             f"k = 10 hard negatives from cached descriptors), {b.optimizer.upper() if b.optimizer == 'sgd' else 'AdamW'} lr {b.lr}{f' with {b.warmup_steps} warm-up steps' if b.warmup_steps else ''}, augmentation {_augment_text(b.augment)}, depth loss {'on (weight 3)' if b.depth_loss else 'off'}, "
+             f"k = 10 hard negatives from cached descriptors), {b.optimizer.upper() if b.optimizer == 'sgd' else 'AdamW'} lr {b.lr}{f' with {b.warmup_steps} warm-up steps' if b.warmup_steps else ''} x0.5 every {b.lr_step} epochs, augmentation {_augment_text(b.augment)}, depth loss {'on (weight 3)' if b.depth_loss else 'off'}, "
              f"anchors `{b.anchors}`{', positives from other scenes only' if b.cross_scene_positives else ''} "
-             f"(the demo's budget, crplace_cli/demo.py), seed {b.seed}, device `{ctx['device']}` ({ctx.get('precision', 'fp32')}), "
-             f"torch threads {ctx['threads']}. The best epoch by validation R@1 is the one evaluated.\n")
+             f"(the demo's budget, crplace_cli/demo.py{', except ' + ', '.join(not_demo) if not_demo else ''}), seed {b.seed}, device `{ctx['device']}` ({ctx.get('precision', 'fp32')}), "
+             f"torch threads {ctx['threads']}. The best epoch by validation R@1{f' (validated every {b.val_every} epochs and after the last)' if b.val_every > 1 else ''} is the one evaluated.\n")
     L.append("Metrics (DESIGN §8): a retrieval is correct when the database frame lies within 9 m; R@N in %, "
              "max F1 and AP from the top-1 PR curve. Paper: nuScenes Boston test set (3696 queries); ours: "
              f"{counts['test']['n']} synthetic test queries ({counts['test']['rain']} rain, {counts['test']['night']} night, "
@@ -598,7 +639,7 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
         t_train = 0.0 if name in SAME_RUN else sum(float(h["seconds"]) for h in hist) + (float(u["val_seconds"]) if u else 0.0)
         t = t_train + res["seconds"]["encode"] + res["seconds"]["eval"]
         total += t
-        best = max(hist, key=lambda h: float(h["val_r1"]))
+        best = best_row(hist)
         rows.append([f"`{name}`", res.get("dim", "?"), len(hist), f"{t_train:.0f}", f"{t_train / max(len(hist), 1):.1f}",
                      f"{res['seconds']['encode'] + res['seconds']['eval']:.0f}", f"{t:.0f}",
                      _pct(float(u["val_r1"])) if u else "not run",
@@ -609,8 +650,9 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
              "(`crplace train --val-initial`); a trained variant that does not beat it learned nothing its random "
              "features did not already hold. It is never the evaluated model.\n")
     prep = ctx["prep_seconds"]
+    extra_s = f", the extra cities {prep['extra cities']} s" if "extra cities" in prep else ""
     L.append(f"Variants together: {total:.0f} s ({total / 60:.1f} min); data (synth {prep['synth']} s, preprocess "
-             f"{prep['preprocess']} s, 0 when reused), non-learned baselines {ctx['baseline_seconds']} s; this "
+             f"{prep['preprocess']} s{extra_s}, 0 when reused), non-learned baselines {ctx['baseline_seconds']} s; this "
              f"invocation ran {ctx['invocation_seconds']:.0f} s of wall time ({ctx['invocation_seconds'] / 60:.1f} min, "
              f"{ctx.get('jobs', 1)} variant(s) at a time; reused steps cost "
              f"nothing here, their time is the one recorded when they ran). Load average (1 min) at start / end: "
@@ -618,7 +660,7 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
 
     L.append("## Reading notes (facts from this run)\n")
     trained = [n for n in VARIANTS if n in results]
-    still = [n for n in trained if int(max(results[n]["history"], key=lambda h: float(h["val_r1"]))["epoch"]) == len(results[n]["history"])]
+    still = [n for n in trained if int(best_row(results[n]["history"])["epoch"]) == len(results[n]["history"])]
     L.append(f"- Training data: {counts['train']['n']} training queries against {counts['database']['n']} database "
              f"samples, {counts['train']['rain']} of the training queries rain and {counts['train']['night']} night "
              f"(the database has {counts['database']['rain']} rain samples); {b.epochs * steps} optimiser steps per variant.")
@@ -661,6 +703,13 @@ def main(argv=None) -> int:
     ap.add_argument("--max-queries", type=int, default=Budget.max_queries, help="cap on training queries per epoch")
     ap.add_argument("--preset", default=Budget.preset)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--val-every", type=int, default=Budget.val_every, help="validate every N epochs (crplace train --val-every); best.pt is chosen among them")
+    ap.add_argument("--lr-step", type=int, default=Budget.lr_step, help="lr x0.5 every N epochs (crplace train --lr-step; paper 5)")
+    ap.add_argument("--extra-cities", type=int, default=Budget.extra_cities,
+                    help="train every variant also on the train + database samples of N other demo cities (seeds SEED+1 ...; "
+                         "crplace train --extra-anchors); made under WORKDIR/extra-cities when missing. Validation and test stay on the main city")
+    ap.add_argument("--extra-cache", action="append", default=[], metavar="CACHE",
+                    help="an existing preprocess cache whose train + database samples are extra anchors (repeatable; after the --extra-cities ones)")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--threads", type=int, default=None, help="torch / FAISS threads (default: torch's)")
     ap.add_argument("--workers", type=int, default=2, help="processes for synth / preprocess")
@@ -676,6 +725,11 @@ def main(argv=None) -> int:
         ap.error(f"unknown variant(s) {', '.join(unknown)}; choose from {', '.join(VARIANTS)}")
     if args.epochs < 1:
         ap.error("--epochs must be >= 1")
+    if args.val_every < 1 or args.lr_step < 1 or args.extra_cities < 0:
+        ap.error("--val-every and --lr-step must be >= 1, --extra-cities >= 0")
+    for c in args.extra_cache:
+        if not (Path(c) / "split.json").exists():
+            ap.error(f"--extra-cache {c}: not a preprocess cache (no split.json)")
     t_start = time.time()
     commit = _git_commit()   # before anything is written (curves inside the repo would make it "+dirty")
     load0 = os.getloadavg()[0]
@@ -687,7 +741,8 @@ def main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     budget = Budget(preset=args.preset, epochs=args.epochs, batch_size=args.batch_size, mining=args.mining,
-                    max_queries=args.max_queries, seed=args.seed, device=args.device)
+                    max_queries=args.max_queries, seed=args.seed, device=args.device, val_every=args.val_every,
+                    lr_step=args.lr_step, extra_cities=args.extra_cities)
     workdir = Path(args.workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     city = Path(args.city) if args.city else workdir / "city"
@@ -696,6 +751,12 @@ def main(argv=None) -> int:
     mcfg = models.config_for("crplace", args.preset)
     prep = prepare_data(city, cache, args.seed, args.workers, tuple(mcfg.image_size), mcfg.image_fit)
     counts = split_counts(cache)
+    extra = []
+    if args.extra_cities:
+        extra, prep["extra cities"] = prepare_extra_cities(workdir, args.seed, args.extra_cities, args.workers, tuple(mcfg.image_size), mcfg.image_fit)
+    extra += [Path(c) for c in args.extra_cache]
+    budget.extra_anchors = tuple(extra)
+    counts["extra"] = [split_counts(c) for c in extra]
 
     baselines, t_bl = None, 0.0
     if not args.no_baselines:

@@ -26,6 +26,13 @@ def _col(rows: list[dict], key: str) -> np.ndarray:
     return np.asarray(out, np.float64)
 
 
+def _validated(ep: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The epochs that hold a value of `y` and those values: with `--val-every N` only every Nth
+    epoch is validated, and the recall line should join those, not break at every gap."""
+    keep = np.isfinite(y)
+    return ep[keep], y[keep]
+
+
 # --------------------------------------------------------------------------- training
 
 
@@ -47,7 +54,7 @@ def plot_training_curves(history: list[dict], path) -> str:
     ax_lr.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
     ax_l.set_title("loss and learning rate")
     for n, c in ((1, "C0"), (5, "C1"), (10, "C2")):
-        ax_r.plot(ep, 100 * _col(history, f"val_r{n}"), "o-", color=c, label=f"R@{n}")
+        ax_r.plot(*_validated(ep, 100 * _col(history, f"val_r{n}")), "o-", color=c, label=f"R@{n}")
     ax_r.set_xlabel("epoch")
     ax_r.set_ylabel("validation recall [%]")
     ax_r.set_ylim(0, 102)
@@ -73,7 +80,7 @@ def plot_learning_curves(runs: dict, path) -> str:
         style = dict(color=f"C{i % 10}", linestyle=LINE_STYLES[(i // 10) % len(LINE_STYLES)], marker="o",
                      markersize=3, label=name)
         ax_l.plot(ep, _col(rows, "loss"), **style)
-        ax_r.plot(ep, 100 * _col(rows, "val_r1"), **style)
+        ax_r.plot(*_validated(ep, 100 * _col(rows, "val_r1")), **style)
     ax_l.set_ylabel("training loss")
     ax_r.set_ylabel("validation R@1 [%]")
     ax_r.set_ylim(0, 102)

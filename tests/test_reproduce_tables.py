@@ -2,6 +2,8 @@
 import sys
 from pathlib import Path
 
+import pytest
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 import reproduce_tables as rt  # noqa: E402
@@ -84,3 +86,66 @@ def test_jobs_train_side_by_side_and_the_tables_reuse_them(tmp_path, capsys):
     assert line.split("|")[8].strip() == rt._pct(float(h0["val_r1"]))
     assert "2 variant(s) at a time" in text
     assert "**Smoke run" in text and f"Only 3 of the {len(rt.VARIANTS)} variants" in text and "Partial run" not in text
+
+
+def test_extra_caches_val_every_and_lr_step_reach_every_variant(tmp_path, capsys):
+    """--extra-cache / --val-every / --lr-step: the run is trained with the other cache's samples
+    as extra anchors, validated only every N epochs (the best epoch chosen among those) and the lr
+    stepped as asked; results.md states all three."""
+    import csv
+    import json
+
+    from conftest_split import SceneSpec, make_dataset
+    from crplace_cli.preprocess import PreprocessConfig, preprocess
+
+    scenes = (SceneSpec("scene-0101", "boston-seaport", 0.0, speed=6.0, n_samples=12),
+              SceneSpec("scene-0102", "boston-seaport", 5.0, y=0.5, speed=6.0, n_samples=12),
+              SceneSpec("scene-0103", "boston-seaport", 120.0, y=1.0, speed=6.0, n_samples=12, description="Rain"),
+              SceneSpec("scene-0104", "boston-seaport", 130.0, y=-1.0, speed=6.0, n_samples=12, description="Night"))
+    caches = []
+    for i, version in enumerate(("v1.0-mini", "v1.0-trainval")):   # other version: other tokens
+        make_dataset(tmp_path / f"city{i}", version=version, scenes=scenes, lidar_points=200, seed=i)
+        preprocess(tmp_path / f"city{i}", [version], tmp_path / f"cache{i}", PreprocessConfig(sweeps=2, image_size=(64, 160)))
+        caches.append(tmp_path / f"cache{i}")
+    work = tmp_path / "work"
+    args = ["--workdir", str(work), "--city", str(tmp_path / "city0"), "--cache", str(caches[0]), "--preset", "tiny",
+            "--epochs", "3", "--batch-size", "2", "--max-queries", "4", "--variants", "bevfusion-r", "--threads", "1",
+            "--no-baselines", "--out", str(tmp_path / "r.md"), "--curves", str(tmp_path / "c.png"),
+            "--val-every", "2", "--lr-step", "1", "--extra-cache", str(caches[1])]
+    assert rt.main(args) == 0
+    run = work / "tables" / "bevfusion-r"
+    cfg = json.loads((run / "config.json").read_text())["train"]
+    assert cfg["extra_anchors"] == [str(caches[1].resolve())] and cfg["val_every"] == 2 and cfg["lr_step"] == 1
+    with open(run / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["epoch"] for r in rows] == ["0", "1", "2", "3"]
+    assert rows[1]["val_r1"] == "" and rows[2]["val_r1"] != "" and rows[3]["val_r1"] != ""   # epochs 2 and 3 (the last)
+    assert [float(r["lr"]) for r in rows[1:]] == pytest.approx([0.005, 0.0025, 0.00125])   # the demo's lr 0.01, halved each epoch
+    text = (tmp_path / "r.md").read_text()
+    assert "samples of 1 other cache(s)" in text and str(caches[1]) in text and "x0.5 every 1 epochs" in text
+    assert "except the extra anchors, lr step 1, validation every 2 epochs" in text
+    assert "validated every 2 epochs and after the last" in text
+    best = rt.best_row(rows[1:])
+    assert best["epoch"] in ("2", "3") and best["val_r1"] != ""
+    # a missing extra cache is refused before anything runs
+    with pytest.raises(SystemExit):
+        rt.main(args[:-1] + [str(tmp_path / "nowhere")])
+    assert "not a preprocess cache" in capsys.readouterr().err
+
+
+def test_prepare_extra_cities_makes_each_seed_once_and_keeps_only_its_cache(tmp_path, monkeypatch):
+    made = []
+
+    def fake_prepare(city, cache, seed, workers, image_size, image_fit="crop"):
+        made.append(seed)
+        city.mkdir(parents=True)
+        cache.mkdir(parents=True)
+        (cache / "split.json").write_text("{}")
+        return {}
+
+    monkeypatch.setattr(rt, "prepare_data", fake_prepare)
+    caches, _ = rt.prepare_extra_cities(tmp_path, 0, 2, 1, (64, 192))
+    assert made == [1, 2] and caches == [tmp_path / "extra-cities" / "seed1" / "cache", tmp_path / "extra-cities" / "seed2" / "cache"]
+    assert not (tmp_path / "extra-cities" / "seed1" / "city").exists()
+    caches2, _ = rt.prepare_extra_cities(tmp_path, 0, 3, 1, (64, 192))   # complete caches are reused
+    assert made == [1, 2, 3] and caches2[:2] == caches

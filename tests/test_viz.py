@@ -236,3 +236,12 @@ def test_show_spectrum_block_is_the_descriptor_for_2d_and_sector_heads():
         with torch.inference_mode():
             d = net(batch)["descriptor"][0].double().numpy()[: h * w]
         np.testing.assert_allclose(block / np.linalg.norm(block), d / np.linalg.norm(d), atol=1e-5, err_msg=str(kw))
+
+
+def test_recall_lines_join_the_validated_epochs_only():
+    """--val-every 2: the recall line of curves.png runs through epochs 2 and 4, not NaN gaps."""
+    from crplace_cli.viz import _col, _validated
+
+    rows = [{"epoch": e, "val_r1": v} for e, v in ((1, ""), (2, "0.25"), (3, ""), (4, "0.5"))]
+    ep, y = _validated(_col(rows, "epoch"), _col(rows, "val_r1"))
+    assert ep.tolist() == [2.0, 4.0] and y.tolist() == [0.25, 0.5]
