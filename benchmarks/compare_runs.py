@@ -51,13 +51,12 @@ def compare(groups: dict[str, list[dict]]) -> dict:
         epochs = sorted(set.intersection(*(set(r) for r in runs))) if runs else []
         out["groups"][name] = {e: {"r1": float(np.mean([r[e][0] for r in runs])),
                                    "r5": float(np.mean([r[e][1] for r in runs]))} for e in epochs}
-    names = list(groups)
-    base = groups[names[0]]
-    for name in names[1:]:
-        diffs = {}
-        for e in sorted(set(out["groups"][names[0]]) & set(out["groups"][name])):
-            n = min(len(base), len(groups[name]))
-            diffs[e] = [groups[name][i][e][0] - base[i][e][0] for i in range(n)]
+    first, *later = list(groups)
+    base = groups[first]
+    for name in later:
+        pairs = list(zip(base, groups[name]))   # run i against run i
+        diffs = {e: [b[e][0] - a[e][0] for a, b in pairs]
+                 for e in sorted(set(out["groups"][first]) & set(out["groups"][name]))}
         flat = [d for v in diffs.values() for d in v]
         out["paired"][name] = {"by_epoch": diffs, "mean": float(np.mean(flat)) if flat else None,
                                "ahead": sum(d > 0 for d in flat), "level": sum(d == 0 for d in flat), "n": len(flat)}

@@ -567,8 +567,8 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
         cities += (" and " if cities else "") + ", ".join(f"`{c}`" for c in b.extra_anchors[b.extra_cities:])
     extra_text = (f" + {n_extra} training and database samples of {len(extra)} other cache(s) ({cities}; "
                   "`crplace train --extra-anchors`: positives inside each cache, validation and test on this city)") if extra else ""
-    not_demo = [t for t, differs in (("the extra anchors", bool(extra)), (f"lr step {b.lr_step}", b.lr_step != 5),
-                                     (f"validation every {b.val_every} epochs", b.val_every != 1)) if differs]
+    not_demo = [t for t, differs in (("the extra anchors", bool(extra)), (f"lr step {b.lr_step}", b.lr_step != Budget.lr_step),
+                                     (f"validation every {b.val_every} epochs", b.val_every != Budget.val_every)) if differs]
     steps = -(-min(n_anchors, b.max_queries or n_anchors) // b.batch_size)
     L.append(f"Budget, the same for every variant: preset `{b.preset}`, {b.epochs} epochs × {steps} steps of "
              f"{b.batch_size} tuples (anchors: {counts['train']['n']} training queries{' + the database frames' if b.anchors == 'train+database' else ''}{extra_text}{'' if not b.max_queries else f', at most {b.max_queries} per epoch'}), "
