@@ -121,8 +121,7 @@ def main(argv=None) -> dict:
                     for _b in iter_batches(mem, groups, needs):
                         pass
                 res["loader_in_memory"] = round(n / (time.perf_counter() - t), 2)
-                res["in_memory_kb_per_sample"] = round(sum(x.nbytes for d in mem._decoded.values() for x in d.values())
-                                                       / len(mem._decoded) / 1024, 1)
+                res["in_memory_kb_per_sample"] = round(mem._decoded.nbytes / len(mem._decoded) / 1024, 1)
     if a.json:
         print(json.dumps(res))
     else:

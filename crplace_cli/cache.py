@@ -36,6 +36,7 @@ from __future__ import annotations
 import io
 import json
 import os
+from collections import OrderedDict
 
 import numpy as np
 
@@ -61,14 +62,71 @@ class Needs(NamedTuple):
         return cls(**model.needs, depth=depth)
 
 
-class SampleCache:
-    """Read access to a cache directory. Keeps the HDF5 file open (reopened after a fork)."""
+DEFAULT_IN_MEMORY_BYTES = 2 << 30  # `crplace train --in-memory`'s default cap: ~9,000 samples at 64x192
 
-    def __init__(self, path, keep_decoded: bool = False):
+
+def decoded_nbytes(sample: dict) -> int:
+    """Bytes held by the arrays of one decoded sample (what a DecodedStore counts)."""
+    return sum(a.nbytes for a in sample.values() if isinstance(a, np.ndarray))
+
+
+class DecodedStore:
+    """Decoded samples kept in memory up to `max_bytes` in all (`crplace train --in-memory`).
+
+    A sample is stored after its first decode and reused; when adding one would pass the cap, the
+    least recently used samples are dropped (they are decoded again when next asked for). One
+    store can serve several caches (a CacheUnion's extra caches share the main cache's), so the cap
+    holds for the whole process. Decoding is deterministic, so what was dropped changes speed,
+    never a result. A sample larger than the cap on its own is not stored."""
+
+    def __init__(self, max_bytes: int = DEFAULT_IN_MEMORY_BYTES):
+        if max_bytes < 0:
+            raise ValueError("max_bytes must be >= 0")
+        self.max_bytes = int(max_bytes)
+        self.nbytes = 0
+        self.evicted = 0
+        self._items: OrderedDict = OrderedDict()  # key -> (sample, its bytes), oldest use first
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __contains__(self, key) -> bool:
+        return key in self._items
+
+    def get(self, key):
+        """The stored sample (now the most recently used) or None."""
+        hit = self._items.get(key)
+        if hit is None:
+            return None
+        self._items.move_to_end(key)
+        return hit[0]
+
+    def put(self, key, sample: dict) -> None:
+        size = decoded_nbytes(sample)
+        if key in self._items or size > self.max_bytes:
+            return
+        while self._items and self.nbytes + size > self.max_bytes:
+            _, (_, n) = self._items.popitem(last=False)
+            self.nbytes -= n
+            self.evicted += 1
+        self._items[key] = (sample, size)
+        self.nbytes += size
+
+
+class SampleCache:
+    """Read access to a cache directory. Keeps the HDF5 file open (reopened after a fork).
+
+    `keep_decoded`: False or None (decode on every request), True (a DecodedStore with the default
+    cap), or a DecodedStore to share with other caches."""
+
+    def __init__(self, path, keep_decoded: "bool | DecodedStore | None" = False):
         import h5py
 
         self.path = os.fspath(path)
-        self._decoded = {} if keep_decoded else None  # (token, needs) -> decoded arrays
+        if isinstance(keep_decoded, DecodedStore):
+            self._decoded = keep_decoded          # (token, needs) -> decoded arrays
+        else:
+            self._decoded = DecodedStore() if keep_decoded else None
         if os.path.isfile(self.path) and self.path.endswith(".h5"):
             self.path = os.path.dirname(os.path.abspath(self.path))
         if not os.path.isdir(self.path):
@@ -210,9 +268,11 @@ class SampleCache:
         [P, RADAR_FEATURES] and dynamic x, y [Q, 2] split by the dynamic flag (empty without
         `needs.radar`), depth [N,H,W] with `needs.depth`. With `keep_decoded` the result is kept
         and reused (the arrays are never modified: collate copies)."""
-        key = (token, needs)
-        if self._decoded is not None and key in self._decoded:
-            return self._decoded[key]
+        key = (self.h5_path, token, needs)  # the path: a store may be shared by several caches
+        if self._decoded is not None:
+            hit = self._decoded.get(key)
+            if hit is not None:
+                return hit
         from models.batch import RADAR_FEATURES
 
         s = self.sample(token, needs.depth, needs.cameras, needs.radar)
@@ -227,7 +287,7 @@ class SampleCache:
             s["static"] = np.zeros((0, len(RADAR_FEATURES)), np.float32)
             s["dynamic"] = np.zeros((0, 2), np.float32)
         if self._decoded is not None:
-            self._decoded[key] = s
+            self._decoded.put(key, s)
         return s
 
     def batch(self, tokens, with_depth: bool = False, needs: Needs | None = None):
@@ -298,7 +358,7 @@ class CacheUnion:
             setattr(self, a, getattr(main, a))  # every extra has depth too: check_training_cache above
 
     @property
-    def _decoded(self):  # in-memory mode is the main cache's (train opens every cache alike)
+    def _decoded(self):  # in-memory mode is the main cache's (train gives every cache its store)
         return self.main._decoded
 
     def tokens(self, set_name: str) -> list:  # the main cache's sets (TupleIndex reads the extra ones from split)

@@ -56,7 +56,8 @@ def register_train(group) -> None:
              "k=10 hard negatives beyond 18 m mined from descriptors cached each epoch (--mining cached), "
              "batch 4 tuples, SGD 0.001/0.9/0.001, lr x0.5 every 5 epochs, depth loss weight 3 when the "
              "cache has LiDAR depth. --mining inbatch is a cheaper in-batch mode for CPU budgets (not the "
-             "paper's). RUN receives config.json, last.pt, best.pt (best validation Recall@1) and metrics.csv.",
+             "paper's). RUN receives config.json, last.pt, best.pt (best validation Recall@1), curves.png and metrics.csv "
+             "(per epoch: loss, lr, val R@1/5/10, seconds, the process's peak memory so far and what --in-memory holds, in GB).",
              epilog=TRAIN_EPILOG)
     @click.argument("cache", type=click.Path())
     @click.option("-o", "--output", "run_dir", required=True, type=click.Path(file_okay=False), help="Run directory.")
@@ -91,7 +92,9 @@ def register_train(group) -> None:
     @click.option("--workers", default=0, show_default=True, type=click.IntRange(0), help="torch intra-op threads (0: torch default).")
     @click.option("--loader-workers", default=None, type=click.IntRange(0),
                   help="Processes that read and decode samples ahead of the model (not --workers); 0 = in this process. Only what the model uses is read (no JPEGs for bevfusion-r, no radar for bevfusion-c). [default: on CUDA one per two CPU cores, at most 8; on CPU 0]")
-    @click.option("--in-memory", is_flag=True, help="Keep decoded samples in memory after their first use (caches that fit: 1,000 samples at 64x192 take about 220 MB); decoding then runs in this process.")
+    @click.option("--in-memory", is_flag=True, help="Keep decoded samples in memory after their first use (1,000 samples at 64x192 take about 220 MB), up to --in-memory-gb for all caches together, the least recently used dropped beyond it; decoding then runs in this process.")
+    @click.option("--in-memory-gb", default=2.0, show_default=True, type=click.FloatRange(0, min_open=True),
+                  help="Cap of what --in-memory keeps (the main cache and every --extra-anchors cache together). Dropped samples are decoded again when next used: slower, same results.")
     @click.option("--chunk", default=None, type=click.IntRange(1),
                   help="GradCache: encode a step's samples (tuples x (2 + k)) without a graph, take the triplet loss's gradient with respect to the descriptors, then re-encode CHUNK samples at a time with a graph; memory is one chunk's. Gradients equal the unchunked step's, except that BatchNorm in training mode normalises by each chunk's statistics (its running statistics move once per chunk). [default: --preset paper: 12 on CPU and on an 80 GB GPU, scaled down with the GPU's memory; small/tiny: the whole step, no chunking]")
     @click.option("--checkpointing", default=None, type=click.Choice(["backbone", "all"]),
@@ -101,11 +104,13 @@ def register_train(group) -> None:
                   help="Validate against a fixed subset of this many database samples (every database positive of a validation query, then a fixed random draw) instead of the whole database (the paper's); recall on a subset reads higher, it is a cheap proxy for picking best.pt.")
     @click.option("--val-initial", is_flag=True,
                   help="Also validate the untrained network first (epoch 0 in metrics.csv and curves.png), to see whether training improves on its random features; best.pt is chosen among trained epochs only.")
+    @click.option("--save-every", default=0, show_default=True, type=click.IntRange(0),
+                  help="Also keep the model of every N-th epoch as RUN/epochN.pt, to evaluate intermediate epochs (encode, query, eval, benchmarks) after the run; 0: only last.pt and best.pt.")
     @click.option("--seed", default=0, show_default=True, type=int)
     @click.option("--resume", is_flag=True, help="Continue from RUN/last.pt.")
     @click.option("--json", "as_json", is_flag=True, help="Print the training summary as JSON.")
     def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, lr_step, lr_gamma, mining, negatives, margin, anchors, cross_scene_positives, extra_anchors, max_queries, no_depth_loss, optimizer, warmup_steps, augment, device, no_amp, workers,
-                  loader_workers, in_memory, chunk, checkpointing, val_every, val_database, val_initial, seed, resume, as_json):
+                  loader_workers, in_memory, in_memory_gb, chunk, checkpointing, val_every, val_database, val_initial, save_every, seed, resume, as_json):
         from . import train as T
         from .augment import Augment
 
@@ -122,8 +127,8 @@ def register_train(group) -> None:
         cfg = T.TrainConfig(model=model, preset=preset, overrides=overrides, epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step, lr_gamma=lr_gamma,
                             mining=mining, negatives=negatives, margin=margin, anchors=anchors, cross_scene_positives=cross_scene_positives, extra_anchors=list(extra_anchors), max_queries=max_queries, depth_loss=not no_depth_loss,
                             seed=seed, device=device, amp=not no_amp, optimizer=optimizer, warmup_steps=warmup_steps, augment=augment,
-                            loader_workers=loader_workers, in_memory=in_memory,
-                            chunk=chunk, checkpointing=checkpointing, val_every=val_every, val_database=val_database, val_initial=val_initial)
+                            loader_workers=loader_workers, in_memory=in_memory, in_memory_gb=in_memory_gb,
+                            chunk=chunk, checkpointing=checkpointing, val_every=val_every, val_database=val_database, val_initial=val_initial, save_every=save_every)
         summary = T.train(cache, run_dir, cfg, resume=resume, progress=progress, log=info)
         if as_json:
             emit_json(summary)

@@ -77,10 +77,12 @@ class TrainConfig:
     # loading, memory and validation cost (issue 10 / 14); the defaults are the paper's recipe
     loader_workers: int | None = None  # sample-decoding processes (None: loader.default_workers())
     in_memory: bool = False        # keep decoded samples in memory (caches that fit)
+    in_memory_gb: float = 2.0      # cap of what in_memory keeps, all caches together (LRU beyond it)
     chunk: int | None = None       # GradCache chunk in samples (None: gradcache.default_chunk)
     checkpointing: str | None = None   # activation checkpointing: None | "backbone" | "all"
     val_every: int = 1             # validate every N epochs (and after the last); 0: never (best.pt = last epoch)
     val_initial: bool = False      # also validate the untrained model (epoch 0 of metrics.csv; never best.pt)
+    save_every: int = 0            # also keep RUN/epochN.pt every N epochs (0: only last.pt / best.pt)
     val_database: int | None = None    # validate against a fixed subset of the database (None: all)
     extra_anchors: list = field(default_factory=list)  # other caches whose train + database samples are extra anchors
 
@@ -414,17 +416,18 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     from models.checkpoint import read_checkpoint
     from models.depth import depth_loss, depth_targets
 
-    from .cache import CacheUnion, SampleCache, check_images_match, check_training_cache
+    from .cache import CacheUnion, DecodedStore, SampleCache, check_images_match, check_training_cache
     from .sequence import add_history
 
     from .cache import Needs
     from .gradcache import default_chunk, enable_checkpointing, grad_cache_step
     from .loader import default_workers, iter_batches
 
-    cache = SampleCache(cache_path, keep_decoded=cfg.in_memory)
+    store = DecodedStore(int(cfg.in_memory_gb * 2**30)) if cfg.in_memory else None  # one cap for every cache
+    cache = SampleCache(cache_path, keep_decoded=store)
     check_training_cache(cache)
     if cfg.extra_anchors:  # more places to train on; validation stays on cache_path
-        cache = CacheUnion(cache, [SampleCache(p, keep_decoded=cfg.in_memory) for p in cfg.extra_anchors])
+        cache = CacheUnion(cache, [SampleCache(p, keep_decoded=store) for p in cfg.extra_anchors])
     if cfg.mining not in ("cached", "inbatch", "grouped"):
         raise CRPlaceError(f"unknown mining mode {cfg.mining!r}; choose cached, inbatch or grouped")
     run = Path(run_dir)
@@ -579,7 +582,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
             val, seen_db = validate_and_share(seen_db)
         t_val = time.time() - t_val
         row = {"epoch": epoch + 1, "loss": loss_mean, "lr": opt.param_groups[0]["lr"], **(val or {}),
-               "seconds": round(time.time() - t0, 2), "val_seconds": round(t_val, 2)}
+               "seconds": round(time.time() - t0, 2), "val_seconds": round(t_val, 2), **_memory_row(store)}
         history.append(row)
         if cfg.val_every == 0:  # nothing to choose by: the latest epoch is the one kept
             improved, best = True, {"epoch": epoch + 1}
@@ -594,6 +597,8 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
             models.save_checkpoint(last, model, **extra)
             if improved:
                 models.save_checkpoint(run / "best.pt", model, epoch=epoch, val=val, train_config=dataclasses.asdict(cfg))
+            if cfg.save_every and (epoch + 1) % cfg.save_every == 0:
+                models.save_checkpoint(run / f"epoch{epoch + 1}.pt", model, epoch=epoch, val=val, train_config=dataclasses.asdict(cfg))
             _write_metrics(run / "metrics.csv", history)
             from .viz import plot_training_curves
 
@@ -607,8 +612,19 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     return {"run": str(run), "best": best, "history": history, "best_checkpoint": str(run / "best.pt"), "last_checkpoint": str(last)}
 
 
+def _memory_row(store) -> dict:
+    """Peak resident memory of this process so far (GB; Linux reports ru_maxrss in KB) and what
+    --in-memory holds now (GB, empty without it): where a run's memory goes, per epoch."""
+    import resource
+
+    row = {"peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3)}
+    if store is not None:
+        row["in_memory_gb"] = round(store.nbytes / 2**30, 3)
+    return row
+
+
 def _write_metrics(path: Path, history: list[dict]) -> None:
-    cols = ["epoch", "loss", "lr", "val_r1", "val_r5", "val_r10", "seconds", "val_seconds"]
+    cols = ["epoch", "loss", "lr", "val_r1", "val_r5", "val_r10", "seconds", "val_seconds", "peak_rss_gb", "in_memory_gb"]
     tmp = path.with_suffix(".csv.partial")
     with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)

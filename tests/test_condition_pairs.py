@@ -7,7 +7,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 from condition_pairs import condition_name, condition_table  # noqa: E402
-from fit_vs_generalise import seen_places  # noqa: E402
+from fit_vs_generalise import breakdown, miss_distances, seen_places, val_masks  # noqa: E402
+
+from crplace_cli.nuscenes.geometry import yaw_to_quat  # noqa: E402
 
 from crplace_cli.cache import COND_NIGHT, COND_RAIN  # noqa: E402
 
@@ -27,3 +29,33 @@ def test_seen_places_marks_queries_within_the_radius_of_an_anchor():
     anchors = np.array([[0.0, 0.0], [100.0, 0.0]])
     q = np.array([[5.0, 0.0], [9.0, 0.0], [9.5, 0.0], [50.0, 0.0], [100.0, 8.0]])
     assert seen_places(q, anchors, 9.0).tolist() == [True, True, False, False, True]
+
+
+def _poses(xy, yaw_deg):
+    return np.array([[x, y, 0.0, *yaw_to_quat(np.radians(a))] for (x, y), a in zip(xy, yaw_deg)])
+
+
+def test_val_masks_split_by_heading_and_passes():
+    """Query 0: a same-way frame (40 deg off) of scene A and an opposite one of B: same-way, 2
+    passes. Query 1: only a frame driven the other way (170 deg off, across the +-180 wrap):
+    other-way, 1 pass. Query 2: nothing within 9 m: in neither heading split, 0 passes."""
+    db_xy = np.array([[0.0, 0.0], [3.0, 0.0], [100.0, 0.0]])
+    db = {"xy": db_xy, "poses": _poses(db_xy, [40.0, 180.0, -175.0]), "scene_names": ["A", "B", "B"]}
+    q_xy = np.array([[1.0, 0.0], [101.0, 0.0], [500.0, 0.0]])
+    q = {"xy": q_xy, "poses": _poses(q_xy, [0.0, 15.0, 0.0]),
+         "conditions": np.array([0, COND_RAIN, COND_RAIN | COND_NIGHT], np.uint8)}
+    m = val_masks(q, db, anchor_xy=np.array([[0.0, 0.0]]), radius=9.0)
+    assert m["same-way"].tolist() == [True, False, False]
+    assert m["other-way"].tolist() == [False, True, False]
+    assert m["passes>=2"].tolist() == [True, False, False] and m["passes=1"].tolist() == [False, True, False]
+    assert m["seen"].tolist() == [True, False, False] and m["clear"].tolist() == [True, False, False]
+    assert m["rain"].tolist() == [False, True, True] and m["night"].tolist() == [False, False, True]
+
+
+def test_breakdown_and_miss_distances():
+    hit = np.array([True, False, False, True])
+    b = breakdown(hit, {"a": np.array([True, True, False, False]), "empty": np.zeros(4, bool)})
+    assert b == {"val": {"n": 4, "r1": 0.5}, "val a": {"n": 2, "r1": 0.5}}
+    q_xy = np.zeros((4, 2))
+    top = np.array([[1.0, 0.0], [30.0, 40.0], [61.0, 0.0], [500.0, 0.0]])  # a hit's distance is not counted
+    assert miss_distances(top, q_xy, hit) == {"misses": 2, "<=60m": 1, ">60m": 1}

@@ -143,6 +143,49 @@ def test_keep_decoded_decodes_each_sample_once(cache_dir, monkeypatch):
         assert_batches_equal(a, b)
 
 
+def test_decoded_store_is_capped_least_recently_used_first(cache_dir, monkeypatch):
+    """A cap that holds any two of three samples but not all three: a third evicts the least
+    recently used one, which is decoded again when next asked for (same arrays), and the store
+    never holds more than the cap."""
+    counts = _count_jpeg_and_depth_decodes(monkeypatch)
+    with SampleCache(cache_dir) as plain:
+        size = [cache_mod.decoded_nbytes(plain.decode(t)) for t in TOKENS[:3]]
+    assert min(size) > 0
+    counts["jpeg"] = 0
+    store = cache_mod.DecodedStore(max(size[0] + size[1], size[0] + size[2], size[1] + size[2]))
+    with SampleCache(cache_dir, keep_decoded=store) as c, SampleCache(cache_dir) as plain:
+        c.decode(TOKENS[0]), c.decode(TOKENS[1])
+        assert len(store) == 2 and store.nbytes == size[0] + size[1] and counts["jpeg"] == 12
+        c.decode(TOKENS[0])                     # a hit: TOKENS[1] is now the oldest use
+        assert counts["jpeg"] == 12
+        c.decode(TOKENS[2])                     # evicts TOKENS[1], not TOKENS[0]
+        assert counts["jpeg"] == 18 and store.evicted == 1 and store.nbytes <= store.max_bytes
+        c.decode(TOKENS[0])
+        assert counts["jpeg"] == 18
+        again = c.batch(TOKENS[:3])             # 0 a hit; 1 decoded again, evicting 2; 2 again, evicting 0
+        assert counts["jpeg"] == 30 and len(store) == 2 and store.evicted == 3
+        assert [k[1] for k in store._items] == [TOKENS[1], TOKENS[2]] and store.nbytes == size[1] + size[2]
+        assert_batches_equal(again, plain.batch(TOKENS[:3]))
+    tiny = cache_mod.DecodedStore(size[0] - 1)  # a sample larger than the cap is never kept
+    with SampleCache(cache_dir, keep_decoded=tiny) as c:
+        c.decode(TOKENS[0])
+        assert len(tiny) == 0 and tiny.nbytes == 0
+
+
+def test_decoded_store_shared_by_two_caches_keys_by_file(cache_dir, tmp_path):
+    """Two caches with the same tokens share one store (train's main + extra caches): each keeps
+    its own samples under its own file, and the cap counts both."""
+    import shutil
+
+    other = shutil.copytree(cache_dir, tmp_path / "other")
+    store = cache_mod.DecodedStore()
+    with SampleCache(cache_dir, keep_decoded=store) as a, SampleCache(other, keep_decoded=store) as b:
+        assert a._decoded is b._decoded
+        a.decode(TOKENS[0]), b.decode(TOKENS[0])
+        assert len(store) == 2 and store.nbytes == 2 * cache_mod.decoded_nbytes(a.decode(TOKENS[0]))
+        assert a.decode(TOKENS[0]) is not b.decode(TOKENS[0])
+
+
 def test_dataset_is_a_torch_dataset(cache_dir):
     with SampleCache(cache_dir) as c:
         ds = SampleDataset(c, TOKENS, Needs(cameras=0))
