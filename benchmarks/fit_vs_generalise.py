@@ -88,9 +88,17 @@ def miss_distances(top1_xy, q_xy, hit) -> dict:
     return {"misses": int(len(d)), "<=60m": int((d <= 60).sum()), ">60m": int((d > 60).sum())}
 
 
-def scores(model, cache, cfg, masks, db_tok) -> dict:
+def top1(q, db):
+    """Index of each query's nearest database descriptor (L2, expanded form as baselines.top1_hits)."""
+    import numpy as np
+
+    q, db = np.asarray(q, np.float64), np.asarray(db, np.float64)
+    return np.argmin((q ** 2).sum(1)[:, None] - 2 * q @ db.T + (db ** 2).sum(1)[None], axis=1)
+
+
+def scores(model, cache, cfg, masks, db_tok, misses: bool = False) -> dict:
     """R@1 of the training queries and of the val queries, all and per split (`val_masks`), and
-    the val misses' distances."""
+    with `misses` the val misses' distances."""
     import numpy as np
     import torch
 
@@ -109,26 +117,33 @@ def scores(model, cache, cfg, masks, db_tok) -> dict:
             out["train"] = {"n": len(tok), "r1": float(hit.mean())}
             continue
         out.update(breakdown(hit, masks))
-        top = np.argmin(((q[:, None, :] - db[None, :, :]) ** 2).sum(-1), axis=1)
-        out["_misses"] = miss_distances(db_xy[top], q_xy, hit)
+        if misses:
+            out["_misses"] = miss_distances(db_xy[top1(q, db)], q_xy, hit)
     return out
 
 
-def thumbnail_scores(dataroot, version, cache, db_tok, masks) -> dict:
-    """The thumbnail baseline (baselines.camera_descriptor, top1_hits) on the same val split."""
+def thumbnail_scores(dataroot, cache, db_tok, masks) -> dict:
+    """The thumbnail baseline (baselines.camera_descriptor, top1_hits) on the same val split, each
+    sample read from the dataset version its cache entry names."""
     import numpy as np
 
     from crplace_cli.baselines import camera_descriptor, top1_hits
     from crplace_cli.nuscenes.tables import open_dataset
 
-    ds = open_dataset(dataroot, version)
     val = cache.tokens("val")
-    db = np.stack([camera_descriptor(ds, ds.get("sample", t)) for t in db_tok])
-    q = np.stack([camera_descriptor(ds, ds.get("sample", t)) for t in val])
+    datasets = {}
+
+    def descriptor(t):
+        v = str(cache._group(t).attrs.get("version", "")) or "v1.0-mini"
+        if v not in datasets:
+            datasets[v] = open_dataset(dataroot, v)
+        return camera_descriptor(datasets[v], datasets[v].get("sample", t))
+
+    db = np.stack([descriptor(t) for t in db_tok])
+    q = np.stack([descriptor(t) for t in val])
     q_xy, db_xy = cache.meta(val)["xy"], cache.meta(db_tok)["xy"]
     hit = top1_hits(q, q_xy, db, db_xy)
-    top = np.argmin((q ** 2).sum(1)[:, None] - 2 * q @ db.T + (db ** 2).sum(1)[None], axis=1)
-    return {**breakdown(hit, masks), "_misses": miss_distances(db_xy[top], q_xy, hit)}
+    return {**breakdown(hit, masks), "_misses": miss_distances(db_xy[top1(q, db)], q_xy, hit)}
 
 
 def build(spec: str, preset: str):
@@ -149,7 +164,6 @@ def main() -> None:
     ap.add_argument("nets", nargs="*", help="checkpoints or model names (untrained)")
     ap.add_argument("--preset", default="small", help="preset of the untrained networks")
     ap.add_argument("--dataroot", help="the city the cache was made from: adds the thumbnail baseline")
-    ap.add_argument("--version", default="v1.0-mini", help="its nuScenes version folder")
     ap.add_argument("--misses", action="store_true", help="also print how far the missed queries' top-1 lie")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true")
@@ -179,12 +193,12 @@ def main() -> None:
             print(f"{r['net']}: val misses {m['misses']}: top-1 within 60 m {m['<=60m']}, farther {m['>60m']}", flush=True)
 
     if a.dataroot:
-        rows.append({"net": "thumbnail (non-learned)", **thumbnail_scores(a.dataroot, a.version, cache, db_tok, masks)})
+        rows.append({"net": "thumbnail (non-learned)", **thumbnail_scores(a.dataroot, cache, db_tok, masks)})
         show(rows[-1])
     for spec in a.nets:
         label, model = build(spec, a.preset)
         with torch.no_grad():
-            rows.append({"net": label, **scores(model, cache, cfg, masks, db_tok)})
+            rows.append({"net": label, **scores(model, cache, cfg, masks, db_tok, a.misses)})
         show(rows[-1])
     if a.json:
         print(json.dumps(rows))

@@ -36,7 +36,6 @@ from __future__ import annotations
 import io
 import json
 import os
-from collections import OrderedDict
 
 import numpy as np
 
@@ -62,30 +61,29 @@ class Needs(NamedTuple):
         return cls(**model.needs, depth=depth)
 
 
-DEFAULT_IN_MEMORY_BYTES = 2 << 30  # `crplace train --in-memory`'s default cap: ~9,000 samples at 64x192
-
-
 def decoded_nbytes(sample: dict) -> int:
     """Bytes held by the arrays of one decoded sample (what a DecodedStore counts)."""
     return sum(a.nbytes for a in sample.values() if isinstance(a, np.ndarray))
 
 
 class DecodedStore:
-    """Decoded samples kept in memory up to `max_bytes` in all (`crplace train --in-memory`).
+    """Decoded samples kept in memory for reuse, up to `max_bytes` in all (None: no cap).
 
-    A sample is stored after its first decode and reused; when adding one would pass the cap, the
-    least recently used samples are dropped (they are decoded again when next asked for). One
-    store can serve several caches (a CacheUnion's extra caches share the main cache's), so the cap
-    holds for the whole process. Decoding is deterministic, so what was dropped changes speed,
-    never a result. A sample larger than the cap on its own is not stored."""
+    A sample is stored after its first decode and reused after. Once the next sample would pass
+    the cap, nothing more is stored: the samples beyond it are decoded on every use. (Dropping the
+    least recently used instead would miss on every sample of a cyclic pass larger than the cap,
+    such as validation's database scan, and evict the training samples with it; a full store still
+    serves cap / total of the requests.) One store can serve several caches (`crplace train` gives
+    the main cache and every --extra-anchors cache the same one), so the cap holds for the process.
+    Decoding is deterministic: what is not stored changes speed, never a result."""
 
-    def __init__(self, max_bytes: int = DEFAULT_IN_MEMORY_BYTES):
-        if max_bytes < 0:
-            raise ValueError("max_bytes must be >= 0")
-        self.max_bytes = int(max_bytes)
+    def __init__(self, max_bytes: int | None = None):
+        if max_bytes is not None and max_bytes < 0:
+            raise CRPlaceError(f"in-memory cap must be >= 0 bytes, not {max_bytes}")
+        self.max_bytes = max_bytes
         self.nbytes = 0
-        self.evicted = 0
-        self._items: OrderedDict = OrderedDict()  # key -> (sample, its bytes), oldest use first
+        self.refused = 0                      # samples not stored because the store was full
+        self._items: dict = {}                # (h5 path, token, needs) -> decoded arrays
 
     def __len__(self) -> int:
         return len(self._items)
@@ -94,37 +92,32 @@ class DecodedStore:
         return key in self._items
 
     def get(self, key):
-        """The stored sample (now the most recently used) or None."""
-        hit = self._items.get(key)
-        if hit is None:
-            return None
-        self._items.move_to_end(key)
-        return hit[0]
+        """The stored sample or None."""
+        return self._items.get(key)
 
     def put(self, key, sample: dict) -> None:
-        size = decoded_nbytes(sample)
-        if key in self._items or size > self.max_bytes:
+        if key in self._items:
             return
-        while self._items and self.nbytes + size > self.max_bytes:
-            _, (_, n) = self._items.popitem(last=False)
-            self.nbytes -= n
-            self.evicted += 1
-        self._items[key] = (sample, size)
+        size = decoded_nbytes(sample)
+        if self.max_bytes is not None and self.nbytes + size > self.max_bytes:
+            self.refused += 1
+            return
+        self._items[key] = sample
         self.nbytes += size
 
 
 class SampleCache:
     """Read access to a cache directory. Keeps the HDF5 file open (reopened after a fork).
 
-    `keep_decoded`: False or None (decode on every request), True (a DecodedStore with the default
-    cap), or a DecodedStore to share with other caches."""
+    `keep_decoded`: False or None (decode on every request), True (keep every decoded sample: a
+    DecodedStore without a cap), or a DecodedStore (capped, or shared with other caches)."""
 
     def __init__(self, path, keep_decoded: "bool | DecodedStore | None" = False):
         import h5py
 
         self.path = os.fspath(path)
         if isinstance(keep_decoded, DecodedStore):
-            self._decoded = keep_decoded          # (token, needs) -> decoded arrays
+            self._decoded = keep_decoded
         else:
             self._decoded = DecodedStore() if keep_decoded else None
         if os.path.isfile(self.path) and self.path.endswith(".h5"):
@@ -268,9 +261,10 @@ class SampleCache:
         [P, RADAR_FEATURES] and dynamic x, y [Q, 2] split by the dynamic flag (empty without
         `needs.radar`), depth [N,H,W] with `needs.depth`. With `keep_decoded` the result is kept
         and reused (the arrays are never modified: collate copies)."""
-        key = (self.h5_path, token, needs)  # the path: a store may be shared by several caches
-        if self._decoded is not None:
-            hit = self._decoded.get(key)
+        store = self._decoded  # None for dataroot.DatarootSamples, which borrows this method
+        if store is not None:
+            key = (self.h5_path, token, needs)  # with the file: one store may serve several caches
+            hit = store.get(key)
             if hit is not None:
                 return hit
         from models.batch import RADAR_FEATURES
@@ -286,8 +280,8 @@ class SampleCache:
         else:
             s["static"] = np.zeros((0, len(RADAR_FEATURES)), np.float32)
             s["dynamic"] = np.zeros((0, 2), np.float32)
-        if self._decoded is not None:
-            self._decoded.put(key, s)
+        if store is not None:
+            store.put(key, s)
         return s
 
     def batch(self, tokens, with_depth: bool = False, needs: Needs | None = None):

@@ -56,8 +56,9 @@ def register_train(group) -> None:
              "k=10 hard negatives beyond 18 m mined from descriptors cached each epoch (--mining cached), "
              "batch 4 tuples, SGD 0.001/0.9/0.001, lr x0.5 every 5 epochs, depth loss weight 3 when the "
              "cache has LiDAR depth. --mining inbatch is a cheaper in-batch mode for CPU budgets (not the "
-             "paper's). RUN receives config.json, last.pt, best.pt (best validation Recall@1), curves.png and metrics.csv "
-             "(per epoch: loss, lr, val R@1/5/10, seconds, the process's peak memory so far and what --in-memory holds, in GB).",
+             "paper's). RUN receives config.json, last.pt, best.pt (best validation Recall@1), curves.png, metrics.csv "
+             "(per epoch: loss, lr, val R@1/5/10, seconds, the process's peak memory so far and what --in-memory holds, in MiB) "
+             "and, with --save-every, epochN.pt.",
              epilog=TRAIN_EPILOG)
     @click.argument("cache", type=click.Path())
     @click.option("-o", "--output", "run_dir", required=True, type=click.Path(file_okay=False), help="Run directory.")
@@ -92,9 +93,9 @@ def register_train(group) -> None:
     @click.option("--workers", default=0, show_default=True, type=click.IntRange(0), help="torch intra-op threads (0: torch default).")
     @click.option("--loader-workers", default=None, type=click.IntRange(0),
                   help="Processes that read and decode samples ahead of the model (not --workers); 0 = in this process. Only what the model uses is read (no JPEGs for bevfusion-r, no radar for bevfusion-c). [default: on CUDA one per two CPU cores, at most 8; on CPU 0]")
-    @click.option("--in-memory", is_flag=True, help="Keep decoded samples in memory after their first use (1,000 samples at 64x192 take about 220 MB), up to --in-memory-gb for all caches together, the least recently used dropped beyond it; decoding then runs in this process.")
-    @click.option("--in-memory-gb", default=2.0, show_default=True, type=click.FloatRange(0, min_open=True),
-                  help="Cap of what --in-memory keeps (the main cache and every --extra-anchors cache together). Dropped samples are decoded again when next used: slower, same results.")
+    @click.option("--in-memory", is_flag=True, help="Keep decoded samples in memory after their first use (1,000 samples at 64x192 take about 220 MB), up to --in-memory-gb for all caches together; decoding then runs in this process.")
+    @click.option("--in-memory-gb", default=None, type=click.FloatRange(0, min_open=True),
+                  help="Cap of what --in-memory keeps, in GiB, for the main cache and every --extra-anchors cache together. Once full, nothing more is stored: the other samples are decoded on every use (slower, same results). Needs --in-memory. [default: 2]")
     @click.option("--chunk", default=None, type=click.IntRange(1),
                   help="GradCache: encode a step's samples (tuples x (2 + k)) without a graph, take the triplet loss's gradient with respect to the descriptors, then re-encode CHUNK samples at a time with a graph; memory is one chunk's. Gradients equal the unchunked step's, except that BatchNorm in training mode normalises by each chunk's statistics (its running statistics move once per chunk). [default: --preset paper: 12 on CPU and on an 80 GB GPU, scaled down with the GPU's memory; small/tiny: the whole step, no chunking]")
     @click.option("--checkpointing", default=None, type=click.Choice(["backbone", "all"]),
@@ -119,6 +120,8 @@ def register_train(group) -> None:
             import torch
 
             torch.set_num_threads(workers)
+        if in_memory_gb is not None and not in_memory:
+            raise click.UsageError("--in-memory-gb needs --in-memory")
         overrides = parse_set_options(sets)
         if aggregator:
             overrides["aggregator"] = aggregator
@@ -127,7 +130,7 @@ def register_train(group) -> None:
         cfg = T.TrainConfig(model=model, preset=preset, overrides=overrides, epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step, lr_gamma=lr_gamma,
                             mining=mining, negatives=negatives, margin=margin, anchors=anchors, cross_scene_positives=cross_scene_positives, extra_anchors=list(extra_anchors), max_queries=max_queries, depth_loss=not no_depth_loss,
                             seed=seed, device=device, amp=not no_amp, optimizer=optimizer, warmup_steps=warmup_steps, augment=augment,
-                            loader_workers=loader_workers, in_memory=in_memory, in_memory_gb=in_memory_gb,
+                            loader_workers=loader_workers, in_memory=in_memory, **({} if in_memory_gb is None else {"in_memory_gb": in_memory_gb}),
                             chunk=chunk, checkpointing=checkpointing, val_every=val_every, val_database=val_database, val_initial=val_initial, save_every=save_every)
         summary = T.train(cache, run_dir, cfg, resume=resume, progress=progress, log=info)
         if as_json:

@@ -76,8 +76,8 @@ class TrainConfig:
     augment: dict = field(default_factory=dict)  # crplace_cli.augment.Augment fields; {} = none (paper)
     # loading, memory and validation cost (issue 10 / 14); the defaults are the paper's recipe
     loader_workers: int | None = None  # sample-decoding processes (None: loader.default_workers())
-    in_memory: bool = False        # keep decoded samples in memory (caches that fit)
-    in_memory_gb: float = 2.0      # cap of what in_memory keeps, all caches together (LRU beyond it)
+    in_memory: bool = False        # keep decoded samples in memory for reuse
+    in_memory_gb: float = 2.0      # cap of what in_memory keeps, all caches together (GiB; beyond it: decode again)
     chunk: int | None = None       # GradCache chunk in samples (None: gradcache.default_chunk)
     checkpointing: str | None = None   # activation checkpointing: None | "backbone" | "all"
     val_every: int = 1             # validate every N epochs (and after the last); 0: never (best.pt = last epoch)
@@ -408,7 +408,8 @@ def _encode_sharded(model, cache, tokens, device, cfg, ws, rank, workers: int = 
 def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=None, log=print) -> dict:
     """Train a model on a preprocess cache; returns a summary dict (best epoch, metrics, paths).
 
-    `run_dir` receives config.json, last.pt, best.pt and metrics.csv. `progress(total, desc)` is
+    `run_dir` receives config.json, last.pt, best.pt, metrics.csv, curves.png and, with
+    `save_every`, epochN.pt. `progress(total, desc)` is
     an optional context-manager factory (the CLI passes its progress bar)."""
     import torch
 
@@ -423,6 +424,8 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     from .gradcache import default_chunk, enable_checkpointing, grad_cache_step
     from .loader import default_workers, iter_batches
 
+    if cfg.in_memory and not cfg.in_memory_gb > 0:
+        raise CRPlaceError(f"in_memory_gb must be > 0, not {cfg.in_memory_gb}")
     store = DecodedStore(int(cfg.in_memory_gb * 2**30)) if cfg.in_memory else None  # one cap for every cache
     cache = SampleCache(cache_path, keep_decoded=store)
     check_training_cache(cache)
@@ -505,7 +508,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         t_val = time.time()
         val0, seen_db = validate_and_share(seen_db)
         history.append({"epoch": 0, "loss": None, "lr": opt.param_groups[0]["lr"], **val0,
-                        "seconds": 0.0, "val_seconds": round(time.time() - t_val, 2)})
+                        "seconds": 0.0, "val_seconds": round(time.time() - t_val, 2), **_memory_row(store)})
         if is_main:
             _write_metrics(run / "metrics.csv", history)
             log(f"epoch 0 (untrained): val R@1 {val0['val_r1']:.3f}  R@5 {val0['val_r5']:.3f}  R@10 {val0['val_r10']:.3f}"
@@ -594,11 +597,12 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
             extra = {"train_config": dataclasses.asdict(cfg), "epoch": epoch, "best": best, "history": history, "optimizer": opt.state_dict(), "scheduler": sched.state_dict()}
             if cfg.mining == "grouped" and seen_db:
                 extra["grouping"] = {"tokens": list(seen_db), "desc": np.stack(list(seen_db.values()))}
-            models.save_checkpoint(last, model, **extra)
-            if improved:
-                models.save_checkpoint(run / "best.pt", model, epoch=epoch, val=val, train_config=dataclasses.asdict(cfg))
+            # epochN.pt and best.pt before last.pt: a run killed in between redoes this epoch on --resume
             if cfg.save_every and (epoch + 1) % cfg.save_every == 0:
                 models.save_checkpoint(run / f"epoch{epoch + 1}.pt", model, epoch=epoch, val=val, train_config=dataclasses.asdict(cfg))
+            if improved:
+                models.save_checkpoint(run / "best.pt", model, epoch=epoch, val=val, train_config=dataclasses.asdict(cfg))
+            models.save_checkpoint(last, model, **extra)
             _write_metrics(run / "metrics.csv", history)
             from .viz import plot_training_curves
 
@@ -613,18 +617,20 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
 
 
 def _memory_row(store) -> dict:
-    """Peak resident memory of this process so far (GB; Linux reports ru_maxrss in KB) and what
-    --in-memory holds now (GB, empty without it): where a run's memory goes, per epoch."""
+    """Peak resident memory of this process so far and what --in-memory holds now (MiB; empty
+    without it): where a run's memory goes, per epoch. ru_maxrss is in KiB on Linux, bytes on macOS."""
     import resource
+    import sys
 
-    row = {"peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3)}
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (2**20 if sys.platform == "darwin" else 2**10)
+    row = {"peak_rss_mb": round(peak)}
     if store is not None:
-        row["in_memory_gb"] = round(store.nbytes / 2**30, 3)
+        row["in_memory_mb"] = round(store.nbytes / 2**20, 1)
     return row
 
 
 def _write_metrics(path: Path, history: list[dict]) -> None:
-    cols = ["epoch", "loss", "lr", "val_r1", "val_r5", "val_r10", "seconds", "val_seconds", "peak_rss_gb", "in_memory_gb"]
+    cols = ["epoch", "loss", "lr", "val_r1", "val_r5", "val_r10", "seconds", "val_seconds", "peak_rss_mb", "in_memory_mb"]
     tmp = path.with_suffix(".csv.partial")
     with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)

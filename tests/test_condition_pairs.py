@@ -37,19 +37,20 @@ def _poses(xy, yaw_deg):
 
 def test_val_masks_split_by_heading_and_passes():
     """Query 0: a same-way frame (40 deg off) of scene A and an opposite one of B: same-way, 2
-    passes. Query 1: only a frame driven the other way (170 deg off, across the +-180 wrap):
-    other-way, 1 pass. Query 2: nothing within 9 m: in neither heading split, 0 passes."""
-    db_xy = np.array([[0.0, 0.0], [3.0, 0.0], [100.0, 0.0]])
-    db = {"xy": db_xy, "poses": _poses(db_xy, [40.0, 180.0, -175.0]), "scene_names": ["A", "B", "B"]}
-    q_xy = np.array([[1.0, 0.0], [101.0, 0.0], [500.0, 0.0]])
-    q = {"xy": q_xy, "poses": _poses(q_xy, [0.0, 15.0, 0.0]),
-         "conditions": np.array([0, COND_RAIN, COND_RAIN | COND_NIGHT], np.uint8)}
+    passes. Query 1: only a frame driven the other way (170 deg off): other-way, 1 pass. Query 2:
+    nothing within 9 m: in neither heading split, 0 passes. Query 3 at 175 deg and its frame at
+    -175 deg are 10 deg apart across the +-180 wrap: same-way (350 deg unwrapped)."""
+    db_xy = np.array([[0.0, 0.0], [3.0, 0.0], [100.0, 0.0], [300.0, 0.0]])
+    db = {"xy": db_xy, "poses": _poses(db_xy, [40.0, 180.0, -175.0, -175.0]), "scene_names": ["A", "B", "B", "C"]}
+    q_xy = np.array([[1.0, 0.0], [101.0, 0.0], [500.0, 0.0], [301.0, 0.0]])
+    q = {"xy": q_xy, "poses": _poses(q_xy, [0.0, 15.0, 0.0, 175.0]),
+         "conditions": np.array([0, COND_RAIN, COND_RAIN | COND_NIGHT, 0], np.uint8)}
     m = val_masks(q, db, anchor_xy=np.array([[0.0, 0.0]]), radius=9.0)
-    assert m["same-way"].tolist() == [True, False, False]
-    assert m["other-way"].tolist() == [False, True, False]
-    assert m["passes>=2"].tolist() == [True, False, False] and m["passes=1"].tolist() == [False, True, False]
-    assert m["seen"].tolist() == [True, False, False] and m["clear"].tolist() == [True, False, False]
-    assert m["rain"].tolist() == [False, True, True] and m["night"].tolist() == [False, False, True]
+    assert m["same-way"].tolist() == [True, False, False, True]
+    assert m["other-way"].tolist() == [False, True, False, False]
+    assert m["passes>=2"].tolist() == [True, False, False, False] and m["passes=1"].tolist() == [False, True, False, True]
+    assert m["seen"].tolist() == [True, False, False, False] and m["clear"].tolist() == [True, False, False, True]
+    assert m["rain"].tolist() == [False, True, True, False] and m["night"].tolist() == [False, False, True, False]
 
 
 def test_breakdown_and_miss_distances():

@@ -143,33 +143,32 @@ def test_keep_decoded_decodes_each_sample_once(cache_dir, monkeypatch):
         assert_batches_equal(a, b)
 
 
-def test_decoded_store_is_capped_least_recently_used_first(cache_dir, monkeypatch):
-    """A cap that holds any two of three samples but not all three: a third evicts the least
-    recently used one, which is decoded again when next asked for (same arrays), and the store
-    never holds more than the cap."""
+def test_decoded_store_stops_storing_at_its_cap(cache_dir, monkeypatch):
+    """A cap that holds the first two samples but not a third: the two are decoded once and
+    reused, the third (and every later one) is decoded on every use and gives the same arrays,
+    and the store never holds more than the cap. Without a cap (keep_decoded=True) all stay."""
     counts = _count_jpeg_and_depth_decodes(monkeypatch)
     with SampleCache(cache_dir) as plain:
         size = [cache_mod.decoded_nbytes(plain.decode(t)) for t in TOKENS[:3]]
     assert min(size) > 0
     counts["jpeg"] = 0
-    store = cache_mod.DecodedStore(max(size[0] + size[1], size[0] + size[2], size[1] + size[2]))
+    store = cache_mod.DecodedStore(size[0] + size[1] + size[2] - 1)
     with SampleCache(cache_dir, keep_decoded=store) as c, SampleCache(cache_dir) as plain:
         c.decode(TOKENS[0]), c.decode(TOKENS[1])
         assert len(store) == 2 and store.nbytes == size[0] + size[1] and counts["jpeg"] == 12
-        c.decode(TOKENS[0])                     # a hit: TOKENS[1] is now the oldest use
-        assert counts["jpeg"] == 12
-        c.decode(TOKENS[2])                     # evicts TOKENS[1], not TOKENS[0]
-        assert counts["jpeg"] == 18 and store.evicted == 1 and store.nbytes <= store.max_bytes
-        c.decode(TOKENS[0])
-        assert counts["jpeg"] == 18
-        again = c.batch(TOKENS[:3])             # 0 a hit; 1 decoded again, evicting 2; 2 again, evicting 0
-        assert counts["jpeg"] == 30 and len(store) == 2 and store.evicted == 3
-        assert [k[1] for k in store._items] == [TOKENS[1], TOKENS[2]] and store.nbytes == size[1] + size[2]
-        assert_batches_equal(again, plain.batch(TOKENS[:3]))
-    tiny = cache_mod.DecodedStore(size[0] - 1)  # a sample larger than the cap is never kept
-    with SampleCache(cache_dir, keep_decoded=tiny) as c:
-        c.decode(TOKENS[0])
-        assert len(tiny) == 0 and tiny.nbytes == 0
+        first = c.batch(TOKENS[:3])             # 0 and 1 hits, 2 decoded and refused
+        assert counts["jpeg"] == 18 and len(store) == 2 and store.refused == 1
+        again = c.batch(TOKENS[:3])             # 2 decoded again, 0 and 1 still stored
+        assert counts["jpeg"] == 24 and store.refused == 2 and store.nbytes <= store.max_bytes
+        assert [k[1] for k in store._items] == TOKENS[:2]
+        ref = plain.batch(TOKENS[:3])
+    assert_batches_equal(first, ref)
+    assert_batches_equal(again, ref)
+    with SampleCache(cache_dir, keep_decoded=True) as c:
+        c.batch(TOKENS)
+        assert len(c._decoded) == len(TOKENS) and c._decoded.max_bytes is None and c._decoded.refused == 0
+    with pytest.raises(cache_mod.CRPlaceError, match="in-memory cap"):
+        cache_mod.DecodedStore(-1)
 
 
 def test_decoded_store_shared_by_two_caches_keys_by_file(cache_dir, tmp_path):

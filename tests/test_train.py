@@ -176,8 +176,8 @@ def test_cli_lr_step_and_gamma_set_the_schedule(cache, tmp_path):
 
 def test_save_every_keeps_those_epochs_and_metrics_record_memory(cache, tmp_path):
     """--save-every 2 over 3 epochs keeps epoch2.pt (the weights after epoch 2, which last.pt then
-    moves past); metrics.csv has the peak RSS per epoch (non-decreasing, > 0) and, with
-    --in-memory, what the store holds (empty without it)."""
+    moves past); metrics.csv has the peak RSS per epoch (non-decreasing, in MiB: a torch process
+    is > 100) and, with --in-memory, what the store holds (empty without it)."""
     base = ["train", str(cache), "--preset", "tiny", "--mining", "inbatch", "--batch-size", "2",
             "--max-queries", "2", "--no-depth-loss", "--val-every", "0"]
     r = CliRunner().invoke(cli, base + ["-o", str(tmp_path / "s"), "--epochs", "2", "--save-every", "2", "--in-memory"])
@@ -187,8 +187,8 @@ def test_save_every_keeps_those_epochs_and_metrics_record_memory(cache, tmp_path
     assert all(torch.equal(kept[k], last[k]) for k in last)
     assert not (tmp_path / "s" / "epoch1.pt").exists()
     rows = list(csv.DictReader(open(tmp_path / "s" / "metrics.csv")))
-    rss = [float(row["peak_rss_gb"]) for row in rows]
-    assert 0 < rss[0] <= rss[1] and all(0 < float(row["in_memory_gb"]) < 0.1 for row in rows)
+    rss = [float(row["peak_rss_mb"]) for row in rows]
+    assert 100 < rss[0] <= rss[1] and all(0.1 < float(row["in_memory_mb"]) < 100 for row in rows)
     r = CliRunner().invoke(cli, base + ["-o", str(tmp_path / "s"), "--epochs", "3", "--save-every", "2", "--resume"])
     assert r.exit_code == 0, r.output
     later = _weights(tmp_path / "s" / "last.pt")
@@ -196,7 +196,7 @@ def test_save_every_keeps_those_epochs_and_metrics_record_memory(cache, tmp_path
     assert all(torch.equal(_weights(tmp_path / "s" / "epoch2.pt")[k], kept[k]) for k in kept)  # epoch2.pt kept
     assert not (tmp_path / "s" / "epoch3.pt").exists()
     rows = list(csv.DictReader(open(tmp_path / "s" / "metrics.csv")))
-    assert rows[-1]["in_memory_gb"] == "" and float(rows[-1]["peak_rss_gb"]) > 0   # resumed without --in-memory
+    assert rows[-1]["in_memory_mb"] == "" and float(rows[-1]["peak_rss_mb"]) > 100   # resumed without --in-memory
 
 
 def test_val_initial_validates_the_untrained_network_first_and_never_keeps_it(cache, tmp_path, monkeypatch):
@@ -551,8 +551,8 @@ def test_train_with_extra_anchors_cli(cache, extra_cache, tmp_path):
 
 def test_in_memory_store_is_one_capped_store_for_every_cache(cache, extra_cache, tmp_path, monkeypatch):
     """--in-memory with --extra-anchors: one DecodedStore, capped by --in-memory-gb, serves the main
-    cache and the extra one (so the cap holds for the process); the cap is in config.json, and a
-    cap of 0 is a usage error."""
+    cache and the extra one (so the cap holds for the process); the cap is in config.json; a cap of
+    0, or a cap without --in-memory, is a usage error."""
     from crplace_cli import cache as cache_mod
 
     made = []
@@ -574,3 +574,6 @@ def test_in_memory_store_is_one_capped_store_for_every_cache(cache, extra_cache,
     assert json.loads((tmp_path / "run" / "config.json").read_text())["train"]["in_memory_gb"] == 0.5
     bad = CliRunner().invoke(cli, args[:-4] + ["--in-memory-gb", "0", "-o", str(tmp_path / "bad")])
     assert bad.exit_code == 2 and "--in-memory-gb" in bad.output
+    no_flag = [a for a in args if a != "--in-memory"]
+    bad = CliRunner().invoke(cli, no_flag + ["-o", str(tmp_path / "bad2")])
+    assert bad.exit_code == 2 and "--in-memory-gb needs --in-memory" in bad.output and not (tmp_path / "bad2").exists()
