@@ -6,13 +6,14 @@ malloc_trim after every step, side by side in one run.
 
     .venv/bin/python benchmarks/bench_malloc.py --cache demo-work/cache [--steps 6 --rounds 2]
     .venv/bin/python benchmarks/bench_malloc.py --cache demo-work/cache --modes default,trim,fixed --threshold 4194304
-    .venv/bin/python benchmarks/bench_malloc.py --cache demo-work/cache --modes default,heap,nostore --distinct --steps 40 --rounds 1
+    .venv/bin/python benchmarks/bench_malloc.py --cache demo-work/cache --modes default,nostore --distinct --steps 40 --rounds 1
 
-Where the kept samples live (`crplace train --in-memory`): `default` keeps them in the store's
-memory maps (cache._Slabs, the code's default), `heap` as the arrays decoding made, on the malloc
-heap (the store before slabs), `nostore` keeps nothing (decode on every use). With `--distinct`
-every step draws samples not seen before (train then database), so the store grows through the
-run as it does on a large --extra-anchors union; the figure to compare is then the RSS at the end.
+`nostore` keeps no decoded sample (decode on every use; every other mode keeps them, as `crplace
+train --in-memory` does). With `--distinct` every step draws samples not seen before (train, then
+database), so the store grows through the run as on a large --extra-anchors union; compare the
+RSS at the end too. (Commit ef2b604 also had a `heap` mode beside a store that kept its arrays in
+anonymous memory maps: 40 distinct steps on the demo cache, 142 MB kept, peak 2767 / 2646 MB and
+2555 / 2430 MB at the end with maps / heap: the maps did not help, and were removed.)
 
 Each setting runs in its own child process (a process's peak RSS is its own), alternating
 default, fixed, default, fixed, ... so that both see the same machine load. A child builds the
@@ -59,7 +60,7 @@ def child(cache_path: str, steps: int, mode: str, threads: int, threshold: int, 
     torch.set_num_threads(threads)
     from crplace_cli.cache import DecodedStore
 
-    cache = SampleCache(cache_path, keep_decoded=None if mode == "nostore" else DecodedStore(slabs=mode != "heap"))
+    cache = SampleCache(cache_path, keep_decoded=None if mode == "nostore" else DecodedStore())
     cfg, model, opt, needs = demo_model(cache)
     train_tok, db_tok = cache.tokens("train"), cache.tokens("database")
     pool = train_tok + db_tok if distinct else train_tok
@@ -88,9 +89,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=2, help="default/fixed pairs")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--threshold", type=int, default=None, help="bytes for the fixed setting (default: 131072, glibc's initial value)")
-    ap.add_argument("--modes", default="default,fixed", help="comma-separated: default, fixed, trim (malloc_trim after each step), heap (kept samples on the malloc heap), nostore")
+    ap.add_argument("--modes", default="default,fixed", help="comma-separated: default, fixed, trim (malloc_trim after each step), nostore (no decoded sample kept)")
     ap.add_argument("--distinct", action="store_true", help="every step new samples (train, then database): the store grows")
-    ap.add_argument("--child", choices=("default", "fixed", "trim", "heap", "nostore"), help=argparse.SUPPRESS)
+    ap.add_argument("--child", choices=("default", "fixed", "trim", "nostore"), help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     threshold = a.threshold or 128 * 1024  # glibc's initial threshold
     if a.child:

@@ -66,28 +66,6 @@ def decoded_nbytes(sample: dict) -> int:
     return sum(a.nbytes for a in sample.values() if isinstance(a, np.ndarray))
 
 
-class _Slabs:
-    """Append-only memory for the arrays a DecodedStore keeps: anonymous memory maps of `size`
-    bytes, filled front to back. Kept arrays live outside the malloc heap, so they do not pin
-    freed blocks of the training step between them (a step's transient tensors, allocated and
-    freed around every stored sample, could otherwise not be returned or merged: the process grew
-    far beyond what the store held). Nothing is ever freed here: the store never drops a sample."""
-
-    def __init__(self, size: int = 64 << 20):
-        self.size, self._buf, self._off = size, None, 0
-
-    def copy(self, a: np.ndarray) -> np.ndarray:
-        n = (a.nbytes + 63) & ~63   # 64-byte aligned starts
-        if self._buf is None or self._off + n > len(self._buf):
-            import mmap
-
-            self._buf, self._off = mmap.mmap(-1, max(self.size, n)), 0
-        out = np.frombuffer(self._buf, a.dtype, count=a.size, offset=self._off).reshape(a.shape)
-        out[...] = a
-        self._off += n
-        return out
-
-
 class DecodedStore:
     """Decoded samples kept in memory for reuse, up to `max_bytes` in all (None: no cap).
 
@@ -97,17 +75,15 @@ class DecodedStore:
     such as validation's database scan, and evict the training samples with it; a full store still
     serves cap / total of the requests.) One store can serve several caches (`crplace train` gives
     the main cache and every --extra-anchors cache the same one), so the cap holds for the process.
-    Decoding is deterministic: what is not stored changes speed, never a result. The stored
-    arrays are copies in `_Slabs` (off the malloc heap) unless `slabs` is false."""
+    Decoding is deterministic: what is not stored changes speed, never a result."""
 
-    def __init__(self, max_bytes: int | None = None, slabs: bool = True):
+    def __init__(self, max_bytes: int | None = None):
         if max_bytes is not None and max_bytes < 0:
             raise CRPlaceError(f"in-memory cap must be >= 0 bytes, not {max_bytes}")
         self.max_bytes = max_bytes
         self.nbytes = 0
         self.refused = 0                      # samples not stored because the store was full
         self._items: dict = {}                # (h5 path, token, needs) -> decoded arrays
-        self._slabs = _Slabs() if slabs else None
 
     def __len__(self) -> int:
         return len(self._items)
@@ -126,8 +102,6 @@ class DecodedStore:
         if self.max_bytes is not None and self.nbytes + size > self.max_bytes:
             self.refused += 1
             return
-        if self._slabs is not None:
-            sample = {k: self._slabs.copy(v) if isinstance(v, np.ndarray) else v for k, v in sample.items()}
         self._items[key] = sample
         self.nbytes += size
 

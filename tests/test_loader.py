@@ -171,36 +171,6 @@ def test_decoded_store_stops_storing_at_its_cap(cache_dir, monkeypatch):
         cache_mod.DecodedStore(-1)
 
 
-def _owner(a):
-    """The object that owns an array's memory (through views and frombuffer's memoryview)."""
-    while isinstance(a, np.ndarray) and a.base is not None:
-        a = a.base
-    return a.obj if isinstance(a, memoryview) else a
-
-
-def test_decoded_store_keeps_copies_in_memory_maps(cache_dir):
-    """Stored arrays are copies in the store's anonymous memory maps (off the malloc heap), equal
-    to what decoding gives, several samples to one map; slabs=False keeps the decoded arrays."""
-    import mmap
-
-    store = cache_mod.DecodedStore()
-    with SampleCache(cache_dir, keep_decoded=store) as c, SampleCache(cache_dir) as plain:
-        c.batch(TOKENS[:3])
-        kept = [store.get((c.h5_path, t, Needs())) for t in TOKENS[:3]]
-        owners = {id(_owner(v)) for k in kept for v in k.values() if isinstance(v, np.ndarray)}
-        assert all(isinstance(_owner(v), mmap.mmap) for k in kept for v in k.values() if isinstance(v, np.ndarray))
-        assert len(owners) == 1                  # one 64 MiB map holds all three
-        for t, k in zip(TOKENS[:3], kept):
-            ref = plain.decode(t)
-            assert k.keys() == ref.keys() and all(np.array_equal(k[n], ref[n]) and k[n].dtype == ref[n].dtype for n in ref)
-        assert_batches_equal(c.batch(TOKENS[:3]), plain.batch(TOKENS[:3]))
-    heap = cache_mod.DecodedStore(slabs=False)
-    with SampleCache(cache_dir, keep_decoded=heap) as c:
-        c.decode(TOKENS[0])
-        assert not any(isinstance(_owner(v), mmap.mmap) for v in heap.get((c.h5_path, TOKENS[0], Needs())).values()
-                       if isinstance(v, np.ndarray))
-
-
 def test_decoded_store_shared_by_two_caches_keys_by_file(cache_dir, tmp_path):
     """Two caches with the same tokens share one store (train's main + extra caches): each keeps
     its own samples under its own file, and the cap counts both."""
