@@ -88,20 +88,13 @@ def miss_distances(top1_xy, q_xy, hit) -> dict:
     return {"misses": int(len(d)), "<=60m": int((d <= 60).sum()), ">60m": int((d > 60).sum())}
 
 
-def top1(q, db):
-    """Index of each query's nearest database descriptor (L2, expanded form as baselines.top1_hits)."""
-    import numpy as np
-
-    q, db = np.asarray(q, np.float64), np.asarray(db, np.float64)
-    return np.argmin((q ** 2).sum(1)[:, None] - 2 * q @ db.T + (db ** 2).sum(1)[None], axis=1)
-
-
 def scores(model, cache, cfg, masks, db_tok, misses: bool = False) -> dict:
     """R@1 of the training queries and of the val queries, all and per split (`val_masks`), and
     with `misses` the val misses' distances."""
     import numpy as np
     import torch
 
+    from crplace_cli.baselines import nearest
     from crplace_cli.train import encode_tokens, ranked_hits
 
     cpu = torch.device("cpu")
@@ -118,16 +111,17 @@ def scores(model, cache, cfg, masks, db_tok, misses: bool = False) -> dict:
             continue
         out.update(breakdown(hit, masks))
         if misses:
-            out["_misses"] = miss_distances(db_xy[top1(q, db)], q_xy, hit)
+            top = nearest(np.asarray(q, np.float64), np.asarray(db, np.float64))
+            out["_misses"] = miss_distances(db_xy[top], q_xy, hit)
     return out
 
 
-def thumbnail_scores(dataroot, cache, db_tok, masks) -> dict:
-    """The thumbnail baseline (baselines.camera_descriptor, top1_hits) on the same val split, each
-    sample read from the dataset version its cache entry names."""
+def thumbnail_scores(dataroot, cache, db_tok, masks, radius: float) -> dict:
+    """The thumbnail baseline (baselines.camera_descriptor, scored as baselines.top1_hits) on the
+    same val split, each sample read from the dataset version its cache entry names."""
     import numpy as np
 
-    from crplace_cli.baselines import camera_descriptor, top1_hits
+    from crplace_cli.baselines import camera_descriptor, nearest
     from crplace_cli.nuscenes.tables import open_dataset
 
     val = cache.tokens("val")
@@ -142,8 +136,9 @@ def thumbnail_scores(dataroot, cache, db_tok, masks) -> dict:
     db = np.stack([descriptor(t) for t in db_tok])
     q = np.stack([descriptor(t) for t in val])
     q_xy, db_xy = cache.meta(val)["xy"], cache.meta(db_tok)["xy"]
-    hit = top1_hits(q, q_xy, db, db_xy)
-    return {**breakdown(hit, masks), "_misses": miss_distances(db_xy[top1(q, db)], q_xy, hit)}
+    top1_xy = db_xy[nearest(q, db)]  # once, for the hits (as top1_hits) and the misses
+    hit = np.linalg.norm(q_xy - top1_xy, axis=1) <= radius
+    return {**breakdown(hit, masks), "_misses": miss_distances(top1_xy, q_xy, hit)}
 
 
 def build(spec: str, preset: str):
@@ -193,7 +188,7 @@ def main() -> None:
             print(f"{r['net']}: val misses {m['misses']}: top-1 within 60 m {m['<=60m']}, farther {m['>60m']}", flush=True)
 
     if a.dataroot:
-        rows.append({"net": "thumbnail (non-learned)", **thumbnail_scores(a.dataroot, cache, db_tok, masks)})
+        rows.append({"net": "thumbnail (non-learned)", **thumbnail_scores(a.dataroot, cache, db_tok, masks, cfg.pos_radius)})
         show(rows[-1])
     for spec in a.nets:
         label, model = build(spec, a.preset)

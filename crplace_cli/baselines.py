@@ -59,11 +59,16 @@ def radar_descriptor(ds, sample, cell: float = 2.0, half: float = 50.0, n_sweeps
 DESCRIPTORS = {"camera": camera_descriptor, "radar": radar_descriptor}
 
 
+def nearest(q_desc, db_desc) -> np.ndarray:
+    """Per query: the index of its nearest database descriptor (L2, expanded form, in the
+    descriptors' own dtype)."""
+    d = (q_desc ** 2).sum(1)[:, None] - 2 * q_desc @ db_desc.T + (db_desc ** 2).sum(1)[None]
+    return np.argmin(d, axis=1)
+
+
 def top1_hits(q_desc, q_xy, db_desc, db_xy, radius: float = 9.0) -> np.ndarray:
     """Per query: is its nearest database descriptor (L2) within `radius` metres?"""
-    d = (q_desc ** 2).sum(1)[:, None] - 2 * q_desc @ db_desc.T + (db_desc ** 2).sum(1)[None]
-    top = np.argmin(d, axis=1)
-    return np.linalg.norm(q_xy - db_xy[top], axis=1) <= radius
+    return np.linalg.norm(q_xy - db_xy[nearest(q_desc, db_desc)], axis=1) <= radius
 
 
 def by_condition(hit: np.ndarray, rain: np.ndarray, night: np.ndarray) -> dict:

@@ -88,9 +88,6 @@ class DecodedStore:
     def __len__(self) -> int:
         return len(self._items)
 
-    def __contains__(self, key) -> bool:
-        return key in self._items
-
     def get(self, key):
         """The stored sample or None."""
         return self._items.get(key)

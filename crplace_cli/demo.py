@@ -150,10 +150,9 @@ def peak_rss_mb() -> dict:
     """Peak resident memory so far (MB): of this process (training, encoding, FAISS run here) and of
     the largest finished child process (synth and preprocess workers). The process figure only
     grows, so the step after which it jumps is the step that set it."""
-    import resource
+    from .train import max_rss_mb
 
-    return {"process": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
-            "children": round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024)}
+    return {"process": max_rss_mb(), "children": max_rss_mb(children=True)}
 
 
 def _write_json(path: Path, obj) -> None:

@@ -616,14 +616,20 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     return {"run": str(run), "best": best, "history": history, "best_checkpoint": str(run / "best.pt"), "last_checkpoint": str(last)}
 
 
-def _memory_row(store) -> dict:
-    """Peak resident memory of this process so far and what --in-memory holds now (MiB; empty
-    without it): where a run's memory goes, per epoch. ru_maxrss is in KiB on Linux, bytes on macOS."""
+def max_rss_mb(children: bool = False) -> int:
+    """Peak resident memory so far (MiB) of this process, or of its largest finished child
+    process. ru_maxrss is in KiB on Linux, bytes on macOS."""
     import resource
     import sys
 
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (2**20 if sys.platform == "darwin" else 2**10)
-    row = {"peak_rss_mb": round(peak)}
+    who = resource.RUSAGE_CHILDREN if children else resource.RUSAGE_SELF
+    return round(resource.getrusage(who).ru_maxrss / (2**20 if sys.platform == "darwin" else 2**10))
+
+
+def _memory_row(store) -> dict:
+    """Peak resident memory of this process so far and what --in-memory holds now (MiB; empty
+    without it): where a run's memory goes, per epoch."""
+    row = {"peak_rss_mb": max_rss_mb()}
     if store is not None:
         row["in_memory_mb"] = round(store.nbytes / 2**20, 1)
     return row
