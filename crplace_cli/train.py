@@ -85,6 +85,7 @@ class TrainConfig:
     save_every: int = 0            # also keep RUN/epochN.pt every N epochs (0: only last.pt / best.pt)
     val_database: int | None = None    # validate against a fixed subset of the database (None: all)
     extra_anchors: list = field(default_factory=list)  # other caches whose train + database samples are extra anchors
+    main_share: float | None = None    # with extra_anchors: fraction of each epoch's anchors from the main cache (None: as drawn)
 
 
 # --------------------------------------------------------------------------- geometry of tuples
@@ -166,6 +167,27 @@ def group_batches(desc: np.ndarray, xy: np.ndarray, batch_size: int, min_dist: f
         left = [i for i in left if i not in taken]
     out += [int(i) for i in rng.permutation(np.flatnonzero(~known))]
     return np.asarray(out, np.int64)
+
+
+def epoch_order(main: np.ndarray, n: int, main_share: float | None, rng) -> np.ndarray:
+    """The anchors (indices into TupleIndex.queries) of one epoch, n of them. Without `main_share`
+    a random draw without replacement. With it, round(main_share * n) anchors from the main cache
+    (`main` marks them) and the rest from the extra caches, each drawn without replacement, cycling
+    through reshuffled passes where a cache has fewer anchors than its share; then shuffled
+    together. With a few extra cities the main city's anchors are otherwise a small share of every
+    epoch: its places, the ones validated and tested, are seen rarely."""
+    if main_share is None:
+        return rng.permutation(len(main))[:n]
+
+    def draw(pool: np.ndarray, k: int) -> np.ndarray:
+        if k == 0 or len(pool) == 0:
+            return pool[:0]
+        reps = -(-k // len(pool))
+        return np.concatenate([rng.permutation(pool) for _ in range(reps)])[:k]
+
+    mine, other = np.flatnonzero(main), np.flatnonzero(~main)
+    k_main = round(main_share * n) if len(other) else n
+    return rng.permutation(np.concatenate([draw(mine, k_main), draw(other, n - k_main)]))
 
 
 def negative_mask(near: np.ndarray, n: int) -> np.ndarray:
@@ -471,6 +493,10 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         sched.load_state_dict(extra["scheduler"])
 
     idx = TupleIndex.build(cache, cfg)
+    if cfg.main_share is not None and not 0 <= cfg.main_share <= 1:
+        raise CRPlaceError(f"main_share must lie in [0, 1], not {cfg.main_share}")
+    extra_tokens = set(cache.split.get("extra_train", [])) | set(cache.split.get("extra_database", []))
+    is_main_anchor = np.array([t not in extra_tokens for t in idx.queries], bool)
     seen_db: dict = {}  # database descriptors of the last validation (grouped mining), kept in last.pt
     if start_epoch and "grouping" in extra:
         seen_db = dict(zip(extra["grouping"]["tokens"], np.asarray(extra["grouping"]["desc"])))
@@ -519,9 +545,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         rng = np.random.default_rng([cfg.seed, epoch])
         torch.manual_seed(cfg.seed * 100003 + epoch)
         gen = torch.Generator().manual_seed(cfg.seed * 100003 + epoch)  # augmentation draws
-        order = rng.permutation(len(idx.queries))
-        if cfg.max_queries:
-            order = order[: cfg.max_queries]
+        order = epoch_order(is_main_anchor, min(len(idx.queries), cfg.max_queries or len(idx.queries)), cfg.main_share, rng)
         if cfg.mining == "cached":
             db_desc = _encode_sharded(model, cache, idx.database, device, cfg, ws, rank, workers)
             q_desc = _encode_sharded(model, cache, [idx.queries[i] for i in order], device, cfg, ws, rank, workers)

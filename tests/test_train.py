@@ -577,3 +577,50 @@ def test_in_memory_store_is_one_capped_store_for_every_cache(cache, extra_cache,
     no_flag = [a for a in args if a != "--in-memory"]
     bad = CliRunner().invoke(cli, no_flag + ["-o", str(tmp_path / "bad2")])
     assert bad.exit_code == 2 and "--in-memory-gb needs --in-memory" in bad.output and not (tmp_path / "bad2").exists()
+
+
+def test_epoch_order_gives_the_main_cache_its_share():
+    """--main-share: round(share * n) of an epoch's anchors from the main cache, each drawn as
+    evenly as cycling gives; without it the old draw (a prefix of one permutation)."""
+    from crplace_cli.train import epoch_order
+
+    main = np.array([True] * 10 + [False] * 30)
+    for share, n in ((0.5, 16), (0.75, 40), (1.0, 12), (0.0, 8)):
+        o = epoch_order(main, n, share, np.random.default_rng(1))
+        assert len(o) == n and main[o].sum() == round(share * n), (share, n)
+        counts = np.bincount(o[main[o]], minlength=10)[:10]
+        if share * n >= 10:
+            assert counts.max() - counts.min() <= 1, counts   # passes through the main anchors, reshuffled
+    o = epoch_order(main, 16, None, np.random.default_rng([0, 1]))
+    np.testing.assert_array_equal(o, np.random.default_rng([0, 1]).permutation(40)[:16])
+    only_main = epoch_order(np.ones(5, bool), 4, 0.5, np.random.default_rng(0))   # no extra cache: all main
+    assert len(only_main) == 4 and len(set(only_main.tolist())) == 4
+
+
+def test_main_share_cli_trains_on_the_main_cache_only_at_share_1(cache, extra_cache, tmp_path, monkeypatch):
+    from crplace_cli import loader
+    from crplace_cli.cache import SampleCache
+
+    seen = []
+    real = loader.iter_batches
+
+    def recording(c, token_lists, *a, **k):
+        seen.extend(t for toks in token_lists for t in toks)
+        return real(c, token_lists, *a, **k)
+
+    monkeypatch.setattr(loader, "iter_batches", recording)
+    args = ["train", str(cache), "--model", "bevfusion-r", "--preset", "tiny", "--epochs", "1", "--batch-size", "2",
+            "--mining", "inbatch", "--anchors", "train+database", "--cross-scene-positives", "--max-queries", "6",
+            "--extra-anchors", str(extra_cache), "--val-every", "0"]
+    r = CliRunner().invoke(cli, args + ["--main-share", "1", "-o", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
+    extra = SampleCache(extra_cache)
+    extra_tokens = set(extra.tokens("train")) | set(extra.tokens("database"))
+    assert len(seen) == 12 and not extra_tokens & set(seen)
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["train"]["main_share"] == 1.0
+    seen.clear()
+    r = CliRunner().invoke(cli, args + ["--main-share", "0", "-o", str(tmp_path / "run0")])
+    assert r.exit_code == 0 and len(seen) == 12 and set(seen) <= extra_tokens, r.output
+    alone = [a for a in args if a not in ("--extra-anchors", str(extra_cache))]
+    bad = CliRunner().invoke(cli, alone + ["--main-share", "0.5", "-o", str(tmp_path / "bad")])
+    assert bad.exit_code == 2 and "--main-share needs --extra-anchors" in bad.output and not (tmp_path / "bad").exists()
