@@ -446,6 +446,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     from .gradcache import default_chunk, enable_checkpointing, grad_cache_step
     from .loader import default_workers, iter_batches
 
+    return_freed_memory()  # bounded heap: freed activations go back to the OS (issue 14)
     if cfg.in_memory and not cfg.in_memory_gb > 0:
         raise CRPlaceError(f"in_memory_gb must be > 0, not {cfg.in_memory_gb}")
     store = DecodedStore(int(cfg.in_memory_gb * 2**30)) if cfg.in_memory else None  # one cap for every cache
@@ -638,6 +639,26 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
 
         dist.barrier()
     return {"run": str(run), "best": best, "history": history, "best_checkpoint": str(run / "best.pt"), "last_checkpoint": str(last)}
+
+
+def return_freed_memory(threshold: int = 128 * 1024) -> bool:
+    """Fix glibc's mmap threshold at `threshold` bytes (its initial value): every block that large
+    gets its own mapping, handed back to the OS when freed. By default glibc raises the threshold
+    (up to 32 MiB) each time such a block is freed, so a training step's activations come from the
+    heap from then on, and the holes its freed tensors leave between live blocks stay resident: a
+    `--in-memory` run with three extra cities grew ~0.4 GB per epoch of 20 steps, to 6.6 GB after
+    12 (issue 14). Returns whether it applied: not off Linux/glibc, nor where the user set
+    MALLOC_MMAP_THRESHOLD_ (theirs wins)."""
+    import sys
+
+    if not sys.platform.startswith("linux") or "MALLOC_MMAP_THRESHOLD_" in os.environ:
+        return False
+    import ctypes
+
+    try:
+        return bool(ctypes.CDLL(None).mallopt(-3, int(threshold)))  # -3 = M_MMAP_THRESHOLD
+    except (OSError, AttributeError):  # no mallopt in this libc
+        return False
 
 
 def max_rss_mb(children: bool = False) -> int:
