@@ -446,10 +446,10 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     from .gradcache import default_chunk, enable_checkpointing, grad_cache_step
     from .loader import default_workers, iter_batches
 
-    return_freed_memory()  # bounded heap: freed activations go back to the OS (issue 14)
     if cfg.in_memory and not cfg.in_memory_gb > 0:
         raise CRPlaceError(f"in_memory_gb must be > 0, not {cfg.in_memory_gb}")
     store = DecodedStore(int(cfg.in_memory_gb * 2**30)) if cfg.in_memory else None  # one cap for every cache
+    trim_heap = freed_memory_trimmer()  # after each step: freed activations go back to the OS (issue 14)
     cache = SampleCache(cache_path, keep_decoded=store)
     check_training_cache(cache)
     if cfg.extra_anchors:  # more places to train on; validation stays on cache_path
@@ -597,6 +597,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
                 with _warmup(opt, step_count, cfg.warmup_steps):
                     opt.step()
                 models.constrain_parameters(model)
+                trim_heap()
                 step_count += 1
                 losses.append(loss)
                 if bar is not None:
@@ -641,24 +642,27 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     return {"run": str(run), "best": best, "history": history, "best_checkpoint": str(run / "best.pt"), "last_checkpoint": str(last)}
 
 
-def return_freed_memory(threshold: int = 128 * 1024) -> bool:
-    """Fix glibc's mmap threshold at `threshold` bytes (its initial value): every block that large
-    gets its own mapping, handed back to the OS when freed. By default glibc raises the threshold
-    (up to 32 MiB) each time such a block is freed, so a training step's activations come from the
-    heap from then on, and the holes its freed tensors leave between live blocks stay resident: a
-    `--in-memory` run with three extra cities grew ~0.4 GB per epoch of 20 steps, to 6.6 GB after
-    12 (issue 14). Returns whether it applied: not off Linux/glibc, nor where the user set
-    MALLOC_MMAP_THRESHOLD_ (theirs wins)."""
+def freed_memory_trimmer():
+    """A function that hands the heap's free pages back to the OS (glibc's malloc_trim), called
+    after every training step; a no-op off Linux/glibc. glibc raises its mmap threshold (up to
+    32 MiB) each time a large block is freed, so a step's activations come from the heap from then
+    on, and the holes its freed tensors leave between live blocks stay resident: an `--in-memory`
+    run with three extra cities grew ~0.4 GB per epoch of 20 steps, to 6.6 GB after 12 (issue 14).
+    Measured on that recipe (2 epochs): peak RSS after epochs 1 / 2 2452 / 2904 MB by default,
+    2247 / 2487 MB with this (a step 1.03x slower, benchmarks/bench_malloc.py), 1742 / 1933 MB with
+    MALLOC_MMAP_THRESHOLD_=131072 in the environment (every block of 128 KiB or more its own
+    mapping; a step 1.20x slower): the choice for runs short of memory."""
     import sys
 
-    if not sys.platform.startswith("linux") or "MALLOC_MMAP_THRESHOLD_" in os.environ:
-        return False
+    if not sys.platform.startswith("linux"):
+        return lambda: None
     import ctypes
 
     try:
-        return bool(ctypes.CDLL(None).mallopt(-3, int(threshold)))  # -3 = M_MMAP_THRESHOLD
-    except (OSError, AttributeError):  # no mallopt in this libc
-        return False
+        trim = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):  # another libc
+        return lambda: None
+    return lambda: trim(0)
 
 
 def max_rss_mb(children: bool = False) -> int:

@@ -628,41 +628,36 @@ def test_main_share_cli_trains_on_the_main_cache_only_at_share_1(cache, extra_ca
 
 _FRAGMENT = """
 import sys, numpy as np
-from crplace_cli.train import return_freed_memory
+from crplace_cli.train import freed_memory_trimmer
 def rss():
     return next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmRSS")) / 1024
-applied = return_freed_memory() if sys.argv[1] == "fixed" else False
 big = np.ones(8 << 20, np.uint8); del big      # freeing it raises glibc's dynamic threshold to 8 MiB
 base = rss()
 blocks = [np.ones(1 << 20, np.uint8) for _ in range(200)]
 keep = blocks[::10]; del blocks                 # 180 MiB freed between 20 live blocks
-print(applied, rss() - base)
+if sys.argv[1] == "trim":
+    freed_memory_trimmer()()
+print(rss() - base)
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mmap threshold: Linux only")
-def test_return_freed_memory_hands_freed_blocks_back(tmp_path):
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc_trim: Linux only")
+def test_freed_memory_trimmer_hands_freed_blocks_back(tmp_path):
     """Issue 14: with glibc's default the holes between live 1 MiB blocks stay resident once a
-    larger block has been freed; with the threshold fixed they go back to the OS."""
-    import subprocess
-
+    larger block has been freed; the trimmer gives them back to the OS."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
     env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])
-    runs = {m: subprocess.run([sys.executable, "-c", _FRAGMENT, m], env=env, capture_output=True, text=True, check=True).stdout.split()
-            for m in ("default", "fixed")}
-    assert runs["fixed"][0] == "True" and float(runs["fixed"][1]) < 60, runs
-    assert float(runs["default"][1]) > 150, runs    # the scenario does show glibc keeping them
-    env["MALLOC_MMAP_THRESHOLD_"] = "65536"           # the user's own setting wins
-    user = subprocess.run([sys.executable, "-c", _FRAGMENT, "fixed"], env=env, capture_output=True, text=True, check=True).stdout.split()
-    assert user[0] == "False", user
+    held = {m: float(subprocess.run([sys.executable, "-c", _FRAGMENT, m], env=env, capture_output=True, text=True, check=True).stdout)
+            for m in ("keep", "trim")}
+    assert held["trim"] < 60 and held["keep"] > 150, held   # the scenario does show glibc keeping them
 
 
-def test_train_returns_freed_memory(cache, tmp_path, monkeypatch):
+def test_train_trims_the_heap_after_every_step(cache, tmp_path, monkeypatch):
     from crplace_cli import train as T
 
     calls = []
-    monkeypatch.setattr(T, "return_freed_memory", lambda: calls.append(1) or True)
+    monkeypatch.setattr(T, "freed_memory_trimmer", lambda: lambda: calls.append(1))
     r = CliRunner().invoke(cli, ["train", str(cache), "-o", str(tmp_path / "run"), "--model", "bevfusion-r", "--preset", "tiny",
-                                 "--epochs", "1", "--batch-size", "2", "--max-queries", "2", "--no-depth-loss", "--val-every", "0",
+                                 "--epochs", "2", "--batch-size", "2", "--max-queries", "6", "--no-depth-loss", "--val-every", "0",
                                  "--mining", "inbatch"])
-    assert r.exit_code == 0 and calls == [1], r.output
+    assert r.exit_code == 0 and len(calls) == 2 * 3, (r.output, calls)
