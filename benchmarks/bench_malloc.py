@@ -56,7 +56,9 @@ def child(cache_path: str, steps: int, mode: str, threads: int, threshold: int, 
 
     libc = ctypes.CDLL(None)
     applied = bool(libc.mallopt(-3, threshold)) if mode == "fixed" else mode == "trim"  # -3 = M_MMAP_THRESHOLD
-    trim = libc.malloc_trim if mode == "trim" else None
+    from crplace_cli.train import freed_memory_trimmer
+
+    trim = freed_memory_trimmer() if mode == "trim" else None  # what crplace train calls after each step
     torch.set_num_threads(threads)
     from crplace_cli.cache import DecodedStore
 
@@ -71,7 +73,7 @@ def child(cache_path: str, steps: int, mode: str, threads: int, threshold: int, 
         t0 = time.perf_counter()
         demo_step(cfg, model, opt, cache, toks, needs)
         if trim is not None:
-            trim(0)
+            trim()
         times.append(time.perf_counter() - t0)
     model.eval()
     with torch.inference_mode():

@@ -448,6 +448,8 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
 
     if cfg.in_memory and not cfg.in_memory_gb > 0:
         raise CRPlaceError(f"in_memory_gb must be > 0, not {cfg.in_memory_gb}")
+    if cfg.main_share is not None and not 0 <= cfg.main_share <= 1:
+        raise CRPlaceError(f"main_share must lie in [0, 1], not {cfg.main_share}")
     store = DecodedStore(int(cfg.in_memory_gb * 2**30)) if cfg.in_memory else None  # one cap for every cache
     trim_heap = freed_memory_trimmer()  # after each step: freed activations go back to the OS (issue 14)
     cache = SampleCache(cache_path, keep_decoded=store)
@@ -494,8 +496,6 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         sched.load_state_dict(extra["scheduler"])
 
     idx = TupleIndex.build(cache, cfg)
-    if cfg.main_share is not None and not 0 <= cfg.main_share <= 1:
-        raise CRPlaceError(f"main_share must lie in [0, 1], not {cfg.main_share}")
     extra_tokens = set(cache.split.get("extra_train", [])) | set(cache.split.get("extra_database", []))
     is_main_anchor = np.array([t not in extra_tokens for t in idx.queries], bool)
     seen_db: dict = {}  # database descriptors of the last validation (grouped mining), kept in last.pt
@@ -505,7 +505,8 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     # augmentation: images of every model that reads them (the LSS stream, vDiSCO's BEVFormer,
     # NetVLAD's front camera); radar of the fusion and radar models
     has_cam, has_radar = model.needs["cameras"] > 0, getattr(model, "radar", None) is not None
-    step_count = start_epoch * math.ceil(min(len(idx.queries), cfg.max_queries or len(idx.queries)) / cfg.batch_size / ws)
+    n_epoch = min(len(idx.queries), cfg.max_queries or len(idx.queries))  # anchors per epoch
+    step_count = start_epoch * math.ceil(n_epoch / cfg.batch_size / ws)
     use_depth = cfg.depth_loss and cache.has_depth and getattr(model, "has_camera", True)
     train_needs = Needs.of(model, depth=use_depth)
     step_samples = cfg.batch_size * (2 + (cfg.negatives if cfg.mining == "cached" else 0))
@@ -546,7 +547,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         rng = np.random.default_rng([cfg.seed, epoch])
         torch.manual_seed(cfg.seed * 100003 + epoch)
         gen = torch.Generator().manual_seed(cfg.seed * 100003 + epoch)  # augmentation draws
-        order = epoch_order(is_main_anchor, min(len(idx.queries), cfg.max_queries or len(idx.queries)), cfg.main_share, rng)
+        order = epoch_order(is_main_anchor, n_epoch, cfg.main_share, rng)
         if cfg.mining == "cached":
             db_desc = _encode_sharded(model, cache, idx.database, device, cfg, ws, rank, workers)
             q_desc = _encode_sharded(model, cache, [idx.queries[i] for i in order], device, cfg, ws, rank, workers)
@@ -649,7 +650,7 @@ def freed_memory_trimmer():
     on, and the holes its freed tensors leave between live blocks stay resident: an `--in-memory`
     run with three extra cities grew ~0.4 GB per epoch of 20 steps, to 6.6 GB after 12 (issue 14).
     Measured on that recipe (2 epochs): peak RSS after epochs 1 / 2 2452 / 2904 MB by default,
-    2247 / 2487 MB with this (a step 1.03x slower, benchmarks/bench_malloc.py), 1742 / 1933 MB with
+    2247 / 2487 MB with this (a step 1.03-1.07x slower, benchmarks/bench_malloc.py), 1742 / 1933 MB with
     MALLOC_MMAP_THRESHOLD_=131072 in the environment (every block of 128 KiB or more its own
     mapping; a step 1.20x slower): the choice for runs short of memory."""
     import sys
