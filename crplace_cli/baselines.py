@@ -22,6 +22,15 @@ THUMB = (32, 18)
 BASELINES = {"camera": "non-learned camera (thumbnail NN)", "radar": "non-learned radar (occupancy NN)"}
 
 
+def thumbnail(im) -> np.ndarray:
+    """One camera's part of the camera descriptor: a PIL image as a THUMB grayscale thumbnail,
+    flattened, zero mean and unit variance."""
+    from PIL import Image
+
+    a = np.asarray(im.convert("L").resize(THUMB, Image.BILINEAR), np.float32).ravel()
+    return (a - a.mean()) / (a.std() + 1e-6)
+
+
 def camera_descriptor(ds, sample) -> np.ndarray:
     from PIL import Image
 
@@ -29,9 +38,17 @@ def camera_descriptor(ds, sample) -> np.ndarray:
     for ch in CAMERAS:
         with Image.open(ds.path(ds.sample_data(sample, ch))) as im:
             im.draft("L", (THUMB[0] * 2, THUMB[1] * 2))
-            a = np.asarray(im.convert("L").resize(THUMB, Image.BILINEAR), np.float32).ravel()
-        parts.append((a - a.mean()) / (a.std() + 1e-6))
+            parts.append(thumbnail(im))
     return np.concatenate(parts)
+
+
+def cache_camera_descriptor(cache, token) -> np.ndarray:
+    """The camera descriptor of a sample's images as a preprocess cache holds them, i.e. the
+    model's own input (at the small preset 64x192, cropped or whole frames as the cache's fit
+    says) instead of the dataset's full frames."""
+    from PIL import Image
+
+    return np.concatenate([thumbnail(Image.fromarray(a)) for a in cache.sample(token, with_radar=False)["images"]])
 
 
 def radar_descriptor(ds, sample, cell: float = 2.0, half: float = 50.0, n_sweeps: int = 6) -> np.ndarray:

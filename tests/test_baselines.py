@@ -26,3 +26,36 @@ def test_every_sample_retrieves_itself(nusc_tiny):
     assert res["camera"]["all"] == 1.0 and res["radar"]["all"] == 1.0
     d = [baselines.camera_descriptor(ds, ds.get("sample", t)) for t in toks[:2]]
     assert d[0].shape == (6 * 32 * 18,) and not np.allclose(d[0], d[1])
+
+
+def test_cache_thumbnail_reads_the_model_input(tmp_path):
+    """cache_camera_descriptor thumbnails the cache's images: a whole-frame (--image-fit full)
+    cache gives nearly the frames' own descriptor, BEVFusion's bottom crop a farther one, and the
+    benchmark prints both beside the frames'."""
+    import json
+
+    from conftest_split import make_dataset
+    from crplace_cli.cache import SampleCache
+    from crplace_cli.preprocess import PreprocessConfig, preprocess
+
+    fx = make_dataset(tmp_path / "nus")
+    ds = open_dataset(fx.root, "v1.0-mini")
+    caches = {}
+    for fit in ("full", "crop"):
+        caches[fit] = tmp_path / fit
+        preprocess(fx.root, ["v1.0-mini"], caches[fit], PreprocessConfig(sweeps=1, image_size=(64, 192), image_fit=fit))
+    toks = SampleCache(caches["full"]).tokens("database")
+    for t in toks:
+        frames = baselines.camera_descriptor(ds, ds.get("sample", t))
+        near = {fit: np.linalg.norm(baselines.cache_camera_descriptor(SampleCache(c), t) - frames) for fit, c in caches.items()}
+        assert near["full"] < 0.5 * near["crop"], near
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "input_thumbnail.py"
+    out = subprocess.run([sys.executable, str(script), str(caches["full"]), str(caches["crop"]), "--dataroot",
+                          str(fx.root), "--set", "database", "--json"], capture_output=True, text=True, check=True)
+    rows = json.loads(out.stdout)["rows"]
+    assert [r["fit"] for r in rows] == ["-", "full", "crop"]
+    assert rows[0]["r1"] == 1.0 and rows[1]["r1"] == 1.0   # database against itself: every frame finds itself
