@@ -13,6 +13,11 @@ without changing where it is, so the triplet loss can only be lowered by what st
   contrast, fog (blend towards a grey level), a 3x3 blur, Gaussian noise.
 - `camera_dropout` (probability per sample, fusion models only): the six images are blanked,
   so the fusion must lean on radar when the images fail.
+- `radar_blank` (probability per sample, fusion models only, never a sample whose cameras were
+  blanked): every static radar point is dropped, so the camera stream must carry the descriptor
+  alone. A fused model trained without it learns to ignore its cameras: blanking them at
+  inference did not change its validation recall (issue 9, finding 31), because the radar
+  stream lowers the triplet loss first and the camera stream then gets little gradient.
 - `radar_dropout` (fraction of static radar points dropped per sample) and `radar_jitter`
   (std in metres of a Gaussian offset of each static point's x, y).
 
@@ -33,10 +38,12 @@ class Augment:
     camera_dropout: float = 0.0
     radar_dropout: float = 0.0
     radar_jitter: float = 0.0
+    radar_blank: float = 0.0
 
     @property
     def active(self) -> bool:
-        return bool(self.yaw or self.photometric or self.camera_dropout or self.radar_dropout or self.radar_jitter)
+        return bool(self.yaw or self.photometric or self.camera_dropout or self.radar_dropout or self.radar_jitter
+                    or self.radar_blank)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -125,6 +132,7 @@ def augment_batch(batch, aug: Augment, gen, *, has_camera: bool = True, has_rada
     if not aug.active:
         return batch
     B = batch.batch_size
+    cameras_blanked = torch.zeros(B, dtype=torch.bool)
     if aug.yaw:
         batch = rotate_batch(batch, (torch.rand(B, generator=gen, dtype=torch.float64) * 2 * math.pi).float())
     if has_camera and batch.images.numel():
@@ -139,11 +147,18 @@ def augment_batch(batch, aug: Augment, gen, *, has_camera: bool = True, has_rada
             if drop.any():
                 imgs = imgs.clone()
                 imgs[drop] = 0.0
+            cameras_blanked = drop
         batch.images = imgs
+    # drawn only when asked for, so that runs without it keep their other draws
+    radar_blanked = (torch.rand(B, generator=gen) < aug.radar_blank) & ~cameras_blanked \
+        if aug.radar_blank > 0 and has_camera and batch.images.numel() else None
     if has_radar and len(batch.radar_points):
         pts, bi = batch.radar_points, batch.radar_batch
         if aug.radar_dropout > 0:
             keep = torch.rand(len(pts), generator=gen) >= aug.radar_dropout
+            pts, bi = pts[keep], bi[keep]
+        if radar_blanked is not None and radar_blanked.any():
+            keep = ~radar_blanked[bi]
             pts, bi = pts[keep], bi[keep]
         if aug.radar_jitter > 0:
             pts = pts.clone()

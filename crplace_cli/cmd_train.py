@@ -89,7 +89,9 @@ def register_train(group) -> None:
     @click.option("--augment", default="none", show_default=True, metavar="SPEC",
                   help="Training augmentation (not in the paper), comma-separated KEY[=VALUE]: yaw (random turn of the whole sample), "
                        "photometric=P (brightness/contrast/fog/blur/noise, probability per sample), camera_dropout=P (blank the "
-                       "cameras of fusion models), radar_dropout=F (fraction of radar points), radar_jitter=M (metres).")
+                       "cameras of fusion models), radar_dropout=F (fraction of radar points), radar_jitter=M (metres), radar_blank=P "
+                       "(drop all static radar points of a fusion model's sample, never one whose cameras are blanked, so the "
+                       "camera stream must carry the descriptor alone).")
     @click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda"]))
     @click.option("--no-amp", is_flag=True, help="Train and validate in fp32: no bf16 mixed precision (on by default on CUDA and on CPUs with native bf16, AMX or AVX512-BF16, where a step of the demo runs ~2x faster; fp32 on other CPUs either way).")
     @click.option("--workers", default=0, show_default=True, type=click.IntRange(0), help="torch intra-op threads (0: torch default).")

@@ -81,3 +81,27 @@ def test_parse_errors_are_one_line_user_errors():
     for bad in ("spin=1", "photometric=abc", "camera_dropout=1.5"):
         with pytest.raises(CRPlaceError):
             Augment.parse(bad)
+
+
+def test_radar_blank_drops_whole_samples_never_with_their_cameras_and_keeps_other_draws():
+    ref = _batch(seed=3, b=16)
+    n_ref = torch.bincount(ref.radar_batch, minlength=16)
+    assert (n_ref > 0).all()
+    out = augment_batch(_batch(seed=3, b=16), Augment.parse("camera_dropout=0.4,radar_blank=0.5"), torch.Generator().manual_seed(1))
+    n = torch.bincount(out.radar_batch, minlength=16)
+    no_radar = n == 0
+    no_camera = out.images.flatten(1).amax(1) == 0
+    assert 0 < no_radar.sum() < 16 and 0 < no_camera.sum() < 16
+    assert not (no_radar & no_camera).any()                  # a sample keeps one modality
+    assert torch.equal(n[~no_radar], n_ref[~no_radar])       # the others keep every point
+    kept = ~no_radar[ref.radar_batch]
+    assert torch.equal(out.radar_points, ref.radar_points[kept])
+    assert torch.equal(out.dynamic_points, ref.dynamic_points)  # BAMG's input is left alone
+    # the camera draws are those of a run without it
+    cam = augment_batch(_batch(seed=3, b=16), Augment.parse("camera_dropout=0.4"), torch.Generator().manual_seed(1))
+    assert torch.equal(cam.images, out.images)
+    # a radar-only model never loses its radar to it
+    r_only = augment_batch(_batch(seed=3, b=16), Augment.parse("radar_blank=1"), torch.Generator().manual_seed(1), has_camera=False)
+    assert torch.equal(r_only.radar_points, ref.radar_points)
+    everything = augment_batch(_batch(seed=3, b=16), Augment.parse("radar_blank=1"), torch.Generator().manual_seed(1))
+    assert len(everything.radar_points) == 0
