@@ -66,6 +66,26 @@ def paths(workdir) -> dict:
             "pr_csv": w / "pr.csv", "query_results": w / "query_results.jsonl", "baseline": w / "baseline.json"}
 
 
+def _cache_done(cache: Path, image_size, image_fit: str, workdir) -> bool:
+    """Is the demo's cache complete and made for this model's images? A cache left by a demo of
+    another image size or fit would be reused silently (train adopts a cache's fit), so that is
+    an error naming the way out."""
+    if not (cache / "split.json").exists():
+        return False
+    from .cache import SampleCache
+
+    with SampleCache(cache) as c:
+        have = (tuple(c.image_size), c.image_fit)
+    want = (tuple(image_size), image_fit)
+    if have != want:
+        from .errors import CRPlaceError
+
+        raise CRPlaceError(f"{cache}: made for {have[0][0]}x{have[0][1]} images ({have[1]} fit) by an earlier demo, "
+                           f"this demo's model reads {want[0][0]}x{want[0][1]} ({want[1]} fit); delete {workdir} or "
+                           "use another --workdir")
+    return True
+
+
 def _train_finished(run: Path, epochs: int) -> bool:
     import csv
 
@@ -107,7 +127,7 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
     step("synth", lambda: (p["city"] / version / "scene.json").exists(),
          lambda: generate(p["city"], SynthOptions(preset=cfg.synth_preset, seed=cfg.seed, version=version,
                                                   workers=cfg.workers, overwrite=True), progress=progress))
-    step("preprocess", lambda: (p["cache"] / "split.json").exists(),
+    step("preprocess", lambda: _cache_done(p["cache"], image_size, mcfg.image_fit, cfg.workdir),
          lambda: preprocess(p["city"], [version], p["cache"], PreprocessConfig(image_size=image_size, image_fit=mcfg.image_fit),
                             workers=cfg.workers, progress=progress))
     tcfg = train_config(cfg)

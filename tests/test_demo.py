@@ -53,6 +53,15 @@ def test_demo_runs_every_step_then_reuses_them(tmp_path):
     assert len(reused) == 6, logs                 # synth, preprocess, train, build-db, queries, baseline
     assert again["eval"] == res["eval"]
 
+    # a demo whose model reads other images refuses the cache it left, naming the way out
+    import pytest
+
+    from crplace_cli.errors import CRPlaceError
+
+    other = DemoConfig(**{**cfg.__dict__, "overrides": {"image_fit": "full"}})
+    with pytest.raises(CRPlaceError, match=r"cache: made for 64x160 images \(crop fit\).*\(full fit\); delete .*--workdir"):
+        run_demo(other, log=logs.append)
+
 
 def test_baseline_comparison_table_shows_both_rows(capsys):
     from crplace_cli.cmd_train import print_baseline_comparison
