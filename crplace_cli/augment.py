@@ -17,7 +17,10 @@ without changing where it is, so the triplet loss can only be lowered by what st
   blanked): every static radar point is dropped, so the camera stream must carry the descriptor
   alone. A fused model trained without it learns to ignore its cameras: blanking them at
   inference did not change its validation recall (issue 9, finding 31), because the radar
-  stream lowers the triplet loss first and the camera stream then gets little gradient.
+  stream lowers the triplet loss first and the camera stream then gets little gradient. With
+  radar_blank=0.3 (whole frames, three extra cities, finding 32) blanking the cameras cost 5-11 of
+  71 val queries instead of 1-2, but val R@1 over two seeds was level with the model without it
+  (+1.4 points): it is off everywhere by default.
 - `radar_dropout` (fraction of static radar points dropped per sample) and `radar_jitter`
   (std in metres of a Gaussian offset of each static point's x, y).
 
