@@ -1,0 +1,103 @@
+"""Where does the camera path lose place information? Val R@1 of descriptors read along it.
+
+    python benchmarks/camera_path_recall.py (RUN/epochN.pt | untrained) CACHE [--set val] [--json]
+
+For a CRPlace-family model (a checkpoint, or an untrained `crplace`/small network with --seed),
+each val query is matched to its nearest database sample (L2, hit within 9 m, as the baselines)
+with four descriptors read at successive points of the camera stream:
+  backbone   the image backbone's last (stride-32) features, average-pooled per camera onto a 3x8
+             grid, each camera's block centred and unit-normalised, the six blocks concatenated;
+  fpn        the same of the FPN output (stride 8), what the depth/context net reads;
+  camera_bev the camera BEV after lift-splat and downsampling, flattened, centred, unit-normalised;
+  model      the model's own descriptor (the fused BEV through its head).
+A figure that falls from one stage to the next says where the information goes. Compare with
+`benchmarks/input_thumbnail.py` (the non-learned thumbnail of the same images).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+STAGES = ("backbone", "fpn", "camera_bev", "model")
+GRID = (3, 8)
+
+
+def _unit(v):
+    v = v.reshape(v.shape[0], -1)
+    v = v - v.mean(1, keepdim=True)
+    return v / (v.norm(dim=1, keepdim=True) + 1e-6)
+
+
+def stage_descriptors(net, batch) -> dict:
+    """{stage: [B, d] float32 array} for one batch (see the module doc), without a graph."""
+    import torch
+    import torch.nn.functional as F
+
+    cam = net.camera
+    B, N = batch.images.shape[:2]
+    with torch.no_grad():
+        feats = cam.backbone_features(batch.images)
+        neck = cam.neck(feats)
+
+        def per_camera(x):  # [B * N, C, h, w] -> [B, N * C * 3 * 8], each camera's block on its own
+            p = F.adaptive_avg_pool2d(x.float(), GRID).reshape(B, N, -1)
+            return torch.cat([_unit(p[:, n]) for n in range(N)], 1)
+
+        out = {"backbone": per_camera(feats[-1]), "fpn": per_camera(neck),
+               "camera_bev": _unit(cam(batch)["bev"].float()), "model": net(batch)["descriptor"].float()}
+    return {k: v.numpy() for k, v in out.items()}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint", help="a checkpoint, or 'untrained' (crplace, small preset)")
+    ap.add_argument("cache")
+    ap.add_argument("--set", dest="query_set", default="val")
+    ap.add_argument("--seed", type=int, default=0, help="of the untrained network")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    import torch
+
+    import models
+    from crplace_cli.baselines import top1_hits
+    from crplace_cli.cache import Needs, SampleCache
+
+    torch.set_num_threads(a.threads)
+    cache = SampleCache(a.cache)
+    if a.checkpoint == "untrained":
+        torch.manual_seed(a.seed)
+        net = models.build_model("crplace", preset="small", image_size=cache.image_size, image_fit=cache.image_fit)
+    else:
+        net = models.load_checkpoint(a.checkpoint, map_location="cpu")
+    if getattr(net, "camera", None) is None:
+        sys.exit(f"{a.checkpoint}: the model has no LSS camera stream")
+    net.eval()
+    needs = Needs.of(net)
+
+    def describe(tokens):
+        parts = [stage_descriptors(net, cache.batch(tokens[i:i + a.batch], needs=needs)) for i in range(0, len(tokens), a.batch)]
+        return {k: np.concatenate([p[k] for p in parts]) for k in STAGES}
+
+    db_tok, q_tok = cache.tokens("database"), cache.tokens(a.query_set)
+    db, q = describe(db_tok), describe(q_tok)
+    db_xy, q_xy = cache.meta(db_tok)["xy"], cache.meta(q_tok)["xy"]
+    r1 = {k: float(top1_hits(q[k], q_xy, db[k], db_xy).mean()) for k in STAGES}
+    if a.json:
+        print(json.dumps({"checkpoint": a.checkpoint, "set": a.query_set, "queries": len(q_tok), "r1": r1}))
+        return 0
+    print(f"{a.checkpoint} on {a.cache} ({cache.image_fit} fit), {a.query_set} R@1 over {len(q_tok)} queries:")
+    for k in STAGES:
+        print(f"  {k:10s} {r1[k]:.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
