@@ -1,6 +1,6 @@
 """Where does the camera path lose place information? Val R@1 of descriptors read along it.
 
-    python benchmarks/camera_path_recall.py (RUN/epochN.pt | untrained) CACHE [--set val] [--json]
+    python benchmarks/camera_path_recall.py (RUN/epochN.pt | untrained [--set KEY=VALUE]) CACHE [--queries val] [--json]
 
 For a CRPlace-family model (a checkpoint, or an untrained `crplace`/small network with --seed),
 each val query is matched to its nearest database sample (L2, hit within 9 m, as the baselines)
@@ -58,8 +58,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", help="a checkpoint, or 'untrained' (crplace, small preset)")
     ap.add_argument("cache")
-    ap.add_argument("--set", dest="query_set", default="val")
+    ap.add_argument("--queries", dest="query_set", default="val", help="query set of the split (default val: the test set steers nothing)")
     ap.add_argument("--seed", type=int, default=0, help="of the untrained network")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="model config override of the untrained network (as crplace train --set), repeatable")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--json", action="store_true")
@@ -73,8 +75,11 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     cache = SampleCache(a.cache)
     if a.checkpoint == "untrained":
+        from crplace_cli.cmd_train import parse_set_options
+
         torch.manual_seed(a.seed)
-        net = models.build_model("crplace", preset="small", image_size=cache.image_size, image_fit=cache.image_fit)
+        net = models.build_model("crplace", preset="small", **{"image_size": cache.image_size, "image_fit": cache.image_fit,
+                                                               **parse_set_options(a.sets)})
     else:
         net = models.load_checkpoint(a.checkpoint, map_location="cpu")
     if getattr(net, "camera", None) is None:
