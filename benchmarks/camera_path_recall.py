@@ -50,7 +50,7 @@ def stage_descriptors(net, batch) -> dict:
             return torch.cat([_unit(p[:, n]) for n in range(N)], 1)
 
         out = {"backbone": per_camera(feats[-1]), "fpn": per_camera(neck),
-               "camera_bev": _unit(cam(batch)["bev"].float()), "model": net(batch)["descriptor"].float()}
+               "camera_bev": _unit(cam.lift_splat(neck, batch)[0].float()), "model": net(batch)["descriptor"].float()}
     return {k: v.numpy() for k, v in out.items()}
 
 
