@@ -216,8 +216,11 @@ class CameraStream(nn.Module):
         return self.downsample(self.pool(depth, context, index, batch.images.shape[0])), depth
 
     def forward(self, batch: Batch) -> dict:
-        bev, depth = self.lift_splat(self.neck(self.backbone_features(batch.images)), batch)
-        return {"bev": bev, "depth": depth}
+        """{"bev": F_C, "depth": depth logits, "image_features": the backbone's stride-32 features
+        [L, C, H/32, W/32] (for the optional per-camera descriptor, models/descriptor.py)}."""
+        feats = self.backbone_features(batch.images)
+        bev, depth = self.lift_splat(self.neck(feats), batch)
+        return {"bev": bev, "depth": depth, "image_features": feats[-1]}
 
     # -- geometry ----------------------------------------------------------------------------
     def feature_pixels(self, hw, device) -> torch.Tensor:

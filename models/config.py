@@ -60,6 +60,11 @@ class ModelConfig:
     dft_channels: int = 1                   # polar maps made by the head's conv (1: the paper's)
     dft_axes: str = "2d"                    # 2d (paper: FFT over rings and sectors) | sector (per ring)
     dft_phase: str = "none"                 # none (paper: |F|) | relative (+ each map's phase relative to their mean)
+    # per-camera image descriptor joined to the BEV descriptor (not in the paper; models/descriptor.py
+    # CameraGlobalHead): none (paper) | ordered (camera order kept) | cyclic (|DFT| over the cameras)
+    camera_global: str = "none"
+    camera_global_dim: int = 64             # per camera, after a learned projection of the pooled features
+    camera_global_weight: float = 1.0       # its share: descriptor = [d_bev, w * d_cam] / sqrt(1 + w^2)
     gem_p: float = 3.0
     netvlad_clusters: int = 64
     # --- AutoPlace (variant autoplace, models/autoplace.py) ---
@@ -103,6 +108,10 @@ class ModelConfig:
             raise ModelError(f"unknown image_norm {self.image_norm!r}; choose imagenet or instance")
         if self.camera_pool not in ("sum", "mean"):
             raise ModelError(f"unknown camera_pool {self.camera_pool!r}; choose sum or mean")
+        if self.camera_global not in ("none", "ordered", "cyclic"):
+            raise ModelError(f"unknown camera_global {self.camera_global!r}; choose none, ordered or cyclic")
+        if self.camera_global != "none" and (self.camera_global_dim < 1 or self.camera_global_weight <= 0):
+            raise ModelError("camera_global needs camera_global_dim >= 1 and camera_global_weight > 0")
         h, w = self.image_size
         if h % 32 or w % 32:
             raise ModelError(f"image_size {h}x{w} must be multiples of 32")

@@ -267,6 +267,39 @@ class NetVLADHead(nn.Module):
         return d, sig
 
 
+class CameraGlobalHead(nn.Module):
+    """Per-camera image descriptor (not in the paper): backbone features [B*N, C, h, w] at stride
+    32 -> average pool -> learned linear projection to `camera_global_dim` -> L2 per camera ->
+    [B, dim]. "ordered" concatenates the N cameras in rig order (it knows which camera saw what, so
+    it is not rotation invariant, as the thumbnail baseline is not); "cyclic" keeps |DFT| over the
+    camera axis, invariant to a cyclic shift of the cameras (a yaw of one camera spacing, about 60
+    degrees on the nuScenes rig) and to nothing finer.
+    Why: on the synthetic city, random ResNet-18 features pooled per camera in rig order score
+    val R@1 .606 where the camera BEV after lift-splat scores .27 and the thumbnail .493 (issue 9,
+    findings 33 and 35): the BEV path and the polar |DFT| lose what tells places apart.
+    """
+
+    def __init__(self, cfg, in_channels: int):
+        super().__init__()
+        self.mode, self.cameras = cfg.camera_global, int(cfg.cameras)
+        self.proj = nn.Linear(in_channels, cfg.camera_global_dim)
+        n = self.cameras // 2 + 1 if self.mode == "cyclic" else self.cameras
+        self.dim = n * cfg.camera_global_dim
+
+    def forward(self, feats: torch.Tensor) -> torch.Tensor:
+        x = F.normalize(self.proj(feats.float().mean(dim=(-2, -1))), dim=-1)    # [B*N, dim]
+        x = x.reshape(-1, self.cameras, x.shape[-1])
+        if self.mode == "cyclic":
+            x = torch.fft.rfft(x, dim=1, norm="ortho").abs()
+        return F.normalize(x.flatten(1), dim=1)
+
+
+def join_descriptors(bev: torch.Tensor, cam: torch.Tensor, weight: float) -> torch.Tensor:
+    """[d_bev, w * d_cam] / sqrt(1 + w^2): unit length again when both parts are, so that the
+    squared distance is the BEV's plus w^2 times the camera part's, over 1 + w^2."""
+    return torch.cat([bev, weight * cam], 1) / math.sqrt(1.0 + weight * weight)
+
+
 def build_head(cfg) -> nn.Module:
     if cfg.aggregator == "dft":
         return DFTHead(cfg)

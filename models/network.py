@@ -27,7 +27,7 @@ from .bamg import BAMG
 from .batch import Batch
 from .bsf import BSF
 from .config import ModelConfig
-from .descriptor import NetVLADHead, build_head, full_precision
+from .descriptor import CameraGlobalHead, NetVLADHead, build_head, full_precision, join_descriptors
 from .fusers import ConvFuser
 from .radar import RadarStream
 
@@ -105,12 +105,16 @@ class CRPlaceNet(nn.Module):
         self.fuser = ConvFuser(2 * cfg.bev_channels, cfg.bev_channels) if v in USES_CONVFUSER else None
         self.bev_encoder = bev_encoder(cfg) if self.front is None and self.autoplace is None and cfg.bev_encoder_blocks else None
         self.head = build_head(cfg) if self.front is None and self.autoplace is None else None
+        self.camera_global = (CameraGlobalHead(cfg, self.camera.backbone.out_channels[-1])
+                              if self.camera is not None and cfg.camera_global != "none" else None)
 
     @property
     def descriptor_dim(self) -> int:
         if self.autoplace is not None:
             return self.autoplace.dim
-        return self.front.head.dim if self.front is not None else self.head.dim
+        if self.front is not None:
+            return self.front.head.dim
+        return self.head.dim + (self.camera_global.dim if self.camera_global is not None else 0)
 
     @property
     def needs(self) -> dict:
@@ -141,12 +145,12 @@ class CRPlaceNet(nn.Module):
             return {"descriptor": self.front(batch.images), "yaw_signature": None, "depth": None, "mask": None, "bev": None}
         if self.autoplace is not None:
             return {"descriptor": self.autoplace(batch), "yaw_signature": None, "depth": None, "mask": None, "bev": None}
-        cam = depth = radar = mask = None
+        cam = depth = radar = mask = image_feats = None
         if self.former is not None:
             cam = self.former(batch)
         if self.camera is not None:
             out = self.camera(batch)
-            cam, depth = out["bev"], out["depth"]
+            cam, depth, image_feats = out["bev"], out["depth"], out["image_features"]
         if self.radar is not None:
             radar = self.radar_bev(batch)
         if self.bamg is not None:
@@ -156,4 +160,7 @@ class CRPlaceNet(nn.Module):
             bev = self.bev_encoder(bev)
         with full_precision(bev):
             descriptor, signature = self.head(bev.float())
+            if self.camera_global is not None:
+                descriptor = join_descriptors(descriptor, self.camera_global(image_feats),
+                                              self.config.camera_global_weight)
         return {"descriptor": descriptor, "yaw_signature": signature, "depth": depth, "mask": mask, "bev": bev}

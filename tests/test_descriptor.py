@@ -221,3 +221,44 @@ def test_dft_head_options_are_checked():
                 dict(dft_phase="absolute"), dict(dft_phase="relative", dft_channels=1)):
         with pytest.raises(models.ModelError):
             DFTHead(CFG.replace(**bad))
+
+
+def _camera_global(mode, cameras=6, dim=5, seed=0):
+    from models.descriptor import CameraGlobalHead
+
+    torch.manual_seed(seed)
+    cfg = models.config_for("crplace", "tiny", camera_global=mode, camera_global_dim=dim, cameras=cameras)
+    return CameraGlobalHead(cfg, in_channels=7).eval()
+
+
+def test_camera_global_cyclic_is_invariant_to_a_cyclic_shift_of_the_cameras_and_ordered_is_not():
+    feats = torch.randn(2 * 6, 7, 2, 3)                    # [B*N, C, h, w], B = 2, N = 6
+    shifted = feats.reshape(2, 6, 7, 2, 3).roll(2, dims=1).reshape(12, 7, 2, 3)
+    swapped = feats.reshape(2, 6, 7, 2, 3)[:, [1, 0, 2, 3, 4, 5]].reshape(12, 7, 2, 3)
+    cyc, ordered = _camera_global("cyclic"), _camera_global("ordered")
+    with torch.no_grad():
+        d, ds, dw = cyc(feats), cyc(shifted), cyc(swapped)
+        o, os_ = ordered(feats), ordered(shifted)
+    assert d.shape == (2, 4 * 5) and o.shape == (2, 6 * 5)
+    torch.testing.assert_close(d.norm(dim=1), torch.ones(2))
+    torch.testing.assert_close(ds, d, atol=1e-5, rtol=0)
+    assert (dw - d).abs().max() > 1e-3                     # not orderless: a swap of two cameras shows
+    assert (os_ - o).abs().max() > 1e-2
+    # ordered is each camera's unit projection of its mean feature, in rig order
+    with torch.no_grad():
+        per = torch.nn.functional.normalize(ordered.proj(feats.mean(dim=(-2, -1))), dim=-1).reshape(2, -1)
+    torch.testing.assert_close(o, per / 6 ** 0.5)
+
+
+def test_join_descriptors_is_unit_and_weights_the_camera_part():
+    from models.descriptor import join_descriptors
+
+    a = torch.nn.functional.normalize(torch.randn(3, 4), dim=1)
+    b = torch.nn.functional.normalize(torch.randn(3, 6), dim=1)
+    j = join_descriptors(a, b, 2.0)
+    torch.testing.assert_close(j.norm(dim=1), torch.ones(3))
+    torch.testing.assert_close(j[:, :4] * 5 ** 0.5, a)
+    torch.testing.assert_close(j[:, 4:] * 5 ** 0.5 / 2.0, b)
+    # squared distance = (|da|^2 + w^2 |db|^2) / (1 + w^2)
+    d2 = (j[0] - j[1]).square().sum()
+    torch.testing.assert_close(d2, ((a[0] - a[1]).square().sum() + 4 * (b[0] - b[1]).square().sum()) / 5)

@@ -116,3 +116,33 @@ def test_descriptor_stage_runs_in_fp32_under_bf16_autocast(variant):
         if variant == "crplace":
             assert out["bev"].dtype == torch.bfloat16  # the BEV stages did run in bf16
             torch.testing.assert_close(out["descriptor"], net.head(out["bev"].float())[0], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("mode", ["ordered", "cyclic"])
+def test_camera_global_joins_the_image_descriptor_and_trains_it(mode, batch):
+    """camera_global: the descriptor is [BEV descriptor, camera part] / sqrt(2), the camera part
+    changes with one camera's image, and its projection gets a gradient from the descriptor."""
+    torch.manual_seed(0)
+    plain = models.build_model("crplace", TINY).eval()
+    torch.manual_seed(0)
+    net = models.build_model("crplace", TINY, camera_global=mode).eval()
+    assert net.descriptor_dim == plain.descriptor_dim + net.camera_global.dim
+    d = net(batch)["descriptor"]
+    torch.testing.assert_close(d.norm(dim=1), torch.ones(2))
+    bev_part = d[:, :plain.descriptor_dim] * 2 ** 0.5
+    torch.testing.assert_close(bev_part, plain(batch)["descriptor"])      # same init, same BEV path
+    other = batch.images.clone()
+    other[0, 1] = other[0, 1].flip(-1)
+    from dataclasses import replace
+    d2 = net(replace(batch, images=other))["descriptor"]
+    assert (d2[0, plain.descriptor_dim:] - d[0, plain.descriptor_dim:]).abs().max() > 1e-4
+    torch.testing.assert_close(d2[1], d[1])
+    net.train()
+    out = net(batch)["descriptor"]
+    (out[0] - out[1]).square().sum().backward()
+    assert net.camera_global.proj.weight.grad is not None and net.camera_global.proj.weight.grad.abs().sum() > 0
+
+
+def test_camera_global_unknown_mode_is_a_model_error():
+    with pytest.raises(models.ModelError, match="camera_global"):
+        models.build_model("crplace", TINY, camera_global="mean")
