@@ -168,6 +168,10 @@ class CameraStream(nn.Module):
     def backbone_features(self, images: torch.Tensor) -> list[torch.Tensor]:
         """[B, N, 3, H, W] (or [L, 3, H, W]) images in [0, 1] -> features at strides 8/16/32."""
         x = images.flatten(0, 1) if images.dim() == 5 else images
+        if self.cfg.backbone_frozen:  # its weights as loaded or initialised, BatchNorm statistics included
+            self.backbone.eval()
+            with torch.no_grad():
+                return self.backbone(self.image_norm(x))
         return self.backbone(self.image_norm(x))
 
     def neck(self, feats: list[torch.Tensor]) -> torch.Tensor:

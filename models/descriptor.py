@@ -269,8 +269,8 @@ class NetVLADHead(nn.Module):
 
 class CameraGlobalHead(nn.Module):
     """Per-camera image descriptor (not in the paper): backbone features [B*N, C, h, w] at stride
-    32 -> average pool -> learned linear projection to `camera_global_dim` -> L2 per camera ->
-    [B, dim]. "ordered" concatenates the N cameras in rig order (it knows which camera saw what, so
+    32 -> average pool -> learned linear projection to `camera_global_dim` -> standardised
+    (BatchNorm without affine) -> L2 per camera -> [B, dim]. "ordered" concatenates the N cameras in rig order (it knows which camera saw what, so
     it is not rotation invariant, as the thumbnail baseline is not); "cyclic" keeps |DFT| over the
     camera axis, invariant to a cyclic shift of the cameras (a yaw of one camera spacing, about 60
     degrees on the nuScenes rig) and to nothing finer.
@@ -283,11 +283,17 @@ class CameraGlobalHead(nn.Module):
         super().__init__()
         self.mode, self.cameras = cfg.camera_global, int(cfg.cameras)
         self.proj = nn.Linear(in_channels, cfg.camera_global_dim)
+        # standardises every projected feature over the data (running statistics at inference):
+        # pooled ReLU features are all positive and nearly parallel, so without it the per-camera
+        # unit vectors lie close together and the camera part's distances (mean 0.02 apart in a
+        # trained model) vanish next to the BEV part's in the joined descriptor
+        self.standardise = nn.BatchNorm1d(cfg.camera_global_dim, affine=False)
         n = self.cameras // 2 + 1 if self.mode == "cyclic" else self.cameras
         self.dim = n * cfg.camera_global_dim
 
     def forward(self, feats: torch.Tensor) -> torch.Tensor:
-        x = F.normalize(self.proj(feats.float().mean(dim=(-2, -1))), dim=-1)    # [B*N, dim]
+        x = self.proj(feats.float().mean(dim=(-2, -1)))                         # [B*N, dim]
+        x = F.normalize(self.standardise(x), dim=-1)
         x = x.reshape(-1, self.cameras, x.shape[-1])
         if self.mode == "cyclic":
             x = torch.fft.rfft(x, dim=1, norm="ortho").abs()

@@ -250,6 +250,23 @@ def test_camera_global_cyclic_is_invariant_to_a_cyclic_shift_of_the_cameras_and_
     torch.testing.assert_close(o, per / 6 ** 0.5)
 
 
+def test_camera_global_standardises_the_projected_features_over_the_batch():
+    """A feature offset shared by every image (what makes pooled ReLU features nearly parallel)
+    is removed in training; the running statistics it leaves are used at inference."""
+    head = _camera_global("ordered").train()
+    feats = torch.randn(4 * 6, 7, 2, 3)
+    offset = torch.randn(1, 7, 1, 1) * 5
+    with torch.no_grad():
+        a, b = head(feats), head(feats + offset)
+    torch.testing.assert_close(b, a, atol=1e-4, rtol=0)
+    assert head.standardise.running_mean.abs().sum() > 0
+    head.eval()
+    with torch.no_grad():
+        x = head.proj(feats.mean(dim=(-2, -1)))
+        want = torch.nn.functional.normalize((x - head.standardise.running_mean) / (head.standardise.running_var + 1e-5).sqrt(), dim=-1)
+        torch.testing.assert_close(head(feats), want.reshape(4, -1) / 6 ** 0.5)
+
+
 def test_join_descriptors_is_unit_and_weights_the_camera_part():
     from models.descriptor import join_descriptors
 

@@ -143,6 +143,23 @@ def test_camera_global_joins_the_image_descriptor_and_trains_it(mode, batch):
     assert net.camera_global.proj.weight.grad is not None and net.camera_global.proj.weight.grad.abs().sum() > 0
 
 
+def test_backbone_frozen_gets_no_gradient_and_keeps_its_statistics(batch):
+    torch.manual_seed(0)
+    net = models.build_model("crplace", TINY, backbone_frozen=True, camera_global="ordered").train()
+    before = {k: v.clone() for k, v in net.camera.backbone.state_dict().items()}
+    out = net(batch)
+    loss = (out["descriptor"][0] - out["descriptor"][1]).square().sum() + depth_loss(out["depth"], batch.depth, net.config)
+    loss.backward()
+    assert all(p.grad is None for p in net.camera.backbone.parameters())
+    assert net.camera.fpn.parameters().__next__().grad is not None
+    after = net.camera.backbone.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)      # running BatchNorm statistics too
+    torch.manual_seed(0)
+    trained = models.build_model("crplace", TINY, camera_global="ordered").train()
+    trained(batch)
+    assert any(not torch.equal(before[k], v) for k, v in trained.camera.backbone.state_dict().items())
+
+
 def test_camera_global_unknown_mode_is_a_model_error():
     with pytest.raises(models.ModelError, match="camera_global"):
         models.build_model("crplace", TINY, camera_global="mean")
