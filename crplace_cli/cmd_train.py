@@ -77,6 +77,8 @@ def register_train(group) -> None:
                   help="Triplet margin m on the Euclidean distance of unit descriptors (paper: 0.1).")
     @click.option("--anchors", default="train", show_default=True, type=click.Choice(["train", "train+database"]), help="Anchor samples: the training queries (paper), or also the database frames.")
     @click.option("--cross-scene-positives", is_flag=True, help="Positives only from other scenes than the anchor (not in the paper; helps small datasets).")
+    @click.option("--positive-heading", default=None, type=click.FloatRange(0, 180), metavar="DEG",
+                  help="Positives only within DEG degrees of the anchor's heading (not in the paper; default: any heading within 9 m). A random in-batch positive is otherwise as often a view from the other direction.")
     @click.option("--extra-anchors", "extra_anchors", multiple=True, type=click.Path(),
                   help="Another preprocess cache (a second city, another nuScenes location) whose train and database samples become extra training anchors, with positives from that cache only; validation stays on CACHE. Repeatable. Use it to train on more places than one map holds.")
     @click.option("--main-share", default=None, type=click.FloatRange(0, 1), metavar="F",
@@ -114,7 +116,7 @@ def register_train(group) -> None:
     @click.option("--seed", default=0, show_default=True, type=int)
     @click.option("--resume", is_flag=True, help="Continue from RUN/last.pt.")
     @click.option("--json", "as_json", is_flag=True, help="Print the training summary as JSON.")
-    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, lr_step, lr_gamma, mining, negatives, margin, anchors, cross_scene_positives, extra_anchors, main_share, max_queries, no_depth_loss, optimizer, warmup_steps, augment, device, no_amp, workers,
+    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, lr_step, lr_gamma, mining, negatives, margin, anchors, cross_scene_positives, positive_heading, extra_anchors, main_share, max_queries, no_depth_loss, optimizer, warmup_steps, augment, device, no_amp, workers,
                   loader_workers, in_memory, in_memory_gb, chunk, checkpointing, val_every, val_database, val_initial, save_every, seed, resume, as_json):
         from . import train as T
         from .augment import Augment
@@ -134,7 +136,7 @@ def register_train(group) -> None:
         check_outputs([os.path.join(run_dir, n) for n in ("config.json", "last.pt", "best.pt", "metrics.csv")],
                       [cache, *extra_anchors, overrides.get("backbone_weights")])
         cfg = T.TrainConfig(model=model, preset=preset, overrides=overrides, epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step, lr_gamma=lr_gamma,
-                            mining=mining, negatives=negatives, margin=margin, anchors=anchors, cross_scene_positives=cross_scene_positives, extra_anchors=list(extra_anchors), main_share=main_share, max_queries=max_queries, depth_loss=not no_depth_loss,
+                            mining=mining, negatives=negatives, margin=margin, anchors=anchors, cross_scene_positives=cross_scene_positives, positive_heading=positive_heading, extra_anchors=list(extra_anchors), main_share=main_share, max_queries=max_queries, depth_loss=not no_depth_loss,
                             seed=seed, device=device, amp=not no_amp, optimizer=optimizer, warmup_steps=warmup_steps, augment=augment,
                             loader_workers=loader_workers, in_memory=in_memory, in_memory_gb=T.TrainConfig.in_memory_gb if in_memory_gb is None else in_memory_gb,
                             chunk=chunk, checkpointing=checkpointing, val_every=val_every, val_database=val_database, val_initial=val_initial, save_every=save_every)

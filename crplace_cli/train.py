@@ -66,6 +66,7 @@ class TrainConfig:
     max_queries: int | None = None  # cap on training queries per epoch (None: all)
     anchors: str = "train"         # "train" (paper) | "train+database": database frames as extra anchors
     cross_scene_positives: bool = False  # positives only from other scenes (runs) than the anchor
+    positive_heading: float | None = None  # positives only within this heading difference (degrees); None: any (paper)
     depth_loss: bool = True        # use LiDAR depth supervision when the cache has it
     seed: int = 0
     device: str = "auto"
@@ -101,6 +102,18 @@ def pairwise_within(a_xy: np.ndarray, b_xy: np.ndarray, radius: float, chunk: in
     return out
 
 
+def pose_yaws(poses: np.ndarray) -> np.ndarray:
+    """Headings (degrees) of [N, 7] poses (x, y, z, qw, qx, qy, qz)."""
+    from .nuscenes.geometry import quat_yaw
+
+    return np.degrees([quat_yaw(p[3:7]) for p in np.asarray(poses, np.float64)])
+
+
+def heading_difference(a, b) -> np.ndarray:
+    """|a - b| in degrees, wrapped to [0, 180]."""
+    return np.abs((np.asarray(a) - np.asarray(b) + 180.0) % 360.0 - 180.0)
+
+
 @dataclass
 class TupleIndex:
     """Training queries with their database positives (<= pos_radius) and non-negatives
@@ -119,7 +132,10 @@ class TupleIndex:
         database frames too (a database anchor is never its own positive); with extra caches
         (`cache.CacheUnion`) their training queries (and database frames) as well. With
         `cross_scene_positives`, positives from the anchor's own scene are dropped (anchors left
-        without positives are dropped): the model must then match across runs."""
+        without positives are dropped): the model must then match across runs. With
+        `positive_heading`, positives that face more than that many degrees away from the anchor
+        are dropped too: a place seen from the other direction shows other facades to each camera,
+        which a descriptor that knows its cameras' order cannot match."""
         db_tok = cache.tokens("database") + list(cache.split.get("extra_database", []))
         q_tok = list(cache.tokens("train")) + list(cache.split.get("extra_train", []))
         if cfg.anchors == "train+database":
@@ -132,12 +148,16 @@ class TupleIndex:
         near = pairwise_within(q_xy, db_xy, cfg.neg_radius)
         db_index = {t: i for i, t in enumerate(db_tok)}
         db_scene = np.asarray(db_meta["scene_names"])
+        if cfg.positive_heading is not None:
+            q_yaw, db_yaw = pose_yaws(q_meta["poses"]), pose_yaws(db_meta["poses"])
         for i, t in enumerate(q_tok):
             p = pos[i]
             if t in db_index:
                 p = p[p != db_index[t]]
             if cfg.cross_scene_positives:
                 p = p[db_scene[p] != q_meta["scene_names"][i]]
+            if cfg.positive_heading is not None:
+                p = p[heading_difference(q_yaw[i], db_yaw[p]) <= cfg.positive_heading]
             pos[i] = p
         keep = [i for i, p in enumerate(pos) if len(p) and len(near[i]) < len(db_tok)]
         if not keep:

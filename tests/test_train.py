@@ -435,6 +435,38 @@ def test_database_anchors_and_cross_scene_positives(cache):
         assert len(p) and all(scene_of[cross.database[i]] != q_scene[q] for i in p)
 
 
+def test_positive_heading_keeps_only_positives_facing_the_anchors_way(cache, monkeypatch):
+    from crplace_cli import train as T
+    from crplace_cli.cache import SampleCache
+    from crplace_cli.train import TupleIndex, heading_difference
+
+    assert heading_difference(170.0, -170.0) == 20.0 and heading_difference(-90.0, 90.0) == 180.0
+    q = np.array([0.0, 0.0, 0.0, 0.9238795, 0.0, 0.0, 0.3826834])          # a 45-degree turn
+    assert abs(T.pose_yaws(q[None])[0] - 45.0) < 1e-4
+    # the tiny city drives every street one way: headings from the pose's x (half of the samples
+    # turned round) so that positives from the other direction exist
+    monkeypatch.setattr(T, "pose_yaws", lambda poses: 180.0 * (np.floor(np.asarray(poses)[:, 0] / 3.0) % 2))
+    pose_yaws = T.pose_yaws
+    c = SampleCache(cache)
+    cfg = dict(anchors="train+database", cross_scene_positives=True)
+    every, facing = TupleIndex.build(c, _cfg(**cfg)), TupleIndex.build(c, _cfg(positive_heading=45.0, **cfg))
+    db_yaw = dict(zip(every.database, pose_yaws(c.meta(every.database)["poses"])))
+    q_yaw = dict(zip(every.queries, pose_yaws(c.meta(every.queries)["poses"])))
+    all_pos = dict(zip(every.queries, every.positives))
+    kept = dict(zip(facing.queries, facing.positives))
+    turned = 0
+    for q, p in all_pos.items():
+        diff = heading_difference(q_yaw[q], np.array([db_yaw[every.database[i]] for i in p]))
+        facing_p = p[diff <= 45.0]
+        if len(facing_p):                   # exactly the facing ones
+            assert sorted(kept[q]) == sorted(facing_p)
+        else:                               # an anchor seen only from other directions is dropped
+            assert q not in kept
+        turned += int((diff > 45.0).sum())
+    assert turned > 0                       # the city has positives seen from another direction
+    assert set(kept) <= set(all_pos)
+
+
 def test_cli_missing_cache_is_exit_1_like_the_other_commands(tmp_path):
     r = CliRunner().invoke(cli, ["train", str(tmp_path / "nowhere"), "-o", str(tmp_path / "r")])
     assert r.exit_code == 1 and "no such cache directory" in r.output
