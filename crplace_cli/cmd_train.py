@@ -88,6 +88,8 @@ def register_train(group) -> None:
     @click.option("--optimizer", default="sgd", show_default=True, type=click.Choice(["sgd", "adamw"]),
                   help="sgd = the paper's (momentum 0.9); adamw suits short CPU budgets (not the paper's). BAMG's r is never weight-decayed.")
     @click.option("--warmup", "warmup_steps", default=0, show_default=True, type=click.IntRange(0), help="Linear lr warm-up over this many optimiser steps.")
+    @click.option("--backbone-lr-scale", default=1.0, show_default=True, type=click.FloatRange(0, min_open=True), metavar="F",
+                  help="The image backbone trains at lr x F, the rest at lr (not in the paper, which has one lr).")
     @click.option("--augment", default="none", show_default=True, metavar="SPEC",
                   help="Training augmentation (not in the paper), comma-separated KEY[=VALUE]: yaw (random turn of the whole sample), "
                        "photometric=P (brightness/contrast/fog/blur/noise, probability per sample), camera_dropout=P (blank the "
@@ -116,7 +118,7 @@ def register_train(group) -> None:
     @click.option("--seed", default=0, show_default=True, type=int)
     @click.option("--resume", is_flag=True, help="Continue from RUN/last.pt.")
     @click.option("--json", "as_json", is_flag=True, help="Print the training summary as JSON.")
-    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, lr_step, lr_gamma, mining, negatives, margin, anchors, cross_scene_positives, positive_heading, extra_anchors, main_share, max_queries, no_depth_loss, optimizer, warmup_steps, augment, device, no_amp, workers,
+    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, lr_step, lr_gamma, mining, negatives, margin, anchors, cross_scene_positives, positive_heading, extra_anchors, main_share, max_queries, no_depth_loss, optimizer, warmup_steps, backbone_lr_scale, augment, device, no_amp, workers,
                   loader_workers, in_memory, in_memory_gb, chunk, checkpointing, val_every, val_database, val_initial, save_every, seed, resume, as_json):
         from . import train as T
         from .augment import Augment
@@ -137,7 +139,7 @@ def register_train(group) -> None:
                       [cache, *extra_anchors, overrides.get("backbone_weights")])
         cfg = T.TrainConfig(model=model, preset=preset, overrides=overrides, epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step, lr_gamma=lr_gamma,
                             mining=mining, negatives=negatives, margin=margin, anchors=anchors, cross_scene_positives=cross_scene_positives, positive_heading=positive_heading, extra_anchors=list(extra_anchors), main_share=main_share, max_queries=max_queries, depth_loss=not no_depth_loss,
-                            seed=seed, device=device, amp=not no_amp, optimizer=optimizer, warmup_steps=warmup_steps, augment=augment,
+                            seed=seed, device=device, amp=not no_amp, optimizer=optimizer, warmup_steps=warmup_steps, backbone_lr_scale=backbone_lr_scale, augment=augment,
                             loader_workers=loader_workers, in_memory=in_memory, in_memory_gb=T.TrainConfig.in_memory_gb if in_memory_gb is None else in_memory_gb,
                             chunk=chunk, checkpointing=checkpointing, val_every=val_every, val_database=val_database, val_initial=val_initial, save_every=save_every)
         summary = T.train(cache, run_dir, cfg, resume=resume, progress=progress, log=info)

@@ -74,6 +74,7 @@ class TrainConfig:
     eval_batch_size: int = 16
     optimizer: str = "sgd"         # "sgd" (paper) | "adamw"
     warmup_steps: int = 0          # linear lr warm-up over the first optimiser steps
+    backbone_lr_scale: float = 1.0  # the image backbone's lr = lr x this (1: the paper's single lr)
     augment: dict = field(default_factory=dict)  # crplace_cli.augment.Augment fields; {} = none (paper)
     # loading, memory and validation cost (issue 10 / 14); the defaults are the paper's recipe
     loader_workers: int | None = None  # sample-decoding processes (None: loader.default_workers())
@@ -346,16 +347,23 @@ def validate(model, cache, device, cfg: TrainConfig, workers: int = 0, keep: dic
     return {f"val_{k}": v for k, v in r.items()}
 
 
+IMAGE_BACKBONES = ("camera.backbone.", "front.backbone.")  # parameter names of the image backbones
+
+
 def make_optimizer(model, cfg: TrainConfig):
     """SGD (paper: lr 0.001, momentum 0.9, weight decay 0.001) or AdamW (CPU budgets), with the
-    parameters that must not be decayed (BAMG's radius r) in a group of their own."""
+    parameters that must not be decayed (BAMG's radius r) in a group of their own, and with
+    `backbone_lr_scale` != 1 the image backbone in a group at lr x that scale (group 0, whose lr
+    the metrics log, stays the rest of the network)."""
     import torch
 
     import models
 
     no_decay = set(models.no_decay_parameters(model))
     named = list(model.named_parameters())
-    groups = [{"params": [p for n, p in named if n not in no_decay]},
+    image = {n for n, _ in named if n.startswith(IMAGE_BACKBONES)} if cfg.backbone_lr_scale != 1.0 else set()
+    groups = [{"params": [p for n, p in named if n not in no_decay and n not in image]},
+              {"params": [p for n, p in named if n in image], "lr": cfg.lr * cfg.backbone_lr_scale},
               {"params": [p for n, p in named if n in no_decay], "weight_decay": 0.0}]
     groups = [g for g in groups if g["params"]]
     if cfg.optimizer == "sgd":

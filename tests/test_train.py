@@ -693,3 +693,21 @@ def test_train_trims_the_heap_after_every_step(cache, tmp_path, monkeypatch):
                                  "--epochs", "2", "--batch-size", "2", "--max-queries", "6", "--no-depth-loss", "--val-every", "0",
                                  "--mining", "inbatch"])
     assert r.exit_code == 0 and len(calls) == 2 * 3, (r.output, calls)
+
+
+def test_backbone_lr_scale_puts_the_image_backbone_in_its_own_group():
+    import models
+    from crplace_cli.train import make_optimizer
+
+    net = models.build_model("crplace", preset="tiny")
+    backbone = {id(p) for p in net.camera.backbone.parameters()}
+    plain = make_optimizer(net, _cfg(lr=0.01))
+    assert all(g["lr"] == 0.01 for g in plain.param_groups)
+    opt = make_optimizer(net, _cfg(lr=0.01, backbone_lr_scale=0.1))
+    assert opt.param_groups[0]["lr"] == 0.01               # group 0 (logged) is the rest of the network
+    slow = [g for g in opt.param_groups if abs(g["lr"] - 0.001) < 1e-12]
+    assert len(slow) == 1 and {id(p) for p in slow[0]["params"]} == backbone
+    n_all = sum(len(g["params"]) for g in opt.param_groups)
+    assert n_all == len(list(net.parameters()))            # every parameter exactly once
+    bamg_r = [g for g in opt.param_groups if g.get("weight_decay") == 0.0]
+    assert len(bamg_r) == 1 and not backbone & {id(p) for p in bamg_r[0]["params"]}
