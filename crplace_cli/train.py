@@ -166,6 +166,29 @@ class TupleIndex:
         return cls([q_tok[i] for i in keep], db_tok, [pos[i] for i in keep], [near[i] for i in keep], q_xy[keep], db_xy)
 
 
+def condition_coverage(cache, idx: "TupleIndex") -> tuple[str, list[str]]:
+    """(one line: anchors and their positives by condition, warnings): a warning for each
+    condition (rain, night) that val queries have but no anchor-positive pair touches, since then
+    nothing but augmentation can teach the model to match across it. On the demo city the only
+    rain training drives pass where no other drive does, so `cross_scene_positives` drops them all."""
+    from .cache import COND_NIGHT, COND_RAIN
+
+    a = cache.meta(idx.queries)["conditions"]
+    db = cache.meta(idx.database)["conditions"]
+    pos = np.concatenate(idx.positives) if idx.positives else np.zeros(0, np.int64)
+    val = cache.meta(cache.tokens("val"))["conditions"] if cache.split.get("val") else np.zeros(0, np.uint8)
+
+    def n(flags, bit):
+        return int((flags & bit > 0).sum()) if bit else int((flags == 0).sum())
+
+    names = (("clear", 0), ("rain", COND_RAIN), ("night", COND_NIGHT))
+    line = ("anchors by condition: " + ", ".join(f"{k} {n(a, b)}" for k, b in names) +
+            "; their positives: " + ", ".join(f"{k} {n(db[pos], b)}" for k, b in names))
+    warnings = [f"no training anchor or positive is {k}, though {n(val, b)} val queries are: only augmentation can teach the model to match {k} frames"
+                for k, b in names[1:] if n(val, b) and not (n(a, b) or n(db[pos], b))]
+    return line, warnings
+
+
 def group_batches(desc: np.ndarray, xy: np.ndarray, batch_size: int, min_dist: float, rng) -> np.ndarray:
     """An order of the rows in which each run of `batch_size` rows is a group of look-alike places:
     a random seed row, then, nearest to it in descriptor space first, rows farther than `min_dist`
@@ -546,6 +569,10 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         run.mkdir(parents=True, exist_ok=True)
         (run / "config.json").write_text(json.dumps({"train": dataclasses.asdict(cfg), "model": mcfg.to_dict(), "cache": str(cache_path)}, indent=2, default=str))
         log(f"training {cfg.model}/{cfg.preset} on {len(idx.queries)} queries, {len(idx.database)} database samples, {cfg.mining} mining, device {device}, world size {ws}")
+        coverage, uncovered = condition_coverage(cache, idx)
+        log(coverage)
+        for w in uncovered:
+            log(f"warning: {w}")
 
     def validate_and_share(seen_db):
         """(validation recall, database descriptors for grouped mining): computed on the main rank,

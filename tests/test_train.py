@@ -711,3 +711,27 @@ def test_backbone_lr_scale_puts_the_image_backbone_in_its_own_group():
     assert n_all == len(list(net.parameters()))            # every parameter exactly once
     bamg_r = [g for g in opt.param_groups if g.get("weight_decay") == 0.0]
     assert len(bamg_r) == 1 and not backbone & {id(p) for p in bamg_r[0]["params"]}
+
+
+def test_condition_coverage_warns_when_val_has_a_condition_training_never_pairs():
+    from types import SimpleNamespace
+
+    from crplace_cli.train import condition_coverage
+
+    cond = {"a0": 0, "a1": 2, "d0": 0, "d1": 0, "d2": 2, "d3": 1, "v0": 1, "v1": 0}
+
+    class FakeCache:
+        split = {"val": ["v0", "v1"]}
+
+        def tokens(self, s):
+            return self.split[s]
+
+        def meta(self, toks):
+            return {"conditions": np.array([cond[t] for t in toks], np.uint8)}
+
+    idx = SimpleNamespace(queries=["a0", "a1"], database=["d0", "d1", "d2", "d3"], positives=[np.array([0, 1]), np.array([2])])
+    line, warnings = condition_coverage(FakeCache(), idx)
+    assert line == "anchors by condition: clear 1, rain 0, night 1; their positives: clear 2, rain 0, night 1"
+    assert len(warnings) == 1 and warnings[0].startswith("no training anchor or positive is rain, though 1 val queries are")
+    idx.positives = [np.array([0, 3]), np.array([2])]       # a rain frame as a positive: covered
+    assert condition_coverage(FakeCache(), idx)[1] == []
