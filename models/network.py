@@ -28,6 +28,7 @@ from .batch import Batch
 from .bsf import BSF
 from .config import ModelConfig
 from .descriptor import CameraGlobalHead, NetVLADHead, build_head, full_precision, join_descriptors
+from .errors import ModelError
 from .fusers import ConvFuser
 from .radar import RadarStream
 
@@ -105,8 +106,10 @@ class CRPlaceNet(nn.Module):
         self.fuser = ConvFuser(2 * cfg.bev_channels, cfg.bev_channels) if v in USES_CONVFUSER else None
         self.bev_encoder = bev_encoder(cfg) if self.front is None and self.autoplace is None and cfg.bev_encoder_blocks else None
         self.head = build_head(cfg) if self.front is None and self.autoplace is None else None
+        if cfg.camera_global != "none" and self.camera is None:
+            raise ModelError(f"camera_global needs the LSS camera stream, which {v} does not have")
         self.camera_global = (CameraGlobalHead(cfg, self.camera.backbone.out_channels[-1])
-                              if self.camera is not None and cfg.camera_global != "none" else None)
+                              if cfg.camera_global != "none" else None)
 
     @property
     def descriptor_dim(self) -> int:

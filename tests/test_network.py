@@ -163,3 +163,6 @@ def test_backbone_frozen_gets_no_gradient_and_keeps_its_statistics(batch):
 def test_camera_global_unknown_mode_is_a_model_error():
     with pytest.raises(models.ModelError, match="camera_global"):
         models.build_model("crplace", TINY, camera_global="mean")
+    for variant in ("bevfusion-r", "vdisco", "autoplace"):
+        with pytest.raises(models.ModelError, match="camera_global needs the LSS camera stream"):
+            models.build_model(variant, TINY, camera_global="ordered")
