@@ -270,10 +270,10 @@ class NetVLADHead(nn.Module):
 class CameraGlobalHead(nn.Module):
     """Per-camera image descriptor (not in the paper): backbone features [B*N, C, h, w] at stride
     32 -> average pool -> learned linear projection to `camera_global_dim` -> standardised
-    (BatchNorm without affine) -> L2 per camera -> [B, dim]. "ordered" concatenates the N cameras in rig order (it knows which camera saw what, so
-    it is not rotation invariant, as the thumbnail baseline is not); "cyclic" keeps |DFT| over the
-    camera axis, invariant to a cyclic shift of the cameras (a yaw of one camera spacing, about 60
-    degrees on the nuScenes rig) and to nothing finer.
+    (BatchNorm without affine) -> L2 per camera -> [B, dim]. "ordered" concatenates the N cameras
+    in rig order (it knows which camera saw what, so it is not rotation invariant, as the thumbnail
+    baseline is not); "cyclic" keeps |DFT| over the camera axis, invariant to a cyclic shift of the
+    cameras (a yaw of one camera spacing, about 60 degrees on the nuScenes rig) and to nothing finer.
     Why: on the synthetic city, random ResNet-18 features pooled per camera in rig order score
     val R@1 .606 where the camera BEV after lift-splat scores .27 and the thumbnail .493 (issue 9,
     findings 33 and 35): the BEV path and the polar |DFT| lose what tells places apart.
@@ -285,8 +285,8 @@ class CameraGlobalHead(nn.Module):
         self.proj = nn.Linear(in_channels, cfg.camera_global_dim)
         # standardises every projected feature over the data (running statistics at inference):
         # pooled ReLU features are all positive and nearly parallel, so without it the per-camera
-        # unit vectors lie close together and the camera part's distances (mean 0.02 apart in a
-        # trained model) vanish next to the BEV part's in the joined descriptor
+        # unit vectors lie close together and the camera part's distances (mean 0.02 apart with a
+        # frozen random backbone) vanish next to the BEV part's in the joined descriptor
         self.standardise = nn.BatchNorm1d(cfg.camera_global_dim, affine=False)
         n = self.cameras // 2 + 1 if self.mode == "cyclic" else self.cameras
         self.dim = n * cfg.camera_global_dim
