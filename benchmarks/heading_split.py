@@ -46,9 +46,11 @@ def main(argv=None) -> int:
     import models
     from crplace_cli.baselines import cache_camera_descriptor, top1_hits
     from crplace_cli.cache import Needs, SampleCache
+    from crplace_cli.encode import encode_batch
     from crplace_cli.train import pose_yaws
 
     torch.set_num_threads(a.threads)
+    cpu = torch.device("cpu")
     cache = SampleCache(a.cache)
     db_tok, q_tok = cache.tokens("database"), cache.tokens(a.query_set)
     dm, qm = cache.meta(db_tok), cache.meta(q_tok)
@@ -68,9 +70,8 @@ def main(argv=None) -> int:
         needs = Needs.of(net)
 
         def describe(tokens):
-            with torch.no_grad():
-                return torch.cat([net(cache.batch(tokens[i:i + 16], needs=needs))["descriptor"].float()
-                                  for i in range(0, len(tokens), 16)]).numpy()
+            return np.concatenate([encode_batch(net, cache.batch(tokens[i:i + 16], needs=needs), cpu)[0]
+                                   for i in range(0, len(tokens), 16)])
 
         rows[ck] = split(top1_hits(describe(q_tok), qm["xy"], describe(db_tok), dm["xy"]))
     if a.json:
