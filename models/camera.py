@@ -2,7 +2,8 @@
 
 images -> backbone (strides 8/16/32) -> FPN (stride 8) -> depth net (D bins + C context)
 -> lift (softmax depth x context) at frustum points -> splat onto the camera grid (sum, z
-collapsed) -> conv / strided conv / conv block -> F_C [B, bev_channels, G, G] on `cfg.grid`.
+collapsed; or `camera_z_bins` height slices stacked as channels) -> conv / strided conv / conv
+block -> F_C [B, bev_channels, G, G] on `cfg.grid`.
 
 Geometry: a frustum point is a model-input pixel (u', v') and a depth d along the camera z axis.
 `img_aug` A maps source pixels to model pixels, so the source pixel is A^-1 [u', v', 1], the
@@ -159,7 +160,8 @@ class CameraStream(nn.Module):
         self.fpn = FPN(self.backbone.out_channels, cfg.fpn_channels)
         self.D, self.C = cfg.depth_bins, cfg.context_channels
         self.depth_net = nn.Conv2d(cfg.fpn_channels, self.D + self.C, 1)
-        self.bev_down = BEVDownsample(self.C, cfg.bev_channels, cfg.bev_downsample)
+        self.Z = cfg.camera_z_bins
+        self.bev_down = BEVDownsample(self.C * self.Z, cfg.bev_channels, cfg.bev_downsample)
         self.image_norm = ImageNorm(cfg.image_norm)
         self.register_buffer("depths", depth_values(cfg.dbound), persistent=False)
         self._pixels: dict = {}
@@ -200,14 +202,25 @@ class CameraStream(nn.Module):
         the cell's summed depth probability (a depth-weighted mean; empty cells stay 0): with sum,
         the fixed frustum geometry (many points near the ego, few far away) puts the same
         density pattern into every sample's map, which the polar DFT head then describes.
+
+        With `camera_z_bins` Z > 1 each sample's frustum points are splatted into Z height slices
+        of Z_RANGE (`frustum_cells` gives slice z of sample b the pseudo-sample b * Z + z), and the
+        slices are stacked as channels, [B, Z * C, NX, NY] (slice-major): the sum over a whole
+        column otherwise mixes a facade's ground floor with its roofline and the ground with what
+        stands on it.
         """
         prob = depth_logits.softmax(1)
+        rows = batch_size * self.Z
         if self.cfg.camera_pool == "sum":
-            return lss_pool(prob, context, index, self.cfg.camera_grid, batch_size)
-        # one splat of [context, 1]: the last channel is the cell's summed depth probability
-        pooled = lss_pool(prob, torch.cat([context, torch.ones_like(context[..., :1])], -1), index,
-                          self.cfg.camera_grid, batch_size)
-        return pooled[:, :-1] / (pooled[:, -1:] + 1e-2)
+            pooled = lss_pool(prob, context, index, self.cfg.camera_grid, rows)
+        else:  # one splat of [context, 1]: the last channel is the cell's summed depth probability
+            pooled = lss_pool(prob, torch.cat([context, torch.ones_like(context[..., :1])], -1), index,
+                              self.cfg.camera_grid, rows)
+            pooled = pooled[:, :-1] / (pooled[:, -1:] + 1e-2)
+        if self.Z == 1:
+            return pooled
+        n = pooled.shape[-1]
+        return pooled.reshape(batch_size, self.Z * pooled.shape[1], n, n)
 
     def downsample(self, bev: torch.Tensor) -> torch.Tensor:
         """Camera grid -> fused grid `cfg.grid`, `cfg.bev_channels` channels (contiguous NCHW)."""
@@ -250,9 +263,16 @@ class CameraStream(nn.Module):
             return xyz.permute(0, 3, 1, 2, 4)
 
     def frustum_cells(self, batch: Batch, hw) -> torch.Tensor:
-        """[L, D, h, w] flattened (b, ix, iy) camera-grid cell of each frustum point, -1 = dropped."""
+        """[L, D, h, w] flattened (b, ix, iy) camera-grid cell of each frustum point, -1 = dropped.
+
+        With Z = `camera_z_bins` > 1, b is b * Z + (height slice of the point), Z equal slices of
+        Z_RANGE (see `pool`)."""
         xyz = self.frustum_points(batch, hw)
         B, N = batch.intrinsics.shape[:2]
         b = torch.arange(B, device=xyz.device).repeat_interleave(N).view(-1, 1, 1, 1)
         z = xyz[..., 2]
+        if self.Z > 1:
+            lo, hi = Z_RANGE
+            iz = torch.floor((z - lo) * (self.Z / (hi - lo))).long().clamp_(0, self.Z - 1)
+            b = b * self.Z + iz
         return flat_cell_index(xyz[..., :2], b, self.cfg.camera_grid, (z > Z_RANGE[0]) & (z < Z_RANGE[1]))

@@ -36,6 +36,7 @@ class ModelConfig:
     context_channels: int = 80
     image_norm: str = "imagenet"            # imagenet (torchvision's mean/std) | instance (each image to zero mean, unit std)
     camera_pool: str = "sum"                # splat: sum (LSS/BEVFusion) | mean (depth-weighted mean per cell)
+    camera_z_bins: int = 1                  # height slices of the splat, stacked as channels (1: z collapsed, the paper's)
     camera_bev_cell: float = 0.4            # LSS pooling grid (256x256), then downsampled
     bev_downsample: int = 2                 # camera grid -> fused grid (0.4 m -> 0.8 m)
     half_range: float = 51.2                # BEV covers +-51.2 m in x and y
@@ -109,6 +110,8 @@ class ModelConfig:
             raise ModelError(f"unknown image_norm {self.image_norm!r}; choose imagenet or instance")
         if self.camera_pool not in ("sum", "mean"):
             raise ModelError(f"unknown camera_pool {self.camera_pool!r}; choose sum or mean")
+        if self.camera_z_bins < 1:
+            raise ModelError(f"camera_z_bins must be >= 1, got {self.camera_z_bins}")
         if self.camera_global not in ("none", "ordered", "cyclic"):
             raise ModelError(f"unknown camera_global {self.camera_global!r}; choose none, ordered or cyclic")
         if self.camera_global != "none" and (self.camera_global_dim < 1 or self.camera_global_weight <= 0):

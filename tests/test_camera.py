@@ -267,3 +267,42 @@ def test_mean_camera_pool_is_the_depth_weighted_mean_of_each_cell():
     assert (flat[:, 0][full] - 1).abs().max() < 0.01 < dense[:, 0][full].std()
     with pytest.raises(ModelError, match="camera_pool"):
         preset("tiny", camera_pool="max").validate()
+
+
+def test_camera_z_bins_splat_each_height_slice_into_its_own_channels():
+    torch.manual_seed(0)
+    cfg = preset("tiny")
+    batch = make_batch(cfg, batch_size=2, seed=3)
+    s = cfg.feature_stride
+    hw = (cfg.image_size[0] // s, cfg.image_size[1] // s)
+    Z, C, n = 4, cfg.context_channels, cfg.camera_grid.size
+    flat, sliced = CameraStream(cfg).eval(), CameraStream(cfg.replace(camera_z_bins=Z)).eval()
+    assert sliced.bev_down.block[0][0].in_channels == Z * C
+    index, zindex = flat.frustum_cells(batch, hw), sliced.frustum_cells(batch, hw)
+    L, D = index.shape[:2]
+    # reference: slice of each point from its LiDAR height, by hand (5 m slices of -10..10 m)
+    z = flat.frustum_points(batch, hw)[..., 2]
+    iz = ((z + 10.0) // 5.0).long().clamp(0, Z - 1)
+    assert len(iz[index >= 0].unique()) >= 2               # the rig sees more than one slice
+    ok = index >= 0
+    assert torch.equal(zindex < 0, ~ok)
+    b, rest = index[ok] // (n * n), index[ok] % (n * n)
+    assert torch.equal(zindex[ok], (b * Z + iz[ok]) * n * n + rest)
+    logits = torch.randn(L, D, *hw)
+    context = torch.randn(L, *hw, C)
+    got = sliced.pool(logits, context, zindex, batch_size=2)
+    assert got.shape == (2, Z * C, n, n)
+    p = logits.softmax(1).permute(0, 2, 3, 1)
+    for zz in range(Z):
+        m = (iz.permute(0, 2, 3, 1) == zz) & ok.permute(0, 2, 3, 1)
+        ref = torch.zeros(2 * n * n, C)
+        ref.index_add_(0, index.permute(0, 2, 3, 1)[m], (p.unsqueeze(-1) * context.unsqueeze(3))[m])
+        torch.testing.assert_close(got[:, zz * C:(zz + 1) * C], ref.view(2, n, n, C).permute(0, 3, 1, 2),
+                                   atol=1e-5, rtol=1e-4)
+    # summed over the slices it is the z-collapsed splat
+    torch.testing.assert_close(got.view(2, Z, C, n, n).sum(1), flat.pool(logits, context, index, 2),
+                               atol=1e-5, rtol=1e-4)
+    out = sliced(batch)
+    assert out["bev"].shape == (2, cfg.bev_channels, cfg.grid.size, cfg.grid.size)
+    with pytest.raises(ModelError, match="camera_z_bins"):
+        preset("tiny", camera_z_bins=0)
