@@ -190,7 +190,7 @@ def print_baseline_comparison(ev: dict, baseline: dict, model: str) -> None:
 def register_demo(group) -> None:
     @command(group, "demo", help="Run the whole pipeline on the synthetic demo city on the CPU; it prints the time of each step.\n\n"
              "Generates the `demo` city (crplace synth), preprocesses it, trains the small CRPlace model "
-             "(a CPU budget: in-batch mining, database anchors, lr 0.01, no depth loss, photometric / camera-dropout / radar augmentation, validation after the last epoch only (best.pt is the last epoch); bf16 on CPUs with native bf16 as in `crplace train`; `crplace train` defaults to the paper recipe), builds the map database from the database set, encodes the "
+             "(a CPU budget: in-batch mining, database anchors, lr 0.01, no depth loss, photometric / camera-dropout / radar augmentation, the image backbone frozen at its random initialisation (a step in ~0.6x the time, val recall level), no validation (best.pt is the last epoch); bf16 on CPUs with native bf16 as in `crplace train`; `crplace train` defaults to the paper recipe), builds the map database from the database set, encodes the "
              "test queries, prints a few query results, the evaluation table with clear, rain and night rows and the "
              "trained model's R@1 beside a non-learned camera baseline on the same queries. "
              "Leaves DIR/map.h5, DIR/queries.h5, DIR/run/best.pt (and run/curves.png), DIR/eval.json (the `crplace eval --json` "

@@ -108,6 +108,8 @@ class CRPlaceNet(nn.Module):
         self.head = build_head(cfg) if self.front is None and self.autoplace is None else None
         if cfg.camera_global != "none" and self.camera is None:
             raise ModelError(f"camera_global needs the LSS camera stream, which {v} does not have")
+        if cfg.backbone_frozen and self.camera is None:
+            raise ModelError(f"backbone_frozen applies to the LSS camera stream's backbone, which {v} does not have")
         self.camera_global = (CameraGlobalHead(cfg, self.camera.backbone.out_channels[-1])
                               if cfg.camera_global != "none" else None)
 

@@ -81,6 +81,21 @@ def test_demo_does_not_validate_unless_asked():
     assert train_config(DemoConfig(epochs=6, val_every=2)).val_every == 2  # an explicit choice is kept
 
 
+def test_demo_freezes_the_image_backbone_of_camera_models_only():
+    import models
+    from crplace_cli.demo import model_overrides, train_config
+
+    assert train_config(DemoConfig()).overrides == {"backbone_frozen": True}
+    for variant in ("crplace", "bevfusion-c"):                              # LSS camera stream
+        net = models.build_model(variant, preset="tiny", **model_overrides(DemoConfig(model=variant)))
+        assert net.config.backbone_frozen and net.camera is not None
+    for variant in ("bevfusion-r", "netvlad-front", "vdisco", "autoplace"):  # none: nothing to freeze
+        assert model_overrides(DemoConfig(model=variant)) == {}
+        models.build_model(variant, preset="tiny", **model_overrides(DemoConfig(model=variant)))
+    assert train_config(DemoConfig(backbone_frozen=False)).overrides == {}
+    assert model_overrides(DemoConfig(overrides={"backbone_frozen": False})) == {"backbone_frozen": False}
+
+
 def test_demo_command_passes_its_options_to_the_demo(monkeypatch):
     """The click command itself (the orchestration is stubbed): every option it declares reaches
     its function and the DemoConfig; a stray option shared with `crplace train` breaks this."""

@@ -166,3 +166,10 @@ def test_camera_global_unknown_mode_is_a_model_error():
     for variant in ("bevfusion-r", "vdisco", "autoplace"):
         with pytest.raises(models.ModelError, match="camera_global needs the LSS camera stream"):
             models.build_model(variant, TINY, camera_global="ordered")
+
+
+def test_backbone_frozen_without_the_lss_camera_stream_is_a_model_error():
+    for variant in ("bevfusion-r", "netvlad-front", "vdisco", "autoplace"):
+        with pytest.raises(models.ModelError, match="backbone_frozen applies to the LSS camera stream"):
+            models.build_model(variant, TINY, backbone_frozen=True)
+    assert models.build_model("bevfusion-c", TINY, backbone_frozen=True).camera is not None
