@@ -127,6 +127,7 @@ class Budget:
     warmup_steps: int = _DEMO.warmup_steps
     augment: dict = dataclasses.field(default_factory=lambda: dict(_DEMO.augment))
     in_memory: bool = _DEMO.in_memory
+    backbone_frozen: bool = _DEMO.backbone_frozen   # image backbones stay at their random initialisation
     seed: int = 0
     device: str = "auto"
     val_every: int = 1             # validate every N epochs (and after the last); best.pt among those
@@ -221,8 +222,11 @@ def split_counts(cache: Path) -> dict:
 def train_config(name: str, budget: Budget):
     from crplace_cli.train import TrainConfig
 
+    from models.network import HAS_IMAGE_BACKBONE
+
     model, overrides = VARIANTS[name]
-    return TrainConfig(model=model, preset=budget.preset, overrides=dict(overrides), epochs=budget.epochs,
+    frozen = {"backbone_frozen": True} if budget.backbone_frozen and model in HAS_IMAGE_BACKBONE else {}
+    return TrainConfig(model=model, preset=budget.preset, overrides={**frozen, **overrides}, epochs=budget.epochs,
                        batch_size=budget.batch_size, mining=budget.mining, max_queries=budget.max_queries,
                        lr=budget.lr, seed=budget.seed, device=budget.device, depth_loss=budget.depth_loss,
                        anchors=budget.anchors, cross_scene_positives=budget.cross_scene_positives,
@@ -568,13 +572,15 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
     extra_text = (f" + {n_extra} training and database samples of {len(extra)} other cache(s) ({cities}; "
                   "`crplace train --extra-anchors`: positives inside each cache, validation and test on this city)") if extra else ""
     not_demo = [t for t, differs in (("the extra anchors", bool(extra)), (f"lr step {b.lr_step}", b.lr_step != Budget.lr_step),
-                                     (f"validation every {b.val_every} epochs", b.val_every != Budget.val_every)) if differs]
+                                     (f"validation every {b.val_every} epochs", b.val_every != Budget.val_every),
+                                     ("trained image backbones", b.backbone_frozen != Budget.backbone_frozen)) if differs]
     steps = -(-min(n_anchors, b.max_queries or n_anchors) // b.batch_size)
     L.append(f"Budget, the same for every variant: preset `{b.preset}`, {b.epochs} epochs × {steps} steps of "
              f"{b.batch_size} tuples (anchors: {counts['train']['n']} training queries{' + the database frames' if b.anchors == 'train+database' else ''}{extra_text}{'' if not b.max_queries else f', at most {b.max_queries} per epoch'}), "
              f"`{b.mining}` mining{' (in-batch negatives, each batch filled with places that looked alike at the last validation)' if b.mining == 'grouped' else ''} ({'the paper' if b.mining == 'cached' else 'not the paper'}'s recipe; the paper mines "
              f"k = 10 hard negatives from cached descriptors), {b.optimizer.upper() if b.optimizer == 'sgd' else 'AdamW'} lr {b.lr}{f' with {b.warmup_steps} warm-up steps' if b.warmup_steps else ''} x0.5 every {b.lr_step} epochs, augmentation {_augment_text(b.augment)}, depth loss {'on (weight 3)' if b.depth_loss else 'off'}, "
-             f"anchors `{b.anchors}`{', positives from other scenes only' if b.cross_scene_positives else ''} "
+             f"anchors `{b.anchors}`{', positives from other scenes only' if b.cross_scene_positives else ''}"
+             f"{', image backbones frozen at their random initialisation (`backbone_frozen`; not the paper)' if b.backbone_frozen else ''} "
              f"(the demo's budget, crplace_cli/demo.py{', except ' + ', '.join(not_demo) if not_demo else ''}), seed {b.seed}, device `{ctx['device']}` ({ctx.get('precision', 'fp32')}), "
              f"torch threads {ctx['threads']}. The best epoch by validation R@1{f' (validated every {b.val_every} epochs and after the last)' if b.val_every > 1 else ''} is the one evaluated.\n")
     L.append("Metrics (DESIGN §8): a retrieval is correct when the database frame lies within 9 m; R@N in %, "
@@ -710,6 +716,8 @@ def main(argv=None) -> int:
                          "crplace train --extra-anchors); made under WORKDIR/extra-cities when missing. Validation and test stay on the main city")
     ap.add_argument("--extra-cache", action="append", default=[], metavar="CACHE",
                     help="an existing preprocess cache whose train + database samples are extra anchors (repeatable; after the --extra-cities ones)")
+    ap.add_argument("--train-backbone", action="store_true",
+                    help="train the image backbones too (the demo's budget keeps them frozen at their random initialisation)")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--threads", type=int, default=None, help="torch / FAISS threads (default: torch's)")
     ap.add_argument("--workers", type=int, default=2, help="processes for synth / preprocess")
@@ -742,7 +750,7 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     budget = Budget(preset=args.preset, epochs=args.epochs, batch_size=args.batch_size, mining=args.mining,
                     max_queries=args.max_queries, seed=args.seed, device=args.device, val_every=args.val_every,
-                    lr_step=args.lr_step, extra_cities=args.extra_cities)
+                    lr_step=args.lr_step, extra_cities=args.extra_cities, backbone_frozen=not args.train_backbone)
     workdir = Path(args.workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     city = Path(args.city) if args.city else workdir / "city"

@@ -54,8 +54,8 @@ class DemoConfig:
     # grouped-mining trial). None: no validation; N: every N epochs and after the last.
     val_every: int | None = None
     # The image backbone is not trained (its random initialisation, frozen: no gradient, BatchNorm
-    # statistics kept; model option backbone_frozen) for models with the LSS camera stream; the
-    # FPN, depth net, view transform, radar stream, BSF and head still train. On 2 cores a step
+    # statistics kept; model option backbone_frozen) in every model that has one; the FPN, depth
+    # net, view transform, radar stream, BSF and head still train. On 2 cores a step
     # takes ~0.6x the time (no backbone backward), and over two seeds on the demo city's val
     # queries it was level or ahead (issue 9, finding 45: the cropped demo cache, epochs 2 / 4,
     # plain .211 / .254 and .197 / .239, frozen .282 / .296 and .155 / .352): 80 steps of SGD make
@@ -163,11 +163,11 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
 
 
 def model_overrides(cfg: DemoConfig) -> dict:
-    """The demo's model options: backbone_frozen where the model has the LSS camera stream, then
+    """The demo's model options: backbone_frozen where the model has an image backbone, then
     `cfg.overrides`."""
-    from models.network import USES_CAMERA
+    from models.network import HAS_IMAGE_BACKBONE
 
-    frozen = {"backbone_frozen": True} if cfg.backbone_frozen and cfg.model in USES_CAMERA else {}
+    frozen = {"backbone_frozen": True} if cfg.backbone_frozen and cfg.model in HAS_IMAGE_BACKBONE else {}
     return {**frozen, **cfg.overrides}
 
 

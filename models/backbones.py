@@ -103,6 +103,17 @@ class SwinBackbone(nn.Module):
         return units
 
 
+def run_backbone(backbone: nn.Module, x: torch.Tensor, frozen: bool = False) -> list[torch.Tensor]:
+    """The backbone's feature maps of images `x`. frozen (model option `backbone_frozen`): its
+    weights and BatchNorm statistics stay as loaded or initialised (eval mode, no autograd graph),
+    every time: `net.train()` puts the module back in training mode on each call."""
+    if not frozen:
+        return backbone(x)
+    backbone.eval()
+    with torch.no_grad():
+        return backbone(x)
+
+
 def build_backbone(name: str, weights: str | None = None) -> nn.Module:
     """The backbone `name` (resnet18 / resnet50 / swin_t), with weights from a state-dict file."""
     if name.startswith("resnet"):

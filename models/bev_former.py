@@ -31,7 +31,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .backbones import build_backbone
+from .backbones import build_backbone, run_backbone
 from .camera import FPN, ImageNorm
 from .deform_attn import DeformableAttention, deform_attn_core, reference_points
 
@@ -134,7 +134,8 @@ class BEVFormerStream(nn.Module):
     def image_features(self, images: torch.Tensor) -> torch.Tensor:
         """[B, N, 3, H, W] in [0, 1] -> [B, N, bev_channels, H/8, W/8]."""
         b, n = images.shape[:2]
-        x = self.input_proj(self.fpn(self.backbone(self.image_norm(images.flatten(0, 1)))))
+        feats = run_backbone(self.backbone, self.image_norm(images.flatten(0, 1)), self.cfg.backbone_frozen)
+        x = self.input_proj(self.fpn(feats))
         return x.view(b, n, *x.shape[1:])
 
     def forward(self, batch) -> torch.Tensor:

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .backbones import build_backbone
+from .backbones import build_backbone, run_backbone
 from .batch import Batch
 from .bev_pool import flat_cell_index, lss_pool
 from .config import ModelConfig
@@ -170,11 +170,7 @@ class CameraStream(nn.Module):
     def backbone_features(self, images: torch.Tensor) -> list[torch.Tensor]:
         """[B, N, 3, H, W] (or [L, 3, H, W]) images in [0, 1] -> features at strides 8/16/32."""
         x = images.flatten(0, 1) if images.dim() == 5 else images
-        if self.cfg.backbone_frozen:  # its weights as loaded or initialised, BatchNorm statistics included
-            self.backbone.eval()
-            with torch.no_grad():
-                return self.backbone(self.image_norm(x))
-        return self.backbone(self.image_norm(x))
+        return run_backbone(self.backbone, self.image_norm(x), self.cfg.backbone_frozen)
 
     def neck(self, feats: list[torch.Tensor]) -> torch.Tensor:
         """[L, fpn_channels, H/8, W/8]."""

@@ -29,7 +29,7 @@ class ModelConfig:
     cameras: int = 6
     backbone: str = "swin_t"                # swin_t | resnet18 | resnet50 | resnet10 (no published weights)
     backbone_weights: str | None = None     # "imagenet" (torchvision's, TORCH_HOME cache) or a state-dict path
-    backbone_frozen: bool = False           # never train the image backbone (eval mode, no gradient; not in the paper)
+    backbone_frozen: bool = False           # never train the image backbone (eval mode, no gradient; not in the paper; crplace demo)
     fpn_channels: int = 256
     feature_stride: int = 8                 # FPN output stride
     dbound: tuple = (1.0, 60.0, 0.5)        # depth bins [lo, hi) step -> D = 118

@@ -37,6 +37,7 @@ USES_RADAR = {"crplace", "crplace-no-bamg", "bamg-convfuser", "bevfusion-cr", "b
 USES_BAMG = {"crplace", "bamg-convfuser"}
 USES_BSF = {"crplace", "crplace-no-bamg"}
 USES_CONVFUSER = {"bamg-convfuser", "bevfusion-cr"}
+HAS_IMAGE_BACKBONE = USES_CAMERA | {"netvlad-front", "vdisco"}   # what `backbone_frozen` applies to
 
 
 def bev_encoder(cfg: ModelConfig) -> nn.Module:
@@ -66,12 +67,15 @@ class FrontCameraNetVLAD(nn.Module):
         from .backbones import build_backbone
         from .camera import ImageNorm
 
+        self.frozen = cfg.backbone_frozen
         self.backbone = build_backbone(cfg.backbone, cfg.backbone_weights)
         self.head = NetVLADHead(cfg, in_channels=self.backbone.out_channels[-1])
         self.image_norm = ImageNorm(cfg.image_norm)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        feats = self.backbone(self.image_norm(images[:, 0]))[-1]
+        from .backbones import run_backbone
+
+        feats = run_backbone(self.backbone, self.image_norm(images[:, 0]), self.frozen)[-1]
         with full_precision(feats):
             return self.head(feats.float(), with_signature=False)[0]
 
@@ -108,8 +112,8 @@ class CRPlaceNet(nn.Module):
         self.head = build_head(cfg) if self.front is None and self.autoplace is None else None
         if cfg.camera_global != "none" and self.camera is None:
             raise ModelError(f"camera_global needs the LSS camera stream, which {v} does not have")
-        if cfg.backbone_frozen and self.camera is None:
-            raise ModelError(f"backbone_frozen applies to the LSS camera stream's backbone, which {v} does not have")
+        if cfg.backbone_frozen and v not in HAS_IMAGE_BACKBONE:
+            raise ModelError(f"backbone_frozen needs an image backbone, which {v} does not have")
         self.camera_global = (CameraGlobalHead(cfg, self.camera.backbone.out_channels[-1])
                               if cfg.camera_global != "none" else None)
 

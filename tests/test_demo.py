@@ -86,10 +86,10 @@ def test_demo_freezes_the_image_backbone_of_camera_models_only():
     from crplace_cli.demo import model_overrides, train_config
 
     assert train_config(DemoConfig()).overrides == {"backbone_frozen": True}
-    for variant in ("crplace", "bevfusion-c"):                              # LSS camera stream
+    for variant in ("crplace", "bevfusion-c", "netvlad-front", "vdisco"):   # an image backbone
         net = models.build_model(variant, preset="tiny", **model_overrides(DemoConfig(model=variant)))
-        assert net.config.backbone_frozen and net.camera is not None
-    for variant in ("bevfusion-r", "netvlad-front", "vdisco", "autoplace"):  # none: nothing to freeze
+        assert net.config.backbone_frozen
+    for variant in ("bevfusion-r", "autoplace"):                              # none: nothing to freeze
         assert model_overrides(DemoConfig(model=variant)) == {}
         models.build_model(variant, preset="tiny", **model_overrides(DemoConfig(model=variant)))
     assert train_config(DemoConfig(backbone_frozen=False)).overrides == {}

@@ -168,8 +168,27 @@ def test_camera_global_unknown_mode_is_a_model_error():
             models.build_model(variant, TINY, camera_global="ordered")
 
 
-def test_backbone_frozen_without_the_lss_camera_stream_is_a_model_error():
-    for variant in ("bevfusion-r", "netvlad-front", "vdisco", "autoplace"):
-        with pytest.raises(models.ModelError, match="backbone_frozen applies to the LSS camera stream"):
+def test_backbone_frozen_without_an_image_backbone_is_a_model_error():
+    for variant in ("bevfusion-r", "autoplace"):
+        with pytest.raises(models.ModelError, match="backbone_frozen needs an image backbone"):
             models.build_model(variant, TINY, backbone_frozen=True)
-    assert models.build_model("bevfusion-c", TINY, backbone_frozen=True).camera is not None
+
+
+@pytest.mark.parametrize("variant,backbone", [("netvlad-front", lambda n: n.front.backbone),
+                                              ("vdisco", lambda n: n.former.backbone),
+                                              ("bevfusion-c", lambda n: n.camera.backbone)])
+def test_backbone_frozen_holds_for_every_image_backbone(batch, variant, backbone):
+    for frozen in (True, False):
+        torch.manual_seed(0)
+        net = models.build_model(variant, TINY, backbone_frozen=frozen).train()
+        bb = backbone(net)
+        before = {k: v.clone() for k, v in bb.state_dict().items()}
+        out = net(batch)["descriptor"]
+        (out[0] - out[1]).square().sum().backward()
+        grads = [p.grad for p in bb.parameters()]
+        kept = all(torch.equal(before[k], v) for k, v in bb.state_dict().items())
+        if frozen:
+            assert all(g is None for g in grads) and kept
+            assert any(p.grad is not None for p in net.parameters())      # the rest still trains
+        else:
+            assert any(g is not None and g.abs().sum() > 0 for g in grads) and not kept

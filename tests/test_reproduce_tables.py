@@ -149,3 +149,15 @@ def test_prepare_extra_cities_makes_each_seed_once_and_keeps_only_its_cache(tmp_
     assert not (tmp_path / "extra-cities" / "seed1" / "city").exists()
     caches2, _ = rt.prepare_extra_cities(tmp_path, 0, 3, 1, (64, 192))   # complete caches are reused
     assert made == [1, 2, 3] and caches2[:2] == caches
+
+
+def test_budget_freezes_image_backbones_as_the_demo_does():
+    from crplace_cli.demo import DemoConfig, model_overrides
+
+    b = rt.Budget()
+    assert b.backbone_frozen == DemoConfig().backbone_frozen
+    for name, (model, over) in rt.VARIANTS.items():
+        cfg = rt.train_config(name, b)
+        assert cfg.overrides == {**model_overrides(DemoConfig(model=model)), **over}, name   # the demo's model options
+        assert cfg.overrides.get("backbone_frozen", False) == (model not in ("bevfusion-r", "autoplace")), name
+        assert "backbone_frozen" not in rt.train_config(name, rt.Budget(backbone_frozen=False)).overrides
