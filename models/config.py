@@ -65,7 +65,7 @@ class ModelConfig:
     # per-camera image descriptor joined to the BEV descriptor (not in the paper; models/descriptor.py
     # CameraGlobalHead): none (paper) | ordered (camera order kept) | cyclic (|DFT| over the cameras)
     camera_global: str = "none"
-    camera_global_dim: int = 64             # per camera, after a learned projection of the pooled features
+    camera_global_dim: int = 64             # per camera, after a learned projection of the pooled features (0: none)
     camera_global_weight: float = 1.0       # its share: descriptor = [d_bev, w * d_cam] / sqrt(1 + w^2)
     gem_p: float = 3.0
     netvlad_clusters: int = 64
@@ -114,8 +114,8 @@ class ModelConfig:
             raise ModelError(f"camera_z_bins must be >= 1, got {self.camera_z_bins}")
         if self.camera_global not in ("none", "ordered", "cyclic"):
             raise ModelError(f"unknown camera_global {self.camera_global!r}; choose none, ordered or cyclic")
-        if self.camera_global != "none" and (self.camera_global_dim < 1 or self.camera_global_weight <= 0):
-            raise ModelError("camera_global needs camera_global_dim >= 1 and camera_global_weight > 0")
+        if self.camera_global != "none" and (self.camera_global_dim < 0 or self.camera_global_weight <= 0):
+            raise ModelError("camera_global needs camera_global_dim >= 0 and camera_global_weight > 0")
         h, w = self.image_size
         if h % 32 or w % 32:
             raise ModelError(f"image_size {h}x{w} must be multiples of 32")

@@ -269,7 +269,7 @@ class NetVLADHead(nn.Module):
 
 class CameraGlobalHead(nn.Module):
     """Per-camera image descriptor (not in the paper): backbone features [B*N, C, h, w] at stride
-    32 -> average pool -> learned linear projection to `camera_global_dim` -> standardised
+    32 -> average pool -> learned linear projection to `camera_global_dim` (0: none) -> standardised
     (BatchNorm without affine) -> L2 per camera -> [B, dim]. "ordered" concatenates the N cameras
     in rig order (it knows which camera saw what, so it is not rotation invariant, as the thumbnail
     baseline is not); "cyclic" keeps |DFT| over the camera axis, invariant to a cyclic shift of the
@@ -282,14 +282,17 @@ class CameraGlobalHead(nn.Module):
     def __init__(self, cfg, in_channels: int):
         super().__init__()
         self.mode, self.cameras = cfg.camera_global, int(cfg.cameras)
-        self.proj = nn.Linear(in_channels, cfg.camera_global_dim)
+        # camera_global_dim 0: no projection, the pooled features themselves (with a frozen backbone
+        # the camera part then has nothing to train, only its running statistics)
+        dim = cfg.camera_global_dim or in_channels
+        self.proj = nn.Linear(in_channels, dim) if cfg.camera_global_dim else nn.Identity()
         # standardises every projected feature over the data (running statistics at inference):
         # pooled ReLU features are all positive and nearly parallel, so without it the per-camera
         # unit vectors lie close together and the camera part's distances (mean 0.02 apart with a
         # frozen random backbone) vanish next to the BEV part's in the joined descriptor
-        self.standardise = nn.BatchNorm1d(cfg.camera_global_dim, affine=False)
+        self.standardise = nn.BatchNorm1d(dim, affine=False)
         n = self.cameras // 2 + 1 if self.mode == "cyclic" else self.cameras
-        self.dim = n * cfg.camera_global_dim
+        self.dim = n * dim
 
     def forward(self, feats: torch.Tensor) -> torch.Tensor:
         x = self.proj(feats.float().mean(dim=(-2, -1)))                         # [B*N, dim]

@@ -279,3 +279,17 @@ def test_join_descriptors_is_unit_and_weights_the_camera_part():
     # squared distance = (|da|^2 + w^2 |db|^2) / (1 + w^2)
     d2 = (j[0] - j[1]).square().sum()
     torch.testing.assert_close(d2, ((a[0] - a[1]).square().sum() + 4 * (b[0] - b[1]).square().sum()) / 5)
+
+
+def test_camera_global_dim_0_is_the_standardised_pooled_features_with_nothing_to_train():
+    head = _camera_global("ordered", dim=0).train()
+    assert head.dim == 6 * 7 and not list(head.parameters())
+    feats = torch.rand(3 * 6, 7, 2, 3)
+    with torch.no_grad():
+        got = head(feats)
+    pooled = feats.mean(dim=(-2, -1))
+    z = (pooled - pooled.mean(0)) / torch.sqrt(pooled.var(0, unbiased=False) + 1e-5)
+    ref = torch.nn.functional.normalize(z, dim=-1).reshape(3, -1) / 6 ** 0.5
+    torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-4)
+    with pytest.raises(models.ModelError, match="camera_global_dim >= 0"):
+        models.config_for("crplace", "tiny", camera_global="ordered", camera_global_dim=-1)
