@@ -10,7 +10,7 @@ git clone -q "$repo" "$dir/crplace"
 cd "$dir/crplace"
 echo "commit $(git rev-parse --short HEAD); $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores"
 t0=$(date +%s.%N)
-python3 -m venv .venv && .venv/bin/pip install -q -e '.[dev]' torch==2.14.1 torchvision==0.29.1 2> pip.err
+python3 -m venv .venv && .venv/bin/pip install -q --no-compile -e '.[dev]' torch==2.14.1 torchvision==0.29.1 2> pip.err
 t1=$(date +%s.%N)
 .venv/bin/crplace demo --workdir demo-work > demo.out 2> demo.err
 t2=$(date +%s.%N)
