@@ -72,7 +72,7 @@ SAME_RUN = {"autoplace-rcshr": "autoplace"}  # rows that only re-rank another ro
 CAMERA_ONLY = ("bevfusion-c", "netvlad-front", "vdisco")
 RADAR_ONLY = ("bevfusion-r", "autoplace")
 FUSION = ("bevfusion-cr", "crplace")
-BASELINES = {"camera": "non-learned camera (thumbnail NN)", "radar": "non-learned radar (occupancy NN)"}
+from crplace_cli.baselines import BASELINES  # noqa: E402  (camera thumbnail, radar occupancy, random-cnn)
 
 # The paper's numbers (crplace-paper.tex Tables I-IV): R@1, R@5, R@10 (%), max F1, AP
 PAPER_T1 = {  # nuScenes Boston test
@@ -395,13 +395,14 @@ def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, dev
 
 
 def run_baselines(city: Path, workdir: Path) -> dict:
-    """The two non-learned baselines of synth_difficulty.py on the city (cached in WORKDIR/baselines.json)."""
+    """The non-learned baselines of synth_difficulty.py on the city (cached in WORKDIR/baselines.json;
+    scored again when the file lacks one of BASELINES)."""
     import synth_difficulty
 
     path = workdir / "baselines.json"
     if path.exists():
         res = json.loads(path.read_text())
-        if res.get("city") == str(city.resolve()):
+        if res.get("city") == str(city.resolve()) and all(w in res for w in BASELINES):
             log(f"[baselines] reusing {path}")
             return res
     log(f"[baselines] scoring the non-learned baselines on {city} ...")
@@ -430,7 +431,7 @@ def r1(results: dict, name: str, subset: str = "all"):
 
 
 def baseline_r1(baselines: dict | None, which: str, subset: str):
-    return None if baselines is None else baselines[which].get(subset)
+    return None if baselines is None else (baselines.get(which) or {}).get(subset)
 
 
 def _noise(a: float, b: float, n: int) -> float:
@@ -534,7 +535,7 @@ def _sota_table(results, baselines, paper, subset) -> str:
         rows.append([f"{method} ({mod})", f"{p[0]}/{p[1]}/{p[2]}", f"{p[3]:.2f}", f"{p[4]:.2f}",
                      f"`{ours}`" if ours else note, *m])
     for w, label in BASELINES.items():
-        rows.append([f"— ({'C' if w == 'camera' else 'R'})", "", "", "", label,
+        rows.append([f"— ({'R' if w == 'radar' else 'C'})", "", "", "", label,
                      f"{_pct(baseline_r1(baselines, w, subset))} (R@1 only)", "", ""])
     return _table(["Paper method", "Paper R@1/5/10", "maxF1", "AP", "Ours", "R@1/5/10", "maxF1", "AP"], rows)
 

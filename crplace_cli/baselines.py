@@ -4,10 +4,18 @@
   each thumbnail normalised to zero mean and unit variance, concatenated, L2 distance;
 - radar: nearest neighbour on a static-radar occupancy grid: 5 radars x 6 sweeps moved into the key
   frame's ego frame with the ego poses (DESIGN §4), the devkit's default filters, points whose
-  compensated speed is below 1 m/s, 2 m cells over +-50 m, 3x3 blurred, L2-normalised, L2 distance.
+  compensated speed is below 1 m/s, 2 m cells over +-50 m, 3x3 blurred, L2-normalised, L2 distance;
+- random-cnn: nearest neighbour on untrained image features: each full camera frame resized to
+  192x64, normalised on its own (as the small preset's `image_norm="instance"`), through a ResNet-18
+  at its random initialisation (seed 0, the project's own backbone, eval mode), its stride-32
+  features averaged, L2 per camera, the six in rig order. On the demo city this non-learned
+  descriptor led the thumbnail on the val queries (R@1 .606 vs .493 on the model's whole-frame
+  input) and every model trained at the demo's budget (issue 9, findings 35 and 47-48), so it is
+  the bar that says whether training taught the network anything.
 
-Both read the dataset itself (not the sample cache), so they see the full frames and every sweep.
-`benchmarks/synth_difficulty.py`, `benchmarks/reproduce_tables.py` and `crplace demo` use them.
+All read the dataset itself (not the sample cache), so they see the full frames and every sweep.
+`benchmarks/synth_difficulty.py`, `benchmarks/reproduce_tables.py` and `crplace demo` (camera only)
+use them.
 """
 from __future__ import annotations
 
@@ -19,7 +27,10 @@ from .preprocess import CAMERAS
 from .radar import RADARS
 
 THUMB = (32, 18)
-BASELINES = {"camera": "non-learned camera (thumbnail NN)", "radar": "non-learned radar (occupancy NN)"}
+BASELINES = {"camera": "non-learned camera (thumbnail NN)", "radar": "non-learned radar (occupancy NN)",
+             "random-cnn": "non-learned camera (random ResNet-18 features NN)"}
+RANDOM_CNN_SIZE = (192, 64)      # W x H of each frame for the random-cnn baseline (the small preset's input)
+_RANDOM_CNN: dict = {}
 
 
 def thumbnail(im) -> np.ndarray:
@@ -73,7 +84,40 @@ def radar_descriptor(ds, sample, cell: float = 2.0, half: float = 50.0, n_sweeps
     return v / (np.linalg.norm(v) + 1e-6)
 
 
-DESCRIPTORS = {"camera": camera_descriptor, "radar": radar_descriptor}
+def random_cnn():
+    """The random-cnn baseline's network (built once per process): (ResNet-18 with torch's default
+    initialisation drawn from seed 0, eval mode; the per-image normalisation)."""
+    if not _RANDOM_CNN:
+        import torch
+
+        from models.backbones import build_backbone
+        from models.camera import ImageNorm
+
+        with torch.random.fork_rng(devices=[]):      # the caller's RNG stream is left as it was
+            torch.manual_seed(0)
+            _RANDOM_CNN["net"] = build_backbone("resnet18").eval()
+        _RANDOM_CNN["norm"] = ImageNorm("instance")
+    return _RANDOM_CNN["net"], _RANDOM_CNN["norm"]
+
+
+def random_cnn_descriptor(ds, sample) -> np.ndarray:
+    """[6 * 512] float32: per camera the unit mean of the random ResNet-18's stride-32 features."""
+    import torch
+    from PIL import Image
+
+    ims = []
+    for ch in CAMERAS:
+        with Image.open(ds.path(ds.sample_data(sample, ch))) as im:
+            ims.append(np.asarray(im.convert("RGB").resize(RANDOM_CNN_SIZE, Image.BILINEAR), np.float32) / 255.0)
+    net, norm = random_cnn()
+    x = torch.from_numpy(np.stack(ims)).permute(0, 3, 1, 2)
+    with torch.inference_mode():
+        f = net(norm(x))[-1].float().mean(dim=(-2, -1))                     # [6, 512]
+    f = torch.nn.functional.normalize(f, dim=1).reshape(-1) / len(CAMERAS) ** 0.5
+    return f.numpy()
+
+
+DESCRIPTORS = {"camera": camera_descriptor, "radar": radar_descriptor, "random-cnn": random_cnn_descriptor}
 
 
 def nearest(q_desc, db_desc) -> np.ndarray:

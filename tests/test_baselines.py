@@ -59,3 +59,23 @@ def test_cache_thumbnail_reads_the_model_input(tmp_path):
     rows = json.loads(out.stdout)["rows"]
     assert [r["fit"] for r in rows] == ["-", "full", "crop"]
     assert rows[0]["r1"] == 1.0 and rows[1]["r1"] == 1.0   # database against itself: every frame finds itself
+
+
+def test_random_cnn_baseline_is_fixed_per_camera_and_leaves_the_rng_alone(nusc_tiny):
+    import torch
+
+    ds = open_dataset(nusc_tiny.root, nusc_tiny.version)
+    toks = [t for scene in nusc_tiny.sample_tokens.values() for t in scene][:4]
+    torch.manual_seed(123)
+    state = torch.random.get_rng_state()
+    d = np.stack([baselines.random_cnn_descriptor(ds, ds.get("sample", t)) for t in toks])
+    assert torch.equal(torch.random.get_rng_state(), state)            # the caller's draws are unchanged
+    assert d.shape == (4, 6 * 512) and d.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(d.reshape(4, 6, 512), axis=2), 6 ** -0.5, rtol=1e-5)
+    assert not np.allclose(d[0], d[1])
+    # the same network in a fresh process state: the same descriptor (seeded, not drawn anew)
+    baselines._RANDOM_CNN.clear()
+    np.testing.assert_allclose(baselines.random_cnn_descriptor(ds, ds.get("sample", toks[0])), d[0], rtol=1e-5, atol=1e-6)
+    xy = np.array([[100.0 * i, 0.0] for i in range(len(toks))])
+    none = np.zeros(len(toks), bool)
+    assert baselines.score(ds, toks, toks, xy, xy, none, none, which=("random-cnn",))["random-cnn"]["all"] == 1.0

@@ -161,3 +161,31 @@ def test_budget_freezes_image_backbones_as_the_demo_does():
         assert cfg.overrides == {**model_overrides(DemoConfig(model=model)), **over}, name   # the demo's model options
         assert cfg.overrides.get("backbone_frozen", False) == (model not in ("bevfusion-r", "autoplace")), name
         assert "backbone_frozen" not in rt.train_config(name, rt.Budget(backbone_frozen=False)).overrides
+
+
+def test_goal_1_is_measured_against_the_best_of_every_non_learned_baseline():
+    """The random-cnn baseline counts like the thumbnail: crplace 15 points above the thumbnail
+    but below random features misses goal 1; a baselines file from before it is scored again."""
+    results = {"crplace": _res(0.70, 0.80, 0.78, 0.35)}
+    baselines = {"camera": {"all": 0.55, "clear": 0.65, "rain": 0.45, "night": 0.0},
+                 "radar": {"all": 0.3, "clear": 0.3, "rain": 0.3, "night": 0.05},
+                 "random-cnn": {"all": 0.65, "clear": 0.72, "rain": 0.6, "night": 0.0}}
+    goal = next(g for g in rt.check_goals(results, baselines, COUNTS) if g["goal"].startswith("1."))
+    assert goal["met"] is False and "random-cnn baseline 65.0" in goal["detail"]
+    assert "random-cnn" in rt.BASELINES and rt.baseline_r1({"camera": {}}, "random-cnn", "all") is None
+
+
+def test_a_baselines_file_without_random_cnn_is_scored_again(tmp_path, monkeypatch):
+    import json
+
+    import synth_difficulty
+
+    city = tmp_path / "city"
+    city.mkdir()
+    old = {"city": str(city.resolve()), "camera": {"all": 0.5}, "radar": {"all": 0.3}}
+    (tmp_path / "baselines.json").write_text(json.dumps(old))
+    calls = []
+    monkeypatch.setattr(synth_difficulty, "evaluate", lambda c, v: calls.append(c) or {w: {"all": 0.1} for w in rt.BASELINES})
+    res = rt.run_baselines(city, tmp_path)
+    assert calls == [city] and "random-cnn" in res
+    assert rt.run_baselines(city, tmp_path) == res and calls == [city]       # complete now: reused
