@@ -220,12 +220,11 @@ def split_counts(cache: Path) -> dict:
 
 
 def train_config(name: str, budget: Budget):
+    from crplace_cli.demo import frozen_backbone_overrides
     from crplace_cli.train import TrainConfig
 
-    from models.network import HAS_IMAGE_BACKBONE
-
     model, overrides = VARIANTS[name]
-    frozen = {"backbone_frozen": True} if budget.backbone_frozen and model in HAS_IMAGE_BACKBONE else {}
+    frozen = frozen_backbone_overrides(model, budget.backbone_frozen)
     return TrainConfig(model=model, preset=budget.preset, overrides={**frozen, **overrides}, epochs=budget.epochs,
                        batch_size=budget.batch_size, mining=budget.mining, max_queries=budget.max_queries,
                        lr=budget.lr, seed=budget.seed, device=budget.device, depth_loss=budget.depth_loss,

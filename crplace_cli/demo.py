@@ -162,13 +162,18 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
             "queries": recs[: cfg.show_queries], "seconds": times, "peak_rss_mb": peak_mb}
 
 
+def frozen_backbone_overrides(model: str, frozen: bool) -> dict:
+    """{"backbone_frozen": True} when `frozen` and variant `model` has an image backbone, else {}
+    (the demo's and benchmarks/reproduce_tables.py's budget)."""
+    from models.network import HAS_IMAGE_BACKBONE
+
+    return {"backbone_frozen": True} if frozen and model in HAS_IMAGE_BACKBONE else {}
+
+
 def model_overrides(cfg: DemoConfig) -> dict:
     """The demo's model options: backbone_frozen where the model has an image backbone, then
     `cfg.overrides`."""
-    from models.network import HAS_IMAGE_BACKBONE
-
-    frozen = {"backbone_frozen": True} if cfg.backbone_frozen and cfg.model in HAS_IMAGE_BACKBONE else {}
-    return {**frozen, **cfg.overrides}
+    return {**frozen_backbone_overrides(cfg.model, cfg.backbone_frozen), **cfg.overrides}
 
 
 def train_config(cfg: DemoConfig):

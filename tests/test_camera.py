@@ -233,12 +233,16 @@ def test_instance_image_norm_cancels_a_per_image_gain_and_offset():
         preset("tiny", image_norm="per-pixel").validate()
 
 
-def test_mean_camera_pool_is_the_depth_weighted_mean_of_each_cell():
+def tiny_pool_inputs():
+    """(tiny config, a batch of two samples, its feature map size h, w) for the splat tests."""
     torch.manual_seed(0)
     cfg = preset("tiny")
-    batch = make_batch(cfg, batch_size=2, seed=3)
     s = cfg.feature_stride
-    hw = (cfg.image_size[0] // s, cfg.image_size[1] // s)
+    return cfg, make_batch(cfg, batch_size=2, seed=3), (cfg.image_size[0] // s, cfg.image_size[1] // s)
+
+
+def test_mean_camera_pool_is_the_depth_weighted_mean_of_each_cell():
+    cfg, batch, hw = tiny_pool_inputs()
     summed, meaned = CameraStream(cfg).eval(), CameraStream(cfg.replace(camera_pool="mean")).eval()
     index = summed.frustum_cells(batch, hw)
     L, D = index.shape[:2]
@@ -270,11 +274,7 @@ def test_mean_camera_pool_is_the_depth_weighted_mean_of_each_cell():
 
 
 def test_camera_z_bins_splat_each_height_slice_into_its_own_channels():
-    torch.manual_seed(0)
-    cfg = preset("tiny")
-    batch = make_batch(cfg, batch_size=2, seed=3)
-    s = cfg.feature_stride
-    hw = (cfg.image_size[0] // s, cfg.image_size[1] // s)
+    cfg, batch, hw = tiny_pool_inputs()
     Z, C, n = 4, cfg.context_channels, cfg.camera_grid.size
     flat, sliced = CameraStream(cfg).eval(), CameraStream(cfg.replace(camera_z_bins=Z)).eval()
     assert sliced.bev_down.block[0][0].in_channels == Z * C
