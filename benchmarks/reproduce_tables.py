@@ -1,6 +1,6 @@
 """Our counterparts of the paper's Tables I-IV on the synthetic `demo` city, beside the paper's numbers.
 
-    .venv/bin/python benchmarks/reproduce_tables.py                           # all 9 variants, default budget
+    .venv/bin/python benchmarks/reproduce_tables.py --threads 1 --jobs 2      # every variant, the tables' budget
     .venv/bin/python benchmarks/reproduce_tables.py --city /tmp/dm/city --cache /tmp/dm/cache \\
         --variants crplace,bevfusion-r --epochs 1 --out /tmp/smoke.md        # a smoke run
 
@@ -25,6 +25,13 @@ with fewer epochs than asked is resumed) and every finished evaluation. `--jobs 
 evaluates N variants at a time in child processes of this script (each with cores / N torch
 threads; their logs in WORKDIR/jobs/), then writes the tables from their finished runs: on 2 cores
 `--jobs 2 --threads 1` is how the budget's wall time is meant to be measured.
+
+Budget: the demo's recipe (`Budget`, crplace_cli/demo.py) on a longer schedule with more anchors,
+`TABLES_SCHEDULE`: 16 epochs validated every 4, and the train + database samples of 3 more demo
+cities as extra anchors. Chosen on the demo city's validation set (issue 9's note, finding 48c):
+at the demo's 4 epochs every variant stops near val R@1 .3, while crplace with the three cities'
+anchors and 16 epochs reached the thumbnail's val level (.44-.51 over three seeds). Each of the
+three is a flag (`--epochs`, `--val-every`, `--extra-cities 0` for the demo's budget).
 """
 from __future__ import annotations
 
@@ -107,6 +114,9 @@ TABLE1_ROWS = [
 TABLE2_ROWS = [("(a)", False, False, "bevfusion-cr"), ("(b)", True, False, "bamg-convfuser"),
                ("(c)", False, True, "crplace-no-bamg"), ("(d)", True, True, "crplace")]
 TABLE3_ROWS = [("NetVLAD", "crplace-netvlad"), ("GeM", "crplace-gem"), ("DFT", "crplace")]
+
+
+TABLES_SCHEDULE = {"epochs": 16, "val_every": 4, "extra_cities": 3}   # see the module docstring
 
 
 @dataclass
@@ -703,17 +713,19 @@ def main(argv=None) -> int:
     ap.add_argument("--city", help="the generated demo city (default WORKDIR/city; generated when missing)")
     ap.add_argument("--cache", help="its preprocess cache (default WORKDIR/cache; made when missing)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated subset of {', '.join(VARIANTS)}")
-    ap.add_argument("--epochs", type=int, default=Budget.epochs)
+    ap.add_argument("--epochs", type=int, default=TABLES_SCHEDULE["epochs"], help=f"default {TABLES_SCHEDULE['epochs']} (the demo: {Budget.epochs})")
     ap.add_argument("--batch-size", type=int, default=Budget.batch_size)
     ap.add_argument("--mining", choices=("grouped", "inbatch", "cached"), default=Budget.mining)
     ap.add_argument("--max-queries", type=int, default=Budget.max_queries, help="cap on training queries per epoch")
     ap.add_argument("--preset", default=Budget.preset)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--val-every", type=int, default=Budget.val_every, help="validate every N epochs (crplace train --val-every); best.pt is chosen among them")
+    ap.add_argument("--val-every", type=int, default=TABLES_SCHEDULE["val_every"],
+                    help=f"validate every N epochs (crplace train --val-every); best.pt is chosen among them (default {TABLES_SCHEDULE['val_every']})")
     ap.add_argument("--lr-step", type=int, default=Budget.lr_step, help="lr x0.5 every N epochs (crplace train --lr-step; paper 5)")
-    ap.add_argument("--extra-cities", type=int, default=Budget.extra_cities,
+    ap.add_argument("--extra-cities", type=int, default=TABLES_SCHEDULE["extra_cities"],
                     help="train every variant also on the train + database samples of N other demo cities (seeds SEED+1 ...; "
-                         "crplace train --extra-anchors); made under WORKDIR/extra-cities when missing. Validation and test stay on the main city")
+                         "crplace train --extra-anchors); made under WORKDIR/extra-cities when missing. Validation and test stay on the main city "
+                         f"(default {TABLES_SCHEDULE['extra_cities']}; 0 for the demo's budget)")
     ap.add_argument("--extra-cache", action="append", default=[], metavar="CACHE",
                     help="an existing preprocess cache whose train + database samples are extra anchors (repeatable; after the --extra-cities ones)")
     ap.add_argument("--train-backbone", action="store_true",

@@ -64,7 +64,7 @@ def test_jobs_train_side_by_side_and_the_tables_reuse_them(tmp_path, capsys):
     rows = ["bevfusion-r", "autoplace", "autoplace-rcshr"]
     rc = rt.main(["--workdir", str(work), "--city", str(city), "--cache", str(cache), "--preset", "tiny", "--epochs", "1",
                   "--batch-size", "2", "--max-queries", "4", "--variants", ",".join(rows), "--jobs", "2", "--threads", "1",
-                  "--no-baselines", "--out", str(tmp_path / "r.md"), "--curves", str(tmp_path / "c.png")])
+                  "--no-baselines", "--extra-cities", "0", "--out", str(tmp_path / "r.md"), "--curves", str(tmp_path / "c.png")])
     out = capsys.readouterr().out
     assert rc == 0
     logs = sorted(p.name for p in (work / "jobs").glob("*.log"))
@@ -111,7 +111,7 @@ def test_extra_caches_val_every_and_lr_step_reach_every_variant(tmp_path, capsys
     args = ["--workdir", str(work), "--city", str(tmp_path / "city0"), "--cache", str(caches[0]), "--preset", "tiny",
             "--epochs", "3", "--batch-size", "2", "--max-queries", "4", "--variants", "bevfusion-r", "--threads", "1",
             "--no-baselines", "--out", str(tmp_path / "r.md"), "--curves", str(tmp_path / "c.png"),
-            "--val-every", "2", "--lr-step", "1", "--extra-cache", str(caches[1])]
+            "--val-every", "2", "--lr-step", "1", "--extra-cities", "0", "--extra-cache", str(caches[1])]
     assert rt.main(args) == 0
     run = work / "tables" / "bevfusion-r"
     cfg = json.loads((run / "config.json").read_text())["train"]
