@@ -49,7 +49,8 @@ class DemoConfig:
     # 30-36 s of ~105 s on a 2-core AMD EPYC). The demo does not validate (val_every 0): best.pt is
     # the last epoch, which a validation after it would not change, and the test table that
     # follows scores that model anyway. Its 4-epoch budget was chosen on the validation curves of
-    # the tables (benchmarks/reproduce_tables.py, which validate every epoch); in the demo runs
+    # the tables (benchmarks/reproduce_tables.py, which then validated every epoch; since f9d8b3f
+    # the tables train longer, 16 epochs with extra cities, and validate every 4); in the demo runs
     # of the closing notes the last epoch had the best val R@1 but once (epoch 2 of a
     # grouped-mining trial). None: no validation; N: every N epochs and after the last.
     val_every: int | None = None
