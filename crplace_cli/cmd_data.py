@@ -64,9 +64,10 @@ def register(group) -> None:
     @click.option("--sweeps", default=6, show_default=True, type=click.IntRange(1, 50), help="Radar sweeps per radar.")
     @click.option("--image-size", default="256x704", show_default=True, callback=_image_size, help="Model input HxW.")
     @click.option("--image-fit", default="crop", show_default=True, type=click.Choice(["crop", "full"]),
-                  help="crop: BEVFusion's resize then bottom/centre crop (the paper's, every preset's); full: "
-                       "the whole frame resized to HxW, x and y scaled apart (at 64x192 the crop keeps only "
-                       "the bottom 55 % of a frame). A model trained on one fit refuses a cache of the other.")
+                  help="crop: BEVFusion's resize then bottom/centre crop (the paper's; the paper and tiny presets'); "
+                       "full: the whole frame resized to HxW, x and y scaled apart (the small preset's and the "
+                       "demo's: at 64x192 the crop keeps only the bottom 55 % of a frame). A model trained on "
+                       "one fit refuses a cache of the other.")
     @click.option("--workers", default=0, show_default=True, type=click.IntRange(0, 256),
                   help="Processes reading/encoding samples (0 or 1: in this process).")
     @click.option("--location", default="boston-seaport", show_default=True, help="Log location to split.")

@@ -166,8 +166,13 @@ PRESETS: dict[str, ModelConfig] = {
     # normalised on its own (image_norm="instance"): the camera-only model's val R@1 averaged 0.171
     # over 8 epochs against 0.102 with the ImageNet norm (its loss left the k x margin plateau),
     # CRPlace's 0.329 against 0.301 (best epoch 0.423 vs 0.437: level), R@5 0.540 against 0.502.
+    # Whole frames (image_fit="full"), not BEVFusion's bottom crop: at 64x192 the crop keeps the
+    # bottom 55 % of a frame and drops the facades and skyline. The untrained backbone's per-camera
+    # mean features told val places apart at R@1 .606 on whole frames against .282 on crops, and
+    # crplace trained at the tables' budget validated at a best R@1 of .507 / .493 / .437 on whole
+    # frames against .451 / .338 / .408 on crops (seeds 0-2; issue 9, findings 58-59).
     "small": ModelConfig(
-        image_size=(64, 192), backbone="resnet18", fpn_channels=64, dbound=(1.0, 61.0, 2.0),
+        image_size=(64, 192), image_fit="full", backbone="resnet18", fpn_channels=64, dbound=(1.0, 61.0, 2.0),
         context_channels=32, camera_bev_cell=1.6, bev_downsample=2, bev_channels=32,
         pillar_channels=32, bsf_blocks=2, attn_heads=4, attn_points=4, polar_rings=24, polar_sectors=60,
         dft_crop=8, dft_channels=32, netvlad_clusters=16, polar_norm="center", bev_encoder_blocks=2,
