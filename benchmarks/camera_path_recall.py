@@ -9,8 +9,12 @@ with four descriptors read at successive points of the camera stream:
              grid, each camera's block centred and unit-normalised, the six blocks concatenated;
   fpn        the same of the FPN output (stride 8), what the depth/context net reads;
   camera_bev the camera BEV after lift-splat and downsampling, flattened, centred, unit-normalised;
+  radar_bev  the same of the radar stream's BEV (models that read radar);
+  fused_bev  the same of the BEV the head reads (after fusion and the BEV encoder);
   model      the model's own descriptor (the fused BEV through its head).
-A figure that falls from one stage to the next says where the information goes. Compare with
+A figure that falls from one stage to the next says where the information goes (issue 9, finding
+58: on 64x192 crops the backbone stage already holds half of what it holds on whole frames, and a
+trained crplace's radar BEV alone held as much as its descriptor). Compare with
 `benchmarks/input_thumbnail.py` (the non-learned thumbnail of the same images).
 """
 from __future__ import annotations
@@ -24,7 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-STAGES = ("backbone", "fpn", "camera_bev", "model")
+STAGES = ("backbone", "fpn", "camera_bev", "radar_bev", "fused_bev", "model")
 GRID = (3, 8)
 
 
@@ -35,7 +39,8 @@ def _unit(v):
 
 
 def stage_descriptors(net, batch) -> dict:
-    """{stage: [B, d] float32 array} for one batch (see the module doc), without a graph."""
+    """{stage: [B, d] float32 array} for one batch (see the module doc), without a graph;
+    radar_bev only for a model that reads radar."""
     import torch
     import torch.nn.functional as F
 
@@ -49,8 +54,12 @@ def stage_descriptors(net, batch) -> dict:
             p = F.adaptive_avg_pool2d(x.float(), GRID).reshape(B, N, -1)
             return torch.cat([_unit(p[:, n]) for n in range(N)], 1)
 
+        whole = net(batch)
         out = {"backbone": per_camera(feats[-1]), "fpn": per_camera(neck),
-               "camera_bev": _unit(cam.lift_splat(neck, batch)[0].float()), "model": net(batch)["descriptor"].float()}
+               "camera_bev": _unit(cam.lift_splat(neck, batch)[0].float()),
+               "fused_bev": _unit(whole["bev"].float()), "model": whole["descriptor"].float()}
+        if getattr(net, "radar", None) is not None:
+            out["radar_bev"] = _unit(net.radar_bev(batch).float())
     return {k: v.numpy() for k, v in out.items()}
 
 
@@ -89,17 +98,17 @@ def main(argv=None) -> int:
 
     def describe(tokens):
         parts = [stage_descriptors(net, cache.batch(tokens[i:i + a.batch], needs=needs)) for i in range(0, len(tokens), a.batch)]
-        return {k: np.concatenate([p[k] for p in parts]) for k in STAGES}
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
     db_tok, q_tok = cache.tokens("database"), cache.tokens(a.query_set)
     db, q = describe(db_tok), describe(q_tok)
     db_xy, q_xy = cache.meta(db_tok)["xy"], cache.meta(q_tok)["xy"]
-    r1 = {k: float(top1_hits(q[k], q_xy, db[k], db_xy).mean()) for k in STAGES}
+    r1 = {k: float(top1_hits(q[k], q_xy, db[k], db_xy).mean()) for k in STAGES if k in q}
     if a.json:
         print(json.dumps({"checkpoint": a.checkpoint, "set": a.query_set, "queries": len(q_tok), "r1": r1}))
         return 0
     print(f"{a.checkpoint} on {a.cache} ({cache.image_fit} fit), {a.query_set} R@1 over {len(q_tok)} queries:")
-    for k in STAGES:
+    for k in r1:
         print(f"  {k:10s} {r1[k]:.3f}")
     return 0
 
