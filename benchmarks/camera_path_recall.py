@@ -44,23 +44,33 @@ def stage_descriptors(net, batch) -> dict:
     import torch
     import torch.nn.functional as F
 
-    cam = net.camera
     B, N = batch.images.shape[:2]
-    with torch.no_grad():
-        feats = cam.backbone_features(batch.images)
-        neck = cam.neck(feats)
+    seen = {}  # what the streams give inside the one forward pass, read by forward hooks
 
-        def per_camera(x):  # [B * N, C, h, w] -> [B, N * C * 3 * 8], each camera's block on its own
-            p = F.adaptive_avg_pool2d(x.float(), GRID).reshape(B, N, -1)
-            return torch.cat([_unit(p[:, n]) for n in range(N)], 1)
+    def keep(name):
+        return lambda module, inputs, output: seen.__setitem__(name, output)
 
-        whole = net(batch)
-        out = {"backbone": per_camera(feats[-1]), "fpn": per_camera(neck),
-               "camera_bev": _unit(cam.lift_splat(neck, batch)[0].float()),
-               "fused_bev": _unit(whole["bev"].float()), "model": whole["descriptor"].float()}
-        if getattr(net, "radar", None) is not None:
-            out["radar_bev"] = _unit(net.radar_bev(batch).float())
-    return {k: v.numpy() for k, v in out.items()}
+    streams = {"fpn": net.camera.fpn, "camera": net.camera}
+    if getattr(net, "radar", None) is not None:
+        streams["radar_bev"] = net.radar
+    hooks = [m.register_forward_hook(keep(k)) for k, m in streams.items()]
+    try:
+        with torch.no_grad():
+            whole = net(batch)
+    finally:
+        for h in hooks:
+            h.remove()
+
+    def per_camera(x):  # [B * N, C, h, w] -> [B, N * C * 3 * 8], each camera's block on its own
+        p = F.adaptive_avg_pool2d(x.float(), GRID).reshape(B, N, -1)
+        return torch.cat([_unit(p[:, n]) for n in range(N)], 1)
+
+    out = {"backbone": per_camera(seen["camera"]["image_features"]), "fpn": per_camera(seen["fpn"]),
+           "camera_bev": _unit(seen["camera"]["bev"].float()),
+           "fused_bev": _unit(whole["bev"].float()), "model": whole["descriptor"].float()}
+    if "radar_bev" in seen:
+        out["radar_bev"] = _unit(seen["radar_bev"].float())
+    return {k: v.detach().numpy() for k, v in out.items()}
 
 
 def main(argv=None) -> int:
