@@ -1,14 +1,45 @@
 #!/usr/bin/env bash
 # The README's first command from a clean clone of this repository, timed: pip install, then
 # `crplace demo` (which prints the time and peak memory of each of its steps).
-#   bash benchmarks/time_demo.sh [CLONE_DIR]      # default: a new temporary folder
+#   bash benchmarks/time_demo.sh [--slowdown K] [CLONE_DIR]      # default: a new temporary folder
 # Prints the commit, the machine (CPU model, cores), pip and demo seconds, and the demo's own lines.
+#
+# --slowdown K emulates a machine whose cores are K times slower (issue 14: a 2-core Intel Xeon at
+# 2.0 GHz runs the demo about 2x slower than a recent 2-core host): K - 1 busy-looping processes
+# are pinned to each core for the whole run, so the scheduler gives every thread of pip and the
+# demo about 1/K of a core, in its serial steps as in its parallel ones. The spinners touch no
+# memory, so caches and memory bandwidth stay the host's: an emulation, not that machine.
 set -euo pipefail
+slow=1
+if [ "${1:-}" = "--slowdown" ]; then slow="$2"; shift 2; fi
+case "$slow" in ''|*[!0-9]*) echo "time_demo.sh: --slowdown takes a whole number >= 1, not '$slow'" >&2; exit 2;; esac
 repo="$(cd "$(dirname "$0")/.." && pwd)"
 dir="${1:-$(mktemp -d)}"
 git clone -q "$repo" "$dir/crplace"
 cd "$dir/crplace"
-echo "commit $(git rev-parse --short HEAD); $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores"
+spinners=()
+trap '[ ${#spinners[@]} -eq 0 ] || kill "${spinners[@]}" 2>/dev/null || true' EXIT
+# a fixed piece of pure-Python work on every core at once: its seconds before and after the
+# spinners start are the slowdown the emulation actually gives
+calibrate() {
+  python3 -c "
+import os, time
+from multiprocessing import Pool
+def work(_):
+    t = time.perf_counter(); s = 0
+    for i in range(20_000_000): s += i
+    return time.perf_counter() - t
+with Pool(len(os.sched_getaffinity(0))) as p: print(max(p.map(work, range(len(os.sched_getaffinity(0))))))"
+}
+if [ "$slow" -gt 1 ]; then
+  before=$(calibrate)
+  for cpu in $(python3 -c "import os; print(*sorted(os.sched_getaffinity(0)))"); do
+    for _ in $(seq 2 "$slow"); do taskset -c "$cpu" sh -c 'while :; do :; done' & spinners+=($!); done
+  done
+  after=$(calibrate)
+  python3 -c "import sys; print(f'emulation check: a fixed CPU task on every core {float(sys.argv[1]):.2f} s alone, {float(sys.argv[2]):.2f} s beside the spinners: {float(sys.argv[2]) / float(sys.argv[1]):.2f}x slower')" "$before" "$after"
+fi
+echo "commit $(git rev-parse --short HEAD); $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores$([ "$slow" -gt 1 ] && echo ", each shared with $((slow - 1)) spinner(s): ~${slow}x slower cores (--slowdown $slow)")"
 t0=$(date +%s.%N)
 python3 -m venv .venv && .venv/bin/pip install -q --no-compile -e '.[dev]' torch==2.14.1 torchvision==0.29.1 2> pip.err
 t1=$(date +%s.%N)
