@@ -38,14 +38,13 @@ def _unit(v):
     return v / (v.norm(dim=1, keepdim=True) + 1e-6)
 
 
-def stage_descriptors(net, batch) -> dict:
-    """{stage: [B, d] float32 array} for one batch (see the module doc), without a graph;
-    radar_bev only for a model that reads radar."""
+def forward_stages(net, batch):
+    """One forward pass without a graph: ({"fpn": the FPN output, "camera": the camera stream's
+    output dict, "radar_bev": the radar stream's BEV (models that read radar)}, the model's output),
+    the streams' outputs read by forward hooks."""
     import torch
-    import torch.nn.functional as F
 
-    B, N = batch.images.shape[:2]
-    seen = {}  # what the streams give inside the one forward pass, read by forward hooks
+    seen = {}
 
     def keep(name):
         return lambda module, inputs, output: seen.__setitem__(name, output)
@@ -60,21 +59,38 @@ def stage_descriptors(net, batch) -> dict:
     finally:
         for h in hooks:
             h.remove()
+    return seen, whole
+
+
+def bev_maps(seen, whole) -> dict:
+    """{"camera_bev", "radar_bev" (models that read radar), "fused_bev": the BEV the head reads}:
+    [B, C, G, G] float32 tensors from `forward_stages`' results."""
+    out = {"camera_bev": seen["camera"]["bev"].float(), "fused_bev": whole["bev"].float()}
+    if "radar_bev" in seen:
+        out["radar_bev"] = seen["radar_bev"].float()
+    return out
+
+
+def stage_descriptors(net, batch) -> dict:
+    """{stage: [B, d] float32 array} for one batch (see the module doc), from one forward pass;
+    radar_bev only for a model that reads radar."""
+    import torch
+    import torch.nn.functional as F
+
+    B, N = batch.images.shape[:2]
+    seen, whole = forward_stages(net, batch)
 
     def per_camera(x):  # [B * N, C, h, w] -> [B, N * C * 3 * 8], each camera's block on its own
         p = F.adaptive_avg_pool2d(x.float(), GRID).reshape(B, N, -1)
         return torch.cat([_unit(p[:, n]) for n in range(N)], 1)
 
     out = {"backbone": per_camera(seen["camera"]["image_features"]), "fpn": per_camera(seen["fpn"]),
-           "camera_bev": _unit(seen["camera"]["bev"].float()),
-           "fused_bev": _unit(whole["bev"].float()), "model": whole["descriptor"].float()}
-    if "radar_bev" in seen:
-        out["radar_bev"] = _unit(seen["radar_bev"].float())
+           "model": whole["descriptor"].float(), **{k: _unit(v) for k, v in bev_maps(seen, whole).items()}}
     return {k: v.detach().numpy() for k, v in out.items()}
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    """The checkpoint / cache / query-set arguments this script and bev_structure.py share."""
     ap.add_argument("checkpoint", help="a checkpoint, or 'untrained' (crplace, small preset)")
     ap.add_argument("cache")
     ap.add_argument("--queries", dest="query_set", default="val", help="query set of the split (default val: the test set steers nothing)")
@@ -84,12 +100,15 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--json", action="store_true")
-    a = ap.parse_args(argv)
+
+
+def open_inputs(a):
+    """(network in eval mode, SampleCache) for parsed `add_arguments` options; exits with a
+    one-line message for a model without an LSS camera stream."""
     import torch
 
     import models
-    from crplace_cli.baselines import top1_hits
-    from crplace_cli.cache import Needs, SampleCache
+    from crplace_cli.cache import SampleCache
 
     torch.set_num_threads(a.threads)
     cache = SampleCache(a.cache)
@@ -103,15 +122,27 @@ def main(argv=None) -> int:
         net = models.load_checkpoint(a.checkpoint, map_location="cpu")
     if getattr(net, "camera", None) is None:
         sys.exit(f"{a.checkpoint}: the model has no LSS camera stream")
-    net.eval()
+    return net.eval(), cache
+
+
+def describe(net, cache, tokens, fn, batch: int = 16) -> dict:
+    """{key: rows of every token} of `fn(net, batch) -> {key: [B, ...] array}` over `tokens` in batches."""
+    from crplace_cli.cache import Needs
+
     needs = Needs.of(net)
+    parts = [fn(net, cache.batch(tokens[i:i + batch], needs=needs)) for i in range(0, len(tokens), batch)]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
-    def describe(tokens):
-        parts = [stage_descriptors(net, cache.batch(tokens[i:i + a.batch], needs=needs)) for i in range(0, len(tokens), a.batch)]
-        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_arguments(ap)
+    a = ap.parse_args(argv)
+    from crplace_cli.baselines import top1_hits
+
+    net, cache = open_inputs(a)
     db_tok, q_tok = cache.tokens("database"), cache.tokens(a.query_set)
-    db, q = describe(db_tok), describe(q_tok)
+    db, q = describe(net, cache, db_tok, stage_descriptors, a.batch), describe(net, cache, q_tok, stage_descriptors, a.batch)
     db_xy, q_xy = cache.meta(db_tok)["xy"], cache.meta(q_tok)["xy"]
     r1 = {k: float(top1_hits(q[k], q_xy, db[k], db_xy).mean()) for k in STAGES if k in q}
     if a.json:

@@ -8,7 +8,10 @@
 # 2.0 GHz runs the demo about 2x slower than a recent 2-core host): K - 1 busy-looping processes
 # are pinned to each core for the whole run, so the scheduler gives every thread of pip and the
 # demo about 1/K of a core, in its serial steps as in its parallel ones. The spinners touch no
-# memory, so caches and memory bandwidth stay the host's: an emulation, not that machine.
+# memory, so caches and memory bandwidth stay the host's: an emulation, not that machine. It is
+# pessimistic for torch's steps (train, build-db, encode): its two OpenMP threads wait for each other
+# whenever the scheduler gives a core to a spinner, so there they slow ~3x, not 2x (measured at
+# 34d307a on a 2-core AMD EPYC: synth 1.95x, train 3.0x, build-db 2.8x, encode queries 2.9x).
 set -euo pipefail
 slow=1
 if [ "${1:-}" = "--slowdown" ]; then slow="$2"; shift 2; fi
