@@ -14,8 +14,8 @@
 # 34d307a on a 2-core AMD EPYC: synth 1.95x, train 3.0x, build-db 2.8x, encode queries 2.9x).
 set -euo pipefail
 slow=1
-if [ "${1:-}" = "--slowdown" ]; then slow="$2"; shift 2; fi
-case "$slow" in ''|*[!0-9]*) echo "time_demo.sh: --slowdown takes a whole number >= 1, not '$slow'" >&2; exit 2;; esac
+if [ "${1:-}" = "--slowdown" ]; then slow="${2:-}"; shift; [ $# -eq 0 ] || shift; fi
+case "$slow" in ''|0|*[!0-9]*) echo "time_demo.sh: --slowdown takes a whole number >= 1, not '$slow'" >&2; exit 2;; esac
 repo="$(cd "$(dirname "$0")/.." && pwd)"
 dir="${1:-$(mktemp -d)}"
 git clone -q "$repo" "$dir/crplace"
