@@ -91,6 +91,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.max_shift < 0 or a.band < 1:
         sys.exit("bev_structure.py: --max-shift must be >= 0 and --band >= 1")
+    from crplace_cli.baselines import hits_at
+
     net, cache = open_inputs(a)
 
     def maps(net, batch):
@@ -106,8 +108,8 @@ def main(argv=None) -> int:
         r1 = {}
         for s in range(a.max_shift + 1):
             for flip in (False, True):
-                nn = shift_tolerant_nearest(q[k], db[k], s, flip)
-                r1[f"{s}{'+flip' if flip else ''}"] = float((np.linalg.norm(q_xy - db_xy[nn], axis=1) <= 9.0).mean())
+                match = shift_tolerant_nearest(q[k], db[k], s, flip)
+                r1[f"{s}{'+flip' if flip else ''}"] = float(hits_at(match, q_xy, db_xy).mean())
         out[k] = {"grid": int(db[k].shape[-1]), "constant": constant_share(db[k]), "radius": radius_shares(db[k], a.band),
                   "self_cos": {str(s): self_shift_cosine(db[k], s) for s in SELF_SHIFTS}, "r1_by_shift": r1}
     if a.json:

@@ -127,9 +127,14 @@ def nearest(q_desc, db_desc) -> np.ndarray:
     return np.argmin(d, axis=1)
 
 
+def hits_at(match, q_xy, db_xy, radius: float = 9.0) -> np.ndarray:
+    """Per query: is its matched database sample (index `match[i]`) within `radius` metres?"""
+    return np.linalg.norm(q_xy - db_xy[match], axis=1) <= radius
+
+
 def top1_hits(q_desc, q_xy, db_desc, db_xy, radius: float = 9.0) -> np.ndarray:
     """Per query: is its nearest database descriptor (L2) within `radius` metres?"""
-    return np.linalg.norm(q_xy - db_xy[nearest(q_desc, db_desc)], axis=1) <= radius
+    return hits_at(nearest(q_desc, db_desc), q_xy, db_xy, radius)
 
 
 def by_condition(hit: np.ndarray, rain: np.ndarray, night: np.ndarray) -> dict:
