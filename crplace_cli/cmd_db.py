@@ -23,21 +23,42 @@ SCENE_HELP = ("Only the samples of this scene (repeatable): read and preprocesse
 SAMPLE_HELP = "Only this sample token (repeatable; '-' reads tokens from stdin, one a line); read like --scene."
 
 
+RCSHR_K = 20  # AutoPlace's candidates per query
+
+
 def rerank_options(f):
-    """--rerank / --rerank-k / --rerank-alpha of query and eval (db/rerank.py)."""
+    """--rerank / --rerank-k / --rerank-alpha / --rerank-shift of query and eval (db/rerank.py)."""
+    from db.rerank import BEV_ALIGN_K, BEV_ALIGN_SHIFT
+
+    f = click.option("--rerank-shift", type=int, default=BEV_ALIGN_SHIFT, show_default=True,
+                     help="bev-align: cells (3.2 m) of translation the BEV matching tolerates.")(f)
     f = click.option("--rerank-alpha", type=float, default=0.5, show_default=True,
                      help="RCSHR weight: score = A * KL(RCS histograms) + (1 - A) * descriptor distance.")(f)
-    f = click.option("--rerank-k", type=int, default=20, show_default=True, help="Candidates per query the re-ranker re-sorts.")(f)
-    return click.option("--rerank", type=click.Choice(["none", "rcshr"]), default="none", show_default=True,
-                        help="Query-time re-ranking: rcshr = AutoPlace's RCS-histogram re-ranking (files need RCS histograms).")(f)
+    f = click.option("--rerank-k", type=int, default=None,
+                     help=f"Candidates per query the re-ranker re-sorts [default: {RCSHR_K} for rcshr, "
+                          f"{BEV_ALIGN_K} for bev-align, chosen on the demo city's val queries].")(f)
+    return click.option("--rerank", type=click.Choice(["none", "rcshr", "bev-align"]), default="none", show_default=True,
+                        help="Query-time re-ranking: rcshr = AutoPlace's RCS-histogram re-ranking (files need RCS "
+                             "histograms); bev-align = ours, not the paper's: the top-K re-sorted by the cosine of "
+                             "their radar BEV maps, tolerating a shift and the 180-degree turn (both files made "
+                             "with build-db --bev-maps).")(f)
 
 
-def parse_rerank(name: str, k: int, alpha: float):
-    """(name, K, alpha) for evaluate.py, or None; bad K / alpha are one-line errors."""
+def parse_rerank(name: str, k: int | None, alpha: float, shift: int):
+    """(name, K, alpha for rcshr / the shift for bev-align) for evaluate.py, or None; bad values
+    are one-line errors."""
+    from db.rerank import BEV_ALIGN_K
+
     if name == "none":
         return None
+    if k is None:
+        k = BEV_ALIGN_K if name == "bev-align" else RCSHR_K
     if k < 1:
         raise CRPlaceError(f"--rerank-k must be >= 1, got {k}")
+    if name == "bev-align":
+        if shift < 0:
+            raise CRPlaceError(f"--rerank-shift must be >= 0, got {shift}")
+        return name, k, shift
     if not 0.0 <= alpha <= 1.0:
         raise CRPlaceError(f"--rerank-alpha must be in [0, 1], got {alpha}")
     return name, k, alpha
@@ -129,10 +150,14 @@ An existing OUT is replaced only with --overwrite.""")
                   help="Bring descriptors computed elsewhere: arrays descriptors, poses (N x 7/3/2), sample_tokens, optional timestamps, conditions, scene_names.")
     @click.option("--model", "model_name", default=None, help="Model name recorded with --from-npz (default 'external').")
     @click.option("--skip-bad", is_flag=True, help="With a dataroot: skip samples with unreadable files (as preprocess does).")
+    @click.option("--bev-maps", "bev_maps", is_flag=True,
+                  help="Also store each sample's radar BEV, average-pooled to 3.2 m cells (float16, C x 32 x 32 over "
+                       "+-51.2 m: 64 KB a sample at the small preset, 160 KB at the paper's), for query/eval "
+                       "--rerank bev-align. Models with a radar stream only.")
     @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
     @click.option("--json", "as_json", is_flag=True, help="Print the file summary as JSON.")
     def build_db(input_path, out, checkpoint, set_name, version, scenes, sample_args, index_kind, batch_size, device,
-                 shard, threads, loader_workers, npz, model_name, skip_bad, overwrite, as_json):
+                 shard, threads, loader_workers, npz, model_name, skip_bad, bev_maps, overwrite, as_json):
         from db.store import describe, partial_path
 
         sh = parse_shard(shard)
@@ -143,6 +168,8 @@ An existing OUT is replaced only with --overwrite.""")
         if npz:
             if input_path:
                 raise CRPlaceError("give either INPUT or --from-npz, not both")
+            if bev_maps:
+                raise CRPlaceError("--bev-maps needs a model to encode INPUT; --from-npz brings descriptors only")
             path = build_from_npz(npz, out, index_kind, sh, model_name, threads)
         else:
             if not input_path:
@@ -154,7 +181,8 @@ An existing OUT is replaced only with --overwrite.""")
             set_name, scenes, samples = selection_args(set_name, scenes, sample_args, "database")
             path = encode.encode_input(input_path, out, checkpoint, set_name=set_name, version=version,
                                        scenes=scenes, samples=samples, device=device, batch_size=batch_size, shard=sh,
-                                       threads=threads, index=index_kind, skip_bad=skip_bad, loader_workers=loader_workers)
+                                       threads=threads, index=index_kind, skip_bad=skip_bad, loader_workers=loader_workers,
+                                       bev_maps=bev_maps)
         d = describe(path, verify=False)
         if as_json:
             emit_json(d)
@@ -170,7 +198,8 @@ Examples:
   crplace query map.h5 DATAROOT --scene scene-0103 --json | jq -c '{q: .query, best: .matches[0].token}'
   crplace query map.h5 DATAROOT --sample - --json < tokens.txt
   crplace query map.h5 queries.h5 -o results.jsonl     # or results.csv
-  crplace query map.h5 queries.h5 --rerank rcshr --rerank-k 20 --rerank-alpha 0.5""")
+  crplace query map.h5 queries.h5 --rerank rcshr --rerank-k 20 --rerank-alpha 0.5
+  crplace query map.h5 queries.h5 --rerank bev-align    # both files from build-db --bev-maps""")
     @click.argument("map_path", metavar="MAP.h5", type=click.Path(dir_okay=False))
     @click.argument("input_path", metavar="INPUT")
     @click.option("--set", "set_name", default=None, help="Split set of a cache or of a whole dataroot (default test). Not used with --scene/--sample.")
@@ -187,7 +216,7 @@ Examples:
     @click.option("--allow-mismatch", is_flag=True, help="Query even if map and queries come from different models.")
     @rerank_options
     def query(map_path, input_path, set_name, top_k, as_json, out, checkpoint, version, scenes, sample_args, device,
-              batch_size, threads, allow_mismatch, rerank, rerank_k, rerank_alpha):
+              batch_size, threads, allow_mismatch, rerank, rerank_k, rerank_alpha, rerank_shift):
         check_counts(batch_size=batch_size, threads=threads)
         if out:
             check_outputs([out], [map_path, input_path, checkpoint or map_checkpoint(map_path)])
@@ -195,7 +224,7 @@ Examples:
         set_name, scenes, samples = selection_args(set_name, scenes, sample_args, "test")
         recs = query_files(map_path, input_path, top_k, set_name=set_name, checkpoint=checkpoint, version=version,
                            scenes=scenes, samples=samples, device=device, batch_size=batch_size, threads=threads,
-                           allow_mismatch=allow_mismatch, rerank=parse_rerank(rerank, rerank_k, rerank_alpha))
+                           allow_mismatch=allow_mismatch, rerank=parse_rerank(rerank, rerank_k, rerank_alpha, rerank_shift))
         if out:
             _write_results(out, recs)
             info(f"wrote {out}: {len(recs)} queries x top-{len(recs[0]['matches']) if recs else 0}")
@@ -216,6 +245,7 @@ Examples:
   crplace eval map.h5 queries.h5 --by-condition --pr-curve pr.png --pr-csv pr.csv
   crplace eval map.h5 queries.h5 --json | jq '.recall["1"]'
   crplace eval map.h5 queries.h5 --rerank rcshr --rerank-k 20 --rerank-alpha 0.5
+  crplace eval map.h5 queries.h5 --rerank bev-align --rerank-k 5 --rerank-shift 2
   crplace eval map.h5 queries.h5 --report report --images cache   # then open report/index.html""")
     @click.argument("map_path", metavar="MAP.h5", type=click.Path(dir_okay=False))
     @click.argument("queries_path", metavar="QUERIES")
@@ -236,9 +266,10 @@ Examples:
                   help="Where the report's gallery finds the cameras and radar points (a sample cache or nuScenes dataroot).")
     @rerank_options
     def eval_cmd(map_path, queries_path, radius, recall_at, by_condition, pr_png, pr_csv, as_json, set_name,
-                 checkpoint, device, threads, allow_mismatch, report, images, rerank, rerank_k, rerank_alpha):
+                 checkpoint, device, threads, allow_mismatch, report, images, rerank, rerank_k, rerank_alpha,
+                 rerank_shift):
         ns = parse_recall_at(recall_at)
-        rr = parse_rerank(rerank, rerank_k, rerank_alpha)
+        rr = parse_rerank(rerank, rerank_k, rerank_alpha, rerank_shift)
         check_counts(threads=threads)
         check_outputs([pr_png, pr_csv, report and os.path.join(report, "index.html")],
                       [map_path, queries_path, checkpoint or map_checkpoint(map_path)])

@@ -244,14 +244,15 @@ def merge_files(inputs: list[str], out: str, index_kind: str | None = None, thre
             verify_descriptors(f, p)  # a damaged input must not be half-merged
             verify_datasets(f, p)
             rcs = f["rcs_histograms"].shape[1] if "rcs_histograms" in f else None
-        metas.append((p, a, (yaw, rcs), ydt, st, tokens))
+            bev = tuple(f["bev_maps"].shape[1:]) if "bev_maps" in f else None
+        metas.append((p, a, (yaw, rcs, bev), ydt, st, tokens))
     p0, a0, y0, ydt0, st0, _ = metas[0]
     for p, a, y, _, _, _ in metas[1:]:
         diff = identity_mismatch(a0, a)
         if diff:
             raise CRPlaceError(f"{p}: not from the same model as {p0} (differs in {', '.join(diff)}); refusing to merge")
         if y != y0:
-            raise CRPlaceError(f"{p}: (yaw signature shape, RCS histogram bins) {y} differ from {p0} ({y0}); refusing to merge")
+            raise CRPlaceError(f"{p}: (yaw signature shape, RCS histogram bins, BEV map shape) {y} differ from {p0} ({y0}); refusing to merge")
     seen: dict[str, str] = {}
     for p, _, _, _, _, tokens in metas:
         for t in tokens:
@@ -277,7 +278,8 @@ def merge_files(inputs: list[str], out: str, index_kind: str | None = None, thre
     if len(datasets) > 1:
         attrs["dataset"] = ";".join(datasets)
     attrs["inputs"] = inputs_identity([p for p, *_ in metas])
-    with DescriptorWriter(out, int(a0["dim"]), attrs, yaw_shape=y0[0], yaw_dtype=ydt0 or "float32", rcs_bins=y0[1]) as w:
+    with DescriptorWriter(out, int(a0["dim"]), attrs, yaw_shape=y0[0], yaw_dtype=ydt0 or "float32", rcs_bins=y0[1],
+                          bev_shape=y0[2]) as w:
         report_resume(w, "samples already written")
         for p, *_ in metas:
             for rows in iter_rows(p):

@@ -56,15 +56,32 @@ def model_attrs(model, checkpoint: str, sha: str, dataset: str) -> dict:
             "checkpoint": os.path.abspath(checkpoint), "dataset": dataset}
 
 
-def encode_batch(model, batch, device):
-    """(descriptors [B, D] float32, yaw signatures [B, ...] float32 or None) of one Batch."""
+def encode_batch(model, batch, device, bev_maps: bool = False):
+    """(descriptors [B, D] float32, yaw signatures [B, ...] float32 or None, BEV maps [B, C, g, g]
+    float16 or None) of one Batch; the BEV maps (`align_maps`) only with `bev_maps`."""
     import torch
 
     with torch.inference_mode():
         out = model(batch.to(device))
     d = out["descriptor"].float().cpu().numpy()
     y = out.get("yaw_signature")
-    return d, (None if y is None else y.float().cpu().numpy())
+    maps = align_maps(out.get("radar_bev"), model.config.grid.cell) if bev_maps else None
+    return d, (None if y is None else y.float().cpu().numpy()), maps
+
+
+def align_maps(radar_bev, cell: float) -> np.ndarray:
+    """The radar BEV F_R [B, C, G, G] average-pooled to cells of about `BEV_ALIGN_CELL` metres
+    (db/rerank.py's bev-align re-ranking): [B, C, g, g] float16."""
+    import torch.nn.functional as F
+    from db.rerank import BEV_ALIGN_CELL
+
+    if radar_bev is None:
+        raise CRPlaceError("this model has no radar BEV to store (--bev-maps needs a model that reads radar)")
+    f = max(1, round(BEV_ALIGN_CELL / cell))
+    if radar_bev.shape[-1] % f:
+        raise CRPlaceError(f"a {radar_bev.shape[-1]}-cell BEV grid cannot be pooled by {f} to {BEV_ALIGN_CELL} m cells")
+    x = radar_bev.float()
+    return (F.avg_pool2d(x, f) if f > 1 else x).cpu().numpy().astype(np.float16)
 
 
 def rcs_histograms(batch) -> np.ndarray:
@@ -77,7 +94,7 @@ def rcs_histograms(batch) -> np.ndarray:
 
 
 def _partial_layout(out: str, sha: str):
-    """(dim, yaw shape) of an existing `<out>.partial` of the same checkpoint, or None."""
+    """(dim, yaw shape, BEV map shape) of an existing `<out>.partial` of the same checkpoint, or None."""
     from db.store import partial_path
 
     p = partial_path(out)
@@ -89,16 +106,17 @@ def _partial_layout(out: str, sha: str):
         with h5py.File(p, "r") as f:
             if str(f.attrs.get("checkpoint_sha256", "")) != sha:
                 return None
-            return int(f.attrs["dim"]), (tuple(f["yaw_signatures"].shape[1:]) if "yaw_signatures" in f else None)
+            return (int(f.attrs["dim"]), tuple(f["yaw_signatures"].shape[1:]) if "yaw_signatures" in f else None,
+                    tuple(f["bev_maps"].shape[1:]) if "bev_maps" in f else None)
     except Exception:
         return None
 
 
 def encode_tokens_to_file(model, sha: str, checkpoint: str, cache, tokens: list, out: str, *, dataset: str,
                           device, batch_size: int = 8, shard=None, index: str = "flat", threads=None,
-                          inputs: str | None = None, loader_workers: int = 0) -> str:
+                          inputs: str | None = None, loader_workers: int = 0, bev_maps: bool = False) -> str:
     """Encode `tokens` of `cache` (a SampleCache or a dataroot.DatarootSamples) into the descriptor
-    file `out` (resuming `<out>.partial`).
+    file `out` (resuming `<out>.partial`); with `bev_maps`, also each sample's pooled radar BEV.
     The batches come from `loader.iter_batches` (`loader_workers` decoding processes, overlapped
     with the model), reading only what the model uses."""
     from db.index import check_factory, index_for_build
@@ -122,35 +140,42 @@ def encode_tokens_to_file(model, sha: str, checkpoint: str, cache, tokens: list,
 
     # only what the model reads; files of models that read radar get RCS histograms (RCSHR re-ranking)
     needs = Needs.of(model)
+    if bev_maps and getattr(model, "radar", None) is None:
+        raise CRPlaceError(f"{checkpoint}: --bev-maps needs a model with a radar BEV stream; "
+                           f"{model.config.variant} has none")
 
     def encoded(todo):
         groups = [todo[s:s + batch_size] for s in range(0, len(todo), batch_size)]
         for toks, b in zip(groups, iter_batches(cache, groups, needs, workers=loader_workers)):
             b = add_history(cache, b, toks, model.config)
-            yield (toks, *encode_batch(model, b, device), rcs_histograms(b) if needs.radar else None)
+            yield (toks, *encode_batch(model, b, device, bev_maps), rcs_histograms(b) if needs.radar else None)
 
     layout = _partial_layout(out, sha)
+    if layout is not None and (layout[2] is not None) != bev_maps:
+        layout = None  # the partial file was made with(out) BEV maps: start again (the writer says so)
     stream = None
     if layout is None:  # a fresh file: the first batch tells the descriptor dim and yaw-signature shape
         stream = encoded(tokens)
         first = next(stream)
-        layout = (first[1].shape[1], None if first[2] is None else tuple(first[2].shape[1:]))
+        layout = tuple(None if a is None else tuple(a.shape[1:]) for a in first[2:4])
+        layout = (first[1].shape[1], *layout)
         stream = itertools.chain([first], stream)
     check_factory(index, len(tokens), layout[0])
     from db.rerank import RCS_BINS
 
-    with DescriptorWriter(out, layout[0], attrs, yaw_shape=layout[1], rcs_bins=RCS_BINS if needs.radar else None) as w:
+    with DescriptorWriter(out, layout[0], attrs, yaw_shape=layout[1], rcs_bins=RCS_BINS if needs.radar else None,
+                          bev_shape=layout[2] if bev_maps else None) as w:
         report_resume(w, f"of {len(tokens)} samples already encoded")
         todo = [t for t in tokens if t not in w.written]
         if stream is None or w.resumed:
             stream = encoded(todo)
         with progress(len(todo), f"encode {os.path.basename(out)}") as bar:
-            for toks, d, y, rcs in stream:
+            for toks, d, y, maps, rcs in stream:
                 r = np.array([row[t] for t in toks])
                 if d.shape[1] != w.dim:
                     raise CRPlaceError(f"{checkpoint}: model gives {d.shape[1]}-d descriptors, {w.partial} holds {w.dim}-d")
                 w.append(d, toks, meta["poses"][r], meta["timestamps"][r], [meta["scene_names"][i] for i in r],
-                         meta["conditions"][r], y if "yaw_signatures" in w._f else None, rcs)
+                         meta["conditions"][r], y if "yaw_signatures" in w._f else None, rcs, maps)
                 bar.advance(len(toks))
         return w.finish(before_rename=index_for_build(index, threads))
 
@@ -176,7 +201,8 @@ def _model_for(checkpoint: str, device, threads):
 
 def encode_cache(cache_path: str, out: str, checkpoint: str, set_name: str = "database", *, device="auto",
                  batch_size: int = 8, shard=None, threads=None, index: str = "flat", scenes=(), samples=(),
-                 dataset: str | None = None, inputs: str | None = None, loader_workers: int | None = None) -> str:
+                 dataset: str | None = None, inputs: str | None = None, loader_workers: int | None = None,
+                 bev_maps: bool = False) -> str:
     """Encode one split set (or, with `scenes` / `samples`, those samples of every set) of a cache."""
     from .cache import SampleCache
     from .dbfiles import shard_rows
@@ -197,7 +223,8 @@ def encode_cache(cache_path: str, out: str, checkpoint: str, set_name: str = "da
         model, sha, dev = _model_for(checkpoint, device, threads)  # after the names are checked
         return encode_tokens_to_file(model, sha, checkpoint, cache, tokens, out, dataset=dataset or label, device=dev,
                                      batch_size=batch_size, shard=shard, index=index, threads=threads, inputs=inputs,
-                                     loader_workers=default_workers(dev) if loader_workers is None else loader_workers)
+                                     loader_workers=default_workers(dev) if loader_workers is None else loader_workers,
+                                     bev_maps=bev_maps)
 
 
 def looks_like_cache(path: str) -> bool:
@@ -263,13 +290,16 @@ def _split_set(src, set_name: str) -> list:
 
 def encode_input(input_path: str, out: str, checkpoint: str, *, set_name: str | None = None, version=None,
                  scenes=(), samples=(), device="auto", batch_size: int = 8, shard=None, threads=None,
-                 index: str = "flat", skip_bad: bool = False, loader_workers: int | None = None) -> str:
-    """A cache directory or a nuScenes dataroot -> descriptor file `out`."""
+                 index: str = "flat", skip_bad: bool = False, loader_workers: int | None = None,
+                 bev_maps: bool = False) -> str:
+    """A cache directory or a nuScenes dataroot -> descriptor file `out` (`bev_maps`: also the
+    pooled radar BEV of each sample, for bev-align re-ranking)."""
     if not os.path.exists(input_path):
         raise FileNotFoundError(2, "no such file or directory", input_path)
     if not os.path.isdir(input_path):
         raise CRPlaceError(f"{input_path}: not a descriptor file, sample cache or nuScenes dataroot")
-    kw = dict(device=device, batch_size=batch_size, shard=shard, threads=threads, index=index, loader_workers=loader_workers)
+    kw = dict(device=device, batch_size=batch_size, shard=shard, threads=threads, index=index, loader_workers=loader_workers,
+              bev_maps=bev_maps)
     if is_cache(input_path) or looks_like_cache(input_path):
         if version:
             warn("--version is ignored for a sample cache")

@@ -17,8 +17,9 @@ from .errors import CRPlaceError
 
 def resolve_descriptors(input_path: str, set_name: str | None, checkpoint: str | None, map_attrs: dict | None,
                         tmpdir: str, *, version: str | None = None, scenes=(), samples=(), device: str = "auto",
-                        batch_size: int = 8, threads: int | None = None) -> str:
-    """Path of a descriptor file for INPUT, encoding a cache or dataroot when needed."""
+                        batch_size: int = 8, threads: int | None = None, bev_maps: bool = False) -> str:
+    """Path of a descriptor file for INPUT, encoding a cache or dataroot when needed (with the
+    BEV maps of bev-align re-ranking when `bev_maps`)."""
     from db.store import is_descriptor_file
 
     if is_descriptor_file(input_path):
@@ -43,7 +44,7 @@ def resolve_descriptors(input_path: str, set_name: str | None, checkpoint: str |
 
     out = os.path.join(tmpdir, "queries.h5")
     encode.encode_input(input_path, out, ckpt, set_name=set_name, version=version, scenes=scenes, samples=samples,
-                        device=device, batch_size=batch_size, threads=threads)
+                        device=device, batch_size=batch_size, threads=threads, bev_maps=bev_maps)
     return out
 
 
@@ -114,14 +115,28 @@ def _search_k(k: int, rerank, n: int) -> int:
     return k if rerank is None or rerank[0] == "none" else min(n, max(k, int(rerank[1])))
 
 
+def _needs_bev(rerank) -> bool:
+    return rerank is not None and rerank[0] == "bev-align"
+
+
 def _reranker(rerank, m_path: str, q, f, k_out: int):
-    """The `retrieve(rerank=...)` callable of `rerank` = (name, K, alpha) or None, reading map rows
-    from `f`; it keeps the first `k_out` ranks."""
+    """The `retrieve(rerank=...)` callable of `rerank` = (name, K, alpha for rcshr or the shift in
+    cells for bev-align) or None, reading map rows from `f`; it keeps the first `k_out` ranks."""
     if rerank is None or rerank[0] == "none":
         return None
-    from db.rerank import rerank_rcshr
+    from db.rerank import rerank_bev, rerank_rcshr
 
     name, k, alpha = rerank
+    if name == "bev-align":
+        why = "rebuild it with build-db --bev-maps to re-rank with bev-align"
+        if "bev_maps" not in f:
+            raise CRPlaceError(f"{m_path}: has no BEV maps (bev_maps); {why}")
+        if q.bev_maps is None:
+            raise CRPlaceError(f"{q.path}: has no BEV maps (bev_maps); {why}")
+        if tuple(q.bev_maps.shape[1:]) != tuple(f["bev_maps"].shape[1:]):
+            raise CRPlaceError(f"{q.path}: BEV maps of shape {tuple(q.bev_maps.shape[1:])} do not match the map "
+                               f"{m_path} ({tuple(f['bev_maps'].shape[1:])})")
+        return lambda dist, idx: tuple(a[:, :k_out] for a in rerank_bev(q.bev_maps, f["bev_maps"], dist, idx, k, alpha))
     if "rcs_histograms" not in f:
         raise CRPlaceError(f"{m_path}: has no RCS histograms (rcs_histograms); rebuild it with build-db to re-rank with {name}")
     if q.rcs_histograms is None:
@@ -129,12 +144,12 @@ def _reranker(rerank, m_path: str, q, f, k_out: int):
     return lambda dist, idx: tuple(a[:, :k_out] for a in rerank_rcshr(q.rcs_histograms, f["rcs_histograms"], dist, idx, k, alpha))
 
 
-def _load_queries(input_path, set_name, checkpoint, map_attrs, *, yaw: bool, **encode_kw):
+def _load_queries(input_path, set_name, checkpoint, map_attrs, *, yaw: bool, bev: bool = False, **encode_kw):
     from db.store import load
 
     with tempfile.TemporaryDirectory(prefix="crplace-q-") as tmp:
-        qpath = resolve_descriptors(input_path, set_name, checkpoint, map_attrs, tmp, **encode_kw)
-        q = load(qpath, yaw=yaw)
+        qpath = resolve_descriptors(input_path, set_name, checkpoint, map_attrs, tmp, bev_maps=bev, **encode_kw)
+        q = load(qpath, yaw=yaw, bev=bev)
     if len(q) == 0:
         raise CRPlaceError(f"{input_path}: no queries")
     return q
@@ -160,8 +175,8 @@ def query_files(map_path: str, input_path: str, top_k: int = 10, *, set_name: st
     from db.retrieval import is_approximate, matches_to_records, retrieve
 
     m, index, iinfo = _open_map(map_path, threads)
-    q = _load_queries(input_path, set_name, checkpoint, m.attrs, yaw=True, version=version, scenes=scenes,
-                      samples=samples, device=device, batch_size=batch_size, threads=threads)
+    q = _load_queries(input_path, set_name, checkpoint, m.attrs, yaw=True, bev=_needs_bev(rerank), version=version,
+                      scenes=scenes, samples=samples, device=device, batch_size=batch_size, threads=threads)
     check_compatible(m.attrs, q.attrs, map_path, input_path, allow_mismatch)
     k = _clamp_k(top_k, len(m), map_path)
     qyaw = q.yaw_signatures
@@ -189,7 +204,8 @@ def evaluate_files(map_path: str, queries_path: str, radius: float = 9.0, recall
     if not (0 < radius < float("inf")):  # also refuses nan (every comparison false: all queries "no positive")
         raise CRPlaceError(f"--radius must be a positive number of metres, got {radius}")
     m, index, iinfo = _open_map(map_path, threads)
-    q = _load_queries(queries_path, set_name, checkpoint, m.attrs, yaw=report is not None, device=device, threads=threads)
+    q = _load_queries(queries_path, set_name, checkpoint, m.attrs, yaw=report is not None, bev=_needs_bev(rerank),
+                      device=device, threads=threads)
     check_compatible(m.attrs, q.attrs, map_path, queries_path, allow_mismatch)
     if not m.has_poses().all():
         raise CRPlaceError(f"{map_path}: {int((~m.has_poses()).sum())} map entries have no pose; cannot evaluate")

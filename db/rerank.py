@@ -1,4 +1,6 @@
-"""RCSHR: re-ranking by radar cross-section histograms (AutoPlace, Cai et al., ICRA 2022).
+"""Query-time re-rankers of a query's top-K candidates: RCSHR and bev-align.
+
+RCSHR: re-ranking by radar cross-section histograms (AutoPlace, Cai et al., ICRA 2022).
 
 Every descriptor file that `build-db` writes from samples holds, per row, the histogram of that
 sample's static radar points' RCS, min-max normalised to [0, 1] within the sample, in `RCS_BINS`
@@ -12,6 +14,20 @@ and the top-K are re-sorted by it (ascending, ties keep the index order); ranks 
 their order and their descriptor distances. The returned distances of the first K ranks are the
 scores. AutoPlace's code gives the formula (and EPS = 1e-5); there it applied only to its own
 network's files.
+
+bev-align (ours, not in the paper): re-ranking by the radar BEV F_R, matched with a tolerance for
+translation and for the 180-degree turn. The global descriptor of a whole-frame BEV does not
+tolerate the few metres by which a query and its database frame differ, while the radar BEV, once
+aligned, holds more place information (issue 9, findings 64 and 71). Files that `build-db
+--bev-maps` writes hold, per row, F_R average-pooled to `BEV_ALIGN_CELL` cells (dataset
+`bev_maps`, float16 [N, C, g, g], g = 32 over the paper's +-51.2 m). For a query map Q and a
+candidate map M, with s = `max_shift` cells:
+    score = max over t in {0, 180 deg}, |dx|, |dy| <= s of cos(Q_t shifted by (dx, dy), M),
+both maps cropped to the central (g - 2s) x (g - 2s) window that every shift keeps inside Q,
+so each cosine compares equal areas. The top-K are re-sorted by it (descending, ties keep the
+index order) and their distances become 1 - score; ranks beyond K are unchanged. K and s were
+chosen on the demo city's validation queries (benchmarks/tune_rerank.py): `BEV_ALIGN_K`,
+`BEV_ALIGN_SHIFT`.
 """
 from __future__ import annotations
 
@@ -21,7 +37,10 @@ from . import DBError
 
 RCS_BINS = 20
 EPS = 1e-5
-RERANKERS = ("none", "rcshr")
+RERANKERS = ("none", "rcshr", "bev-align")
+BEV_ALIGN_CELL = 3.2   # metres per cell of the stored radar BEV maps
+BEV_ALIGN_K = 5        # candidates re-sorted (chosen on val, benchmarks/tune_rerank.py)
+BEV_ALIGN_SHIFT = 2    # cells of translation tolerated (6.4 m)
 
 
 def rcs_histogram(rcs, bins: int = RCS_BINS) -> np.ndarray:
@@ -65,6 +84,55 @@ def rerank_rcshr(query_hist: np.ndarray, map_hist, dist: np.ndarray, idx: np.nda
     if qh.shape[-1] != block.shape[-1]:
         raise DBError(f"RCS histograms of {qh.shape[-1]} and {block.shape[-1]} bins cannot be compared")
     score = alpha * kl_divergence(qh[:, None, :], block[pos]) + (1.0 - alpha) * dist[:, :k]
+    score[~valid] = np.inf
+    order = np.argsort(score, axis=1, kind="stable")
+    dist[:, :k] = np.take_along_axis(score, order, 1)
+    idx[:, :k] = np.take_along_axis(idx[:, :k], order, 1)
+    return dist, idx
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    """Rows of x [n, ...] flattened and scaled to unit L2 norm (zero rows stay zero)."""
+    f = x.reshape(len(x), -1).astype(np.float32)
+    return f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
+
+
+def aligned_cosine(query_map: np.ndarray, cand_maps: np.ndarray, max_shift: int) -> np.ndarray:
+    """[K] best cosine of the query map [C, g, g] with each candidate [K, C, g, g] over query shifts
+    of up to `max_shift` cells in x and y and the 180-degree turn (see the module doc)."""
+    q = np.asarray(query_map, np.float32)
+    m = np.asarray(cand_maps, np.float32)
+    s, g = int(max_shift), q.shape[-1]
+    if q.ndim != 3 or m.ndim != 4 or m.shape[1:] != q.shape or q.shape[-2] != g:
+        raise DBError(f"BEV maps of shapes {q.shape} and {m.shape[1:]} cannot be compared")
+    if s < 0 or 2 * s >= g:
+        raise DBError(f"--rerank-shift must be in [0, {(g - 1) // 2}] for {g}x{g} BEV maps, got {s}")
+    w = g - 2 * s
+    ref = _unit(m[:, :, s:s + w, s:s + w])
+    views = [t[:, s + dy:s + dy + w, s + dx:s + dx + w] for t in (q, q[:, ::-1, ::-1])
+             for dy in range(-s, s + 1) for dx in range(-s, s + 1)]
+    return (ref @ _unit(np.stack(views)).T).max(axis=1)
+
+
+def rerank_bev(query_maps: np.ndarray, map_maps, dist: np.ndarray, idx: np.ndarray, k: int, max_shift: int):
+    """(distances, indices) [Q, n] with the first `k` ranks of each query re-sorted by bev-align.
+
+    `map_maps`: the map's `bev_maps` (array or h5py dataset; only the retrieved rows are read)."""
+    from .retrieval import gather_rows
+
+    if k < 1:
+        raise DBError(f"--rerank-k must be >= 1, got {k}")
+    k = min(k, idx.shape[1])
+    dist, idx = np.array(dist, np.float64), np.array(idx)
+    got = gather_rows(map_maps, idx[:, :k])
+    if got is None:
+        return dist, idx
+    block, pos, valid = got
+    qm = np.asarray(query_maps)
+    if qm.shape[1:] != block.shape[1:]:
+        raise DBError(f"BEV maps of shape {tuple(qm.shape[1:])} and {tuple(block.shape[1:])} cannot be compared")
+    score = np.stack([aligned_cosine(qm[i], block[pos[i]], max_shift) for i in range(len(qm))]).astype(np.float64)
+    score = 1.0 - score
     score[~valid] = np.inf
     order = np.argsort(score, axis=1, kind="stable")
     dist[:, :k] = np.take_along_axis(score, order, 1)

@@ -11,6 +11,8 @@ stays flat in N):
     conditions      uint8   [N]      bit flags: 1 rain, 2 night
     yaw_signatures  [N, ...]         optional, as the model gives them
     rcs_histograms  float32 [N, bins] optional, RCS histogram per sample for RCSHR (db/rerank.py)
+    bev_maps        float16 [N, C, g, g] optional (build-db --bev-maps), pooled radar BEV per sample
+                                     for bev-align re-ranking (db/rerank.py)
 
 Attributes: kind="descriptors", format_version, dim, metric, model, config (JSON),
 checkpoint_sha256, checkpoint, dataset, created, crplace_version, count, complete,
@@ -44,7 +46,8 @@ STR = h5py.string_dtype("utf-8")
 IDENTITY_ATTRS = ("dim", "metric", "model", "config", "checkpoint_sha256")
 # Datasets besides the descriptors whose corruption would change a result: hashed when a file is
 # completed (attribute datasets_sha256, JSON) and checked when they are read for query/eval.
-HASHED = ("poses", "timestamps", "sample_tokens", "scene_names", "conditions", "yaw_signatures", "rcs_histograms")
+HASHED = ("poses", "timestamps", "sample_tokens", "scene_names", "conditions", "yaw_signatures", "rcs_histograms",
+          "bev_maps")
 # Attributes a partial file must share with a build to be resumed by it (-> the words a restart names).
 RESUME_KEYS = {"model": "model", "config": "model config", "checkpoint_sha256": "checkpoint", "metric": "metric",
                "dataset": "dataset", "shard": "shard", "inputs": "input files"}
@@ -77,6 +80,7 @@ class DescriptorSet:
     descriptors: np.ndarray | None = None   # [N, D] float32
     yaw_signatures: np.ndarray | None = None
     rcs_histograms: np.ndarray | None = None
+    bev_maps: np.ndarray | None = None      # [N, C, g, g] float16, read only when asked (load(bev=True))
 
     def __len__(self) -> int:
         return len(self.sample_tokens)
@@ -183,7 +187,7 @@ class DescriptorWriter:
 
     def __init__(self, path, dim: int, attrs: dict | None = None, *, yaw_shape: tuple | None = None,
                  yaw_dtype="float32", chunk_rows: int | None = None, resume: bool = True, overwrite: bool = True,
-                 rcs_bins: int | None = None):
+                 rcs_bins: int | None = None, bev_shape: tuple | None = None):
         self.path = os.fspath(path)
         self.partial = partial_path(self.path)
         self.dim = int(dim)
@@ -200,6 +204,7 @@ class DescriptorWriter:
         self.restarted = None  # why an existing partial file was not resumed (a line for the log)
         self._f = None
         self.rcs_bins = rcs_bins
+        self.bev_shape = tuple(int(v) for v in bev_shape) if bev_shape is not None else None
         if resume and os.path.exists(self.partial):
             self._f = self._try_resume(attrs, yaw_shape)
         if self._f is None:
@@ -227,6 +232,9 @@ class DescriptorWriter:
         if self.rcs_bins:
             f.create_dataset("rcs_histograms", (0, self.rcs_bins), maxshape=(None, self.rcs_bins), dtype="float32",
                              chunks=(c, self.rcs_bins))
+        if self.bev_shape:  # one row per chunk: re-ranking reads a few scattered rows
+            f.create_dataset("bev_maps", (0, *self.bev_shape), maxshape=(None, *self.bev_shape), dtype="float16",
+                             chunks=(1, *self.bev_shape))
         base = {
             "kind": KIND, "format_version": FORMAT_VERSION, "dim": self.dim, "metric": "l2", "model": "",
             "config": "{}", "checkpoint_sha256": "", "checkpoint": "", "dataset": "",
@@ -262,6 +270,9 @@ class DescriptorWriter:
             rcs = f["rcs_histograms"].shape[1] if "rcs_histograms" in f else None
             if rcs != (self.rcs_bins or None):
                 differ.append("RCS histogram bins")
+            bev = tuple(f["bev_maps"].shape[1:]) if "bev_maps" in f else None
+            if bev != self.bev_shape:
+                differ.append("BEV map shape")
         except Exception:  # a damaged partial file: start over
             differ = ["unreadable"]
         if differ:
@@ -280,7 +291,7 @@ class DescriptorWriter:
 
     # -- appending
     def append(self, descriptors, sample_tokens, poses=None, timestamps=None, scene_names=None, conditions=None,
-               yaw_signatures=None, rcs_histograms=None) -> int:
+               yaw_signatures=None, rcs_histograms=None, bev_maps=None) -> int:
         """Append one batch; returns the number of rows written (tokens already present are skipped)."""
         d = np.ascontiguousarray(descriptors, dtype=np.float32)
         if d.ndim != 2 or d.shape[1] != self.dim:
@@ -321,6 +332,17 @@ class DescriptorWriter:
                 raise DBError(f"{self.path}: RCS histograms of shape {None if hist is None else hist.shape} do not match "
                               f"{(n, f['rcs_histograms'].shape[1])}")
             rows["rcs_histograms"] = hist[sel]
+        if "bev_maps" in f:
+            want = (n, *f["bev_maps"].shape[1:])
+            maps = np.asarray(bev_maps) if bev_maps is not None else None
+            if maps is None or maps.shape != want:
+                raise DBError(f"{self.path}: BEV maps of shape {None if maps is None else maps.shape} do not match {want}")
+            with np.errstate(over="ignore"):  # an overflow becomes inf, refused just below
+                maps = maps[sel].astype(np.float16)
+            if not np.isfinite(maps).all():
+                raise DBError(f"{self.path}: BEV map of sample {tokens[sel][~np.isfinite(maps).reshape(k, -1).all(1)][0]} "
+                              "holds NaN or Inf (or overflows float16)")
+            rows["bev_maps"] = maps
         for name, arr in rows.items():
             ds = f[name]
             ds.resize(m + k, axis=0)
@@ -460,7 +482,7 @@ def verify_datasets(f: h5py.File, path: str, names=HASHED) -> None:
 # Reading
 
 REQUIRED = ("descriptors", "poses", "timestamps", "sample_tokens", "scene_names", "conditions")
-OPTIONAL = ("yaw_signatures", "rcs_histograms")
+OPTIONAL = ("yaw_signatures", "rcs_histograms", "bev_maps")
 
 
 def _from_h5py(e: BaseException) -> bool:
@@ -572,8 +594,9 @@ def verify_descriptors(f: h5py.File, path: str) -> str:
     return digest
 
 
-def load(path, descriptors: bool = True, yaw: bool = True) -> DescriptorSet:
-    """Read a complete descriptor file into memory (descriptors verified: no NaN, hash matches)."""
+def load(path, descriptors: bool = True, yaw: bool = True, bev: bool = False) -> DescriptorSet:
+    """Read a complete descriptor file into memory (descriptors verified: no NaN, hash matches);
+    its BEV maps only with `bev` (they are large)."""
     path = os.fspath(path)
     with open_descriptors(path) as f, damage_guard(path):
         attrs = read_attrs(f)
@@ -593,7 +616,8 @@ def load(path, descriptors: bool = True, yaw: bool = True) -> DescriptorSet:
         ys = _read(f, "yaw_signatures", path) if yaw and "yaw_signatures" in f else None
         rows = dict(sample_tokens=tokens, poses=_read(f, "poses", path), timestamps=_read(f, "timestamps", path),
                     scene_names=_read(f, "scene_names", path), conditions=_read(f, "conditions", path),
-                    yaw_signatures=ys, rcs_histograms=_read(f, "rcs_histograms", path) if "rcs_histograms" in f else None)
+                    yaw_signatures=ys, rcs_histograms=_read(f, "rcs_histograms", path) if "rcs_histograms" in f else None,
+                    bev_maps=_read(f, "bev_maps", path) if bev and "bev_maps" in f else None)
         check_arrays(attrs, path, rows)
         return DescriptorSet(path=path, attrs=attrs, descriptors=d, **rows)
 
@@ -662,6 +686,7 @@ def describe(path, verify: bool = True) -> dict:
             "time_range_us": [t_lo, t_hi] if t_lo is not None else None,
             "yaw_signatures": list(f["yaw_signatures"].shape[1:]) if "yaw_signatures" in f else None,
             "rcs_histogram_bins": int(f["rcs_histograms"].shape[1]) if "rcs_histograms" in f else None,
+            "bev_maps": list(f["bev_maps"].shape[1:]) if "bev_maps" in f else None,
             "index": index,
         }
         for k in ("shard", "source"):
@@ -696,4 +721,5 @@ def iter_rows(path, chunk: int | None = None):
                        poses=_read(f, "poses", path, sl), timestamps=_read(f, "timestamps", path, sl),
                        scene_names=_read(f, "scene_names", path, sl), conditions=_read(f, "conditions", path, sl),
                        yaw_signatures=_read(f, "yaw_signatures", path, sl) if has_yaw else None,
-                       rcs_histograms=_read(f, "rcs_histograms", path, sl) if "rcs_histograms" in f else None)
+                       rcs_histograms=_read(f, "rcs_histograms", path, sl) if "rcs_histograms" in f else None,
+                       bev_maps=_read(f, "bev_maps", path, sl) if "bev_maps" in f else None)

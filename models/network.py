@@ -151,9 +151,11 @@ class CRPlaceNet(nn.Module):
 
     def forward(self, batch: Batch) -> dict:
         if self.front is not None:
-            return {"descriptor": self.front(batch.images), "yaw_signature": None, "depth": None, "mask": None, "bev": None}
+            return {"descriptor": self.front(batch.images), "yaw_signature": None, "depth": None, "mask": None, "bev": None,
+                    "radar_bev": None}
         if self.autoplace is not None:
-            return {"descriptor": self.autoplace(batch), "yaw_signature": None, "depth": None, "mask": None, "bev": None}
+            return {"descriptor": self.autoplace(batch), "yaw_signature": None, "depth": None, "mask": None, "bev": None,
+                    "radar_bev": None}
         cam = depth = radar = mask = image_feats = None
         if self.former is not None:
             cam = self.former(batch)
@@ -172,4 +174,6 @@ class CRPlaceNet(nn.Module):
             if self.camera_global is not None:
                 descriptor = join_descriptors(descriptor, self.camera_global(image_feats),
                                               self.config.camera_global_weight)
-        return {"descriptor": descriptor, "yaw_signature": signature, "depth": depth, "mask": mask, "bev": bev}
+        # radar_bev: F_R before BAMG / BSF (the bev-align re-ranking of db/rerank.py reads it)
+        return {"descriptor": descriptor, "yaw_signature": signature, "depth": depth, "mask": mask, "bev": bev,
+                "radar_bev": radar}

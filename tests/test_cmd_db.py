@@ -318,11 +318,11 @@ def test_build_db_resumes_and_reads_a_dataroot(encoded, tmp_path, monkeypatch):
     calls = {"n": 0}
     real = encode.encode_batch
 
-    def crashing(model, batch, device):
+    def crashing(model, batch, device, *a):
         calls["n"] += 1
         if calls["n"] == 3:
             raise KeyboardInterrupt
-        return real(model, batch, device)
+        return real(model, batch, device, *a)
 
     monkeypatch.setattr(encode, "encode_batch", crashing)
     r = run("build-db", cache, "--checkpoint", ckpt, "-o", tmp_path / "map.h5", "--batch-size", 2)
@@ -330,9 +330,9 @@ def test_build_db_resumes_and_reads_a_dataroot(encoded, tmp_path, monkeypatch):
     monkeypatch.setattr(encode, "encode_batch", real)
     counted = {"n": 0}
 
-    def counting(model, batch, device):
+    def counting(model, batch, device, *a):
         counted["n"] += batch.batch_size
-        return real(model, batch, device)
+        return real(model, batch, device, *a)
 
     monkeypatch.setattr(encode, "encode_batch", counting)
     r = run("build-db", cache, "--checkpoint", ckpt, "-o", tmp_path / "map.h5", "--batch-size", 2)

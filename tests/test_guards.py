@@ -168,11 +168,11 @@ def test_resume_only_with_the_same_checkpoint_and_cache(encoded, tmp_path, monke
     def interrupt():
         calls = {"n": 0}
 
-        def crashing(model, batch, device):
+        def crashing(model, batch, device, *a):
             calls["n"] += 1
             if calls["n"] == 3:
                 raise KeyboardInterrupt
-            return real(model, batch, device)
+            return real(model, batch, device, *a)
 
         monkeypatch.setattr(encode, "encode_batch", crashing)
         r = run("build-db", cache, "--checkpoint", ckpt, "-o", tmp_path / "map.h5", "--batch-size", 2)
