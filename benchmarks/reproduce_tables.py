@@ -55,6 +55,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from crplace_cli.demo import DemoConfig  # noqa: E402
+from db.rerank import BEV_ALIGN_K, BEV_ALIGN_SHIFT  # noqa: E402
 
 _DEMO = DemoConfig()
 VERSION = "v1.0-mini"
@@ -73,9 +74,12 @@ VARIANTS = {
     "autoplace": ("autoplace", {}),
     "autoplace-rcshr": ("autoplace", {}),
     "vdisco": ("vdisco", {}),
+    "crplace-bevalign": ("crplace", {}),
 }
-RERANK = {"autoplace-rcshr": ("rcshr", 20, 0.5)}  # query-time re-ranking of a row (crplace eval --rerank)
-SAME_RUN = {"autoplace-rcshr": "autoplace"}  # rows that only re-rank another row's trained model
+# query-time re-ranking of a row (crplace eval --rerank): AutoPlace's RCSHR, and ours (db/rerank.py,
+# not in the paper: crplace's top-5 re-sorted by their radar BEV maps, K and shift chosen on val)
+RERANK = {"autoplace-rcshr": ("rcshr", 20, 0.5), "crplace-bevalign": ("bev-align", BEV_ALIGN_K, BEV_ALIGN_SHIFT)}
+SAME_RUN = {"autoplace-rcshr": "autoplace", "crplace-bevalign": "crplace"}  # rows that only re-rank another row's model
 CAMERA_ONLY = ("bevfusion-c", "netvlad-front", "vdisco")
 RADAR_ONLY = ("bevfusion-r", "autoplace")
 FUSION = ("bevfusion-cr", "crplace")
@@ -110,6 +114,7 @@ TABLE1_ROWS = [
     ("BEVFusion", "R", "bevfusion-r", ""),
     ("BEVFusion", "C+R", "bevfusion-cr", ""),
     ("CRPlace", "C+R", "crplace", ""),
+    ("CRPlace + bev-align re-ranking (ours, not in the paper)", "C+R", "crplace-bevalign", ""),
 ]
 TABLE2_ROWS = [("(a)", False, False, "bevfusion-cr"), ("(b)", True, False, "bamg-convfuser"),
                ("(c)", False, True, "crplace-no-bamg"), ("(d)", True, True, "crplace")]
@@ -379,8 +384,9 @@ def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, dev
     for p in (map_h5, q_h5):
         if p.exists():
             p.unlink()  # made with an older checkpoint
-    encode_cache(str(cache), str(map_h5), str(ckpt), "database", device=device, threads=threads)
-    encode_cache(str(cache), str(q_h5), str(ckpt), "test", device=device, threads=threads)
+    bev = RERANK.get(name, ("none",))[0] == "bev-align"  # the radar BEV maps bev-align re-ranks by
+    encode_cache(str(cache), str(map_h5), str(ckpt), "database", device=device, threads=threads, bev_maps=bev)
+    encode_cache(str(cache), str(q_h5), str(ckpt), "test", device=device, threads=threads, bev_maps=bev)
     t_enc = time.time() - t0
     t0 = time.time()
     ev = evaluate_files(str(map_h5), str(q_h5), by_condition=True, pr_csv=str(run / "pr.csv"), threads=threads,
@@ -459,6 +465,25 @@ def _greater(results, counts, hi: str, lo: str, subset: str = "all"):
     return a > b, f"{hi} {_pct(a)} vs {lo} {_pct(b)} ({d:+.1f} points{'' if abs(d) >= z else f', inside the noise of ±{z:.1f}'})"
 
 
+def _goal1(results: dict, baselines: dict | None, name: str) -> list:
+    """Goal 1's parts for row `name`: R@1 >= the best non-learned baseline + 10 points on all /
+    clear / rain queries, and >= 30 on night."""
+    parts = []
+    for subset in ("all", "clear", "rain"):
+        c = r1(results, name, subset)
+        bl = {w: baseline_r1(baselines, w, subset) for w in BASELINES}
+        bl = {w: v for w, v in bl.items() if v is not None}
+        if c is None or not bl:
+            parts.append((None, f"{subset}: needs {name} and the baselines"))
+            continue
+        w = max(bl, key=bl.get)
+        margin = 100 * (c - bl[w])
+        parts.append((margin >= 10, f"{subset}: {name} {_pct(c)} vs {w} baseline {_pct(bl[w])} = {margin:+.1f} points"))
+    night = r1(results, name, "night")
+    parts.append((None if night is None else night >= 0.30, f"night: {name} {_pct(night)} (goal >= 30)"))
+    return parts
+
+
 def check_goals(results: dict, baselines: dict | None, counts: dict) -> list[dict]:
     """The goals of issue "Descriptors that learn places", each {"goal", "met" (True / False /
     None: not evaluable), "detail"}. Reported, never asserted."""
@@ -469,21 +494,13 @@ def check_goals(results: dict, baselines: dict | None, counts: dict) -> list[dic
         met = None if any(m is None for m in oks) or not oks else all(oks)
         goals.append({"goal": goal, "met": met, "detail": "; ".join(t for _, t in parts)})
 
-    # 1. crplace >= best non-learned baseline + 10 points on all / clear / rain; night >= 30
-    parts = []
-    for subset in ("all", "clear", "rain"):
-        c = r1(results, "crplace", subset)
-        bl = {w: baseline_r1(baselines, w, subset) for w in BASELINES}
-        bl = {w: v for w, v in bl.items() if v is not None}
-        if c is None or not bl:
-            parts.append((None, f"{subset}: needs crplace and the baselines"))
-            continue
-        w = max(bl, key=bl.get)
-        margin = 100 * (c - bl[w])
-        parts.append((margin >= 10, f"{subset}: crplace {_pct(c)} vs {w} baseline {_pct(bl[w])} = {margin:+.1f} points"))
-    night = r1(results, "crplace", "night")
-    parts.append((None if night is None else night >= 0.30, f"night: crplace {_pct(night)} (goal >= 30)"))
-    add("1. crplace R@1 >= best non-learned baseline + 10 points on all, clear and rain queries, and >= 30 on night", parts)
+    # 1. crplace >= best non-learned baseline + 10 points on all / clear / rain; night >= 30;
+    # the same for the re-ranked row on a line of its own (it is not the paper's method)
+    add("1. crplace R@1 >= best non-learned baseline + 10 points on all, clear and rain queries, and >= 30 on night",
+        _goal1(results, baselines, "crplace"))
+    if "crplace-bevalign" in results:
+        add("1r. the same for crplace-bevalign (crplace re-ranked by bev-align; not the paper's method)",
+            _goal1(results, baselines, "crplace-bevalign"))
 
     # 2. the paper's orderings
     singles = [n for n in CAMERA_ONLY + RADAR_ONLY if r1(results, n) is not None]
@@ -539,9 +556,9 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
 def _sota_table(results, baselines, paper, subset) -> str:
     rows = []
     for method, mod, ours, note in TABLE1_ROWS:
-        p = paper[f"{method}/{mod}"]
+        p = paper.get(f"{method}/{mod}")
         m = _metrics(results.get(ours) if ours else None, subset) if ours else ("–", "–", "–")
-        rows.append([f"{method} ({mod})", f"{p[0]}/{p[1]}/{p[2]}", f"{p[3]:.2f}", f"{p[4]:.2f}",
+        rows.append([f"{method} ({mod})", *((f"{p[0]}/{p[1]}/{p[2]}", f"{p[3]:.2f}", f"{p[4]:.2f}") if p else ("", "", "")),
                      f"`{ours}`" if ours else note, *m])
     for w, label in BASELINES.items():
         rows.append([f"— ({'R' if w == 'radar' else 'C'})", "", "", "", label,

@@ -37,12 +37,54 @@ def test_goals_by_hand():
     goals = {g["goal"][:3]: g for g in rt.check_goals(results, baselines, COUNTS)}
     assert goals["1. "]["met"] is False and goals["2d."]["met"] is False
     goals = {g["goal"][:3]: g for g in rt.check_goals({}, None, COUNTS)}
-    assert all(g["met"] is None for g in goals.values())
+    assert all(g["met"] is None for g in goals.values()) and "1r." not in goals
+    # the re-ranked row gets goal 1 on a line of its own, from its own numbers
+    results["crplace-bevalign"] = _res(0.72, 0.85, 0.60, 0.40)
+    goals = {g["goal"][:3]: g for g in rt.check_goals(results, baselines, COUNTS)}
+    assert goals["1. "]["met"] is False and goals["1r."]["met"] is True
+    assert "crplace-bevalign 85.0 vs camera baseline 65.0 = +20.0 points" in goals["1r."]["detail"]
 
 
 def test_noise_is_two_standard_errors():
     assert abs(rt._noise(0.5, 0.5, 100) - 200 * (0.5 / 100) ** 0.5) < 1e-12
     assert rt._augment_text({}) == "none" and rt._augment_text({"yaw": True, "photometric": 0.5}) == "`yaw,photometric=0.5`"
+
+
+def _city(tmp_path):
+    """A 4-scene city (one rain, one night) and its cache at 64x160."""
+    from conftest_split import SceneSpec, make_dataset
+    from crplace_cli.preprocess import PreprocessConfig, preprocess
+
+    scenes = (SceneSpec("scene-0101", "boston-seaport", 0.0, speed=6.0, n_samples=12),
+              SceneSpec("scene-0102", "boston-seaport", 5.0, y=0.5, speed=6.0, n_samples=12),
+              SceneSpec("scene-0103", "boston-seaport", 120.0, y=1.0, speed=6.0, n_samples=12, description="Rain"),
+              SceneSpec("scene-0104", "boston-seaport", 130.0, y=-1.0, speed=6.0, n_samples=12, description="Night"))
+    city, cache = tmp_path / "city", tmp_path / "cache"
+    make_dataset(city, scenes=scenes, lidar_points=200)
+    preprocess(city, ["v1.0-mini"], cache, PreprocessConfig(sweeps=2, image_size=(64, 160)))
+    return city, cache
+
+
+def test_the_bev_align_row_re_ranks_crplace_with_stored_maps(tmp_path):
+    """crplace-bevalign reuses crplace's run, encodes with the radar BEV maps, and re-ranks."""
+    import json
+
+    from db.store import describe
+
+    city, cache = _city(tmp_path)
+    work = tmp_path / "work"
+    rc = rt.main(["--workdir", str(work), "--city", str(city), "--cache", str(cache), "--preset", "tiny", "--epochs", "1",
+                  "--batch-size", "2", "--max-queries", "4", "--variants", "crplace,crplace-bevalign", "--threads", "1",
+                  "--no-baselines", "--extra-cities", "0", "--out", str(tmp_path / "r.md"), "--curves", str(tmp_path / "c.png")])
+    assert rc == 0
+    tables = work / "tables"
+    assert not (tables / "crplace-bevalign" / "metrics.csv").exists()          # no training of its own
+    assert describe(tables / "crplace-bevalign" / "map.h5")["bev_maps"] == [8, 16, 16]
+    assert describe(tables / "crplace" / "map.h5")["bev_maps"] is None
+    res = json.loads((tables / "crplace-bevalign" / "result.json").read_text())
+    assert res["checkpoint_sha256"] == json.loads((tables / "crplace" / "result.json").read_text())["checkpoint_sha256"]
+    text = (tmp_path / "r.md").read_text()
+    assert "| CRPlace + bev-align re-ranking (ours, not in the paper) (C+R) |  |  |  | `crplace-bevalign` |" in text
 
 
 def test_jobs_train_side_by_side_and_the_tables_reuse_them(tmp_path, capsys):
@@ -51,16 +93,8 @@ def test_jobs_train_side_by_side_and_the_tables_reuse_them(tmp_path, capsys):
     without training or encoding anything itself."""
     import csv
 
-    from conftest_split import SceneSpec, make_dataset
-    from crplace_cli.preprocess import PreprocessConfig, preprocess
-
-    scenes = (SceneSpec("scene-0101", "boston-seaport", 0.0, speed=6.0, n_samples=12),
-              SceneSpec("scene-0102", "boston-seaport", 5.0, y=0.5, speed=6.0, n_samples=12),
-              SceneSpec("scene-0103", "boston-seaport", 120.0, y=1.0, speed=6.0, n_samples=12, description="Rain"),
-              SceneSpec("scene-0104", "boston-seaport", 130.0, y=-1.0, speed=6.0, n_samples=12, description="Night"))
-    city, cache, work = tmp_path / "city", tmp_path / "cache", tmp_path / "work"
-    make_dataset(city, scenes=scenes, lidar_points=200)
-    preprocess(city, ["v1.0-mini"], cache, PreprocessConfig(sweeps=2, image_size=(64, 160)))
+    city, cache = _city(tmp_path)
+    work = tmp_path / "work"
     rows = ["bevfusion-r", "autoplace", "autoplace-rcshr"]
     rc = rt.main(["--workdir", str(work), "--city", str(city), "--cache", str(cache), "--preset", "tiny", "--epochs", "1",
                   "--batch-size", "2", "--max-queries", "4", "--variants", ",".join(rows), "--jobs", "2", "--threads", "1",
