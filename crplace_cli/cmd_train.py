@@ -164,8 +164,9 @@ Then go on with the files it leaves:
 """
 
 
-def print_baseline_comparison(ev: dict, baseline: dict, model: str) -> None:
-    """R@1 of the trained model beside the non-learned camera baseline, per condition."""
+def print_baseline_comparison(ev: dict, baseline: dict, model: str, reranked: dict | None = None) -> None:
+    """R@1 of the trained model (and of it re-ranked by bev-align, when given) beside the
+    non-learned camera baseline, per condition."""
     from rich.console import Console
     from rich.table import Table
 
@@ -182,6 +183,9 @@ def print_baseline_comparison(ev: dict, baseline: dict, model: str) -> None:
 
     mine = [ev["recall"]["1"]] + [ev["conditions"][c]["recall"]["1"] for c in conds[1:]]
     t.add_row(f"{model} (trained)", *[pct(v) for v in mine])
+    if reranked is not None:
+        t.add_row(f"{model} + bev-align re-ranking (not the paper)",
+                  *[pct(reranked["recall"]["1"] if c == "all" else reranked["conditions"][c]["recall"]["1"]) for c in conds])
     for name, r in baseline.items():
         t.add_row(BASELINES[name], *[pct(r.get(c)) for c in conds])
     Console().print(t)
@@ -192,7 +196,9 @@ def register_demo(group) -> None:
              "Generates the `demo` city (crplace synth), preprocesses it, trains the small CRPlace model "
              "(a CPU budget: in-batch mining, database anchors, lr 0.01, no depth loss, photometric / camera-dropout / radar augmentation, the image backbone frozen at its random initialisation (a step in ~0.6x the time, val recall level), no validation (best.pt is the last epoch); bf16 on CPUs with native bf16 as in `crplace train`; `crplace train` defaults to the paper recipe), builds the map database from the database set, encodes the "
              "test queries, prints a few query results, the evaluation table with clear, rain and night rows and the "
-             "trained model's R@1 beside a non-learned camera baseline on the same queries. "
+             "trained model's R@1 beside a non-learned camera baseline on the same queries; for a model that reads radar also "
+             "the R@1 after the bev-align re-ranking (`crplace eval --rerank bev-align`, ours, not the paper's: the top-5 "
+             "re-sorted by their radar BEV maps, DIR/eval-bev-align.json). "
              "Leaves DIR/map.h5, DIR/queries.h5, DIR/run/best.pt (and run/curves.png), DIR/eval.json (the `crplace eval --json` "
              "output), DIR/pr.png and the HTML report DIR/report/. A rerun reuses every finished step.", epilog=DEMO_EPILOG)
     @click.option("--workdir", default="demo-work", show_default=True, type=click.Path(file_okay=False), help="Where everything goes.")
@@ -214,10 +220,11 @@ def register_demo(group) -> None:
             return
         print_query_table(res["queries"])
         print_eval_table(res["eval"], [1, 5, 10], res["model"], 9.0)
-        print_baseline_comparison(res["eval"], res["baseline"], res["model"])
+        print_baseline_comparison(res["eval"], res["baseline"], res["model"], res.get("eval_rerank"))
         p = res["paths"]
         click.echo(f"PR curve: {p['pr_png']}")
-        click.echo("files: " + ", ".join(p[k] for k in ("map", "queries", "checkpoint", "eval", "pr_csv", "query_results")))
+        files = ("map", "queries", "checkpoint", "eval") + (("eval_rerank",) if res.get("eval_rerank") else ()) + ("pr_csv", "query_results")
+        click.echo("files: " + ", ".join(p[k] for k in files))
         click.echo("timings [s]: " + ", ".join(f"{k} {v}" for k, v in res["seconds"].items()))
         click.echo("peak memory [MB, this process / largest worker] after each step: "
                    + ", ".join(f"{k} {v['process']}/{v['children']}" for k, v in res["peak_rss_mb"].items()))

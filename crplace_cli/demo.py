@@ -4,6 +4,9 @@ synth -> preprocess -> train (small CRPlace) -> build-db (database set) -> encod
 -> a few queries -> eval with rain/night rows and the PR curve -> the non-learned camera baseline
 (thumbnail nearest neighbour, crplace_cli/baselines.py) on the same queries, for comparison. Each step is skipped when its
 output is already complete, so a rerun (or a run after an interruption) reuses finished work.
+For a model that reads radar, both files also hold the radar BEV maps (build-db --bev-maps), and the
+test queries are scored a second time with `--rerank bev-align` (db/rerank.py: ours, not the
+paper's), the result in DIR/eval-bev-align.json.
 """
 from __future__ import annotations
 
@@ -72,7 +75,8 @@ def paths(workdir) -> dict:
     w = Path(workdir)
     return {"city": w / "city", "cache": w / "cache", "run": w / "run", "checkpoint": w / "run" / "best.pt",
             "map": w / "map.h5", "queries": w / "queries.h5", "eval": w / "eval.json", "pr_png": w / "pr.png",
-            "pr_csv": w / "pr.csv", "query_results": w / "query_results.jsonl", "baseline": w / "baseline.json"}
+            "pr_csv": w / "pr.csv", "query_results": w / "query_results.jsonl", "baseline": w / "baseline.json",
+            "eval_rerank": w / "eval-bev-align.json"}
 
 
 def _cache_done(cache: Path, image_size, image_fit: str, workdir) -> bool:
@@ -142,10 +146,13 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
     tcfg = train_config(cfg)
     step("train", lambda: _train_finished(p["run"], cfg.epochs),
          lambda: train(p["cache"], p["run"], tcfg, resume=(p["run"] / "last.pt").exists(), progress=progress, log=log))
-    step("build-db", lambda: p["map"].exists(),
-         lambda: encode_cache(str(p["cache"]), str(p["map"]), str(p["checkpoint"]), "database", device=cfg.device))
-    step("encode queries", lambda: p["queries"].exists(),
-         lambda: encode_cache(str(p["cache"]), str(p["queries"]), str(p["checkpoint"]), "test", device=cfg.device))
+    bev = reads_radar(cfg.model)  # store the radar BEV maps for the bev-align re-ranking
+    step("build-db", lambda: _encoded(p["map"], bev),
+         lambda: encode_cache(str(p["cache"]), str(p["map"]), str(p["checkpoint"]), "database", device=cfg.device,
+                              bev_maps=bev))
+    step("encode queries", lambda: _encoded(p["queries"], bev),
+         lambda: encode_cache(str(p["cache"]), str(p["queries"]), str(p["checkpoint"]), "test", device=cfg.device,
+                              bev_maps=bev))
     t0 = time.time()
     recs = query_files(str(p["map"]), str(p["queries"]), top_k=5)
     with open(p["query_results"], "w") as f:
@@ -154,13 +161,38 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
     res = evaluate_files(str(p["map"]), str(p["queries"]), by_condition=True, pr_png=str(p["pr_png"]), pr_csv=str(p["pr_csv"]))
     model_name = res.pop("model")  # eval.json is exactly `crplace eval --json`
     _write_json(p["eval"], res)
+    reranked = None
+    if bev:
+        from db.rerank import BEV_ALIGN_K, BEV_ALIGN_SHIFT
+
+        reranked = evaluate_files(str(p["map"]), str(p["queries"]), by_condition=True,
+                                  rerank=("bev-align", BEV_ALIGN_K, BEV_ALIGN_SHIFT))
+        reranked.pop("model")
+        _write_json(p["eval_rerank"], reranked)
     times["query+eval"] = round(time.time() - t0, 1)
     peak_mb["query+eval"] = peak_rss_mb()
     step("baseline", lambda: p["baseline"].exists(), lambda: _write_json(p["baseline"], score_cache(p["city"], version, p["cache"], "test", ("camera",))))
     baseline = json.loads(p["baseline"].read_text())
     evaluate_files(str(p["map"]), str(p["queries"]), report=str(Path(cfg.workdir) / "report"), images=str(p["cache"]))
-    return {"paths": {k: str(v) for k, v in p.items()}, "model": model_name, "eval": res, "baseline": baseline,
+    return {"paths": {k: str(v) for k, v in p.items()}, "model": model_name, "eval": res, "eval_rerank": reranked,
+            "baseline": baseline,
             "queries": recs[: cfg.show_queries], "seconds": times, "peak_rss_mb": peak_mb}
+
+
+def reads_radar(model: str) -> bool:
+    """True for the variants with a radar BEV stream (the ones bev-align can re-rank)."""
+    from models.network import USES_RADAR
+
+    return model in USES_RADAR
+
+
+def _encoded(path: Path, bev: bool) -> bool:
+    """A finished descriptor file, with BEV maps when `bev` (a demo of an older crplace has none)."""
+    if not path.exists():
+        return False
+    from db.store import describe
+
+    return not bev or bool(describe(path, verify=False).get("bev_maps"))
 
 
 def frozen_backbone_overrides(model: str, frozen: bool) -> dict:

@@ -44,6 +44,17 @@ def test_demo_runs_every_step_then_reuses_them(tmp_path):
     assert set(res["peak_rss_mb"]) == set(res["seconds"]) and peaks == sorted(peaks)
     assert 100 < peaks[0] and peaks[-1] <= resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 + 1
 
+    # crplace reads radar: both files hold the BEV maps and the test queries are also scored after
+    # the bev-align re-ranking, which re-sorts the brute-force top-5 by db/rerank.py's score
+    from db.rerank import BEV_ALIGN_K, BEV_ALIGN_SHIFT, rerank_bev
+
+    mb, qb = load(p["map"], bev=True), load(p["queries"], bev=True)
+    k = min(BEV_ALIGN_K, len(mb))
+    _, idx = rerank_bev(qb.bev_maps, mb.bev_maps, np.take_along_axis(dd, ranked[:, :k], 1), ranked[:, :k], k, BEV_ALIGN_SHIFT)
+    r1 = (np.linalg.norm(q.xy - m.xy[idx[:, 0]], axis=1) <= 9).mean()
+    assert json.loads(open(p["eval_rerank"]).read()) == res["eval_rerank"]
+    assert abs(res["eval_rerank"]["recall"]["1"] - r1) < 1e-9 and set(res["eval_rerank"]["conditions"]) == {"rain", "night", "clear"}
+
     n_map = len(load(p["map"], descriptors=False, yaw=False))
     assert res["queries"] and all(len(q["matches"]) == min(5, n_map) for q in res["queries"])
 
@@ -51,7 +62,7 @@ def test_demo_runs_every_step_then_reuses_them(tmp_path):
     again = run_demo(cfg, log=logs.append)
     reused = [l for l in logs if "up to date" in l]
     assert len(reused) == 6, logs                 # synth, preprocess, train, build-db, queries, baseline
-    assert again["eval"] == res["eval"]
+    assert again["eval"] == res["eval"] and again["eval_rerank"] == res["eval_rerank"]
 
     # a demo whose model reads other images refuses the cache it left, naming the way out
     import pytest
@@ -71,6 +82,11 @@ def test_baseline_comparison_table_shows_both_rows(capsys):
     out = capsys.readouterr().out
     assert "crplace (trained)" in out and "thumbnail" in out
     assert "50.0" in out and "75.0" in out and "25.0" in out and "40.0" in out and "12.5" in out
+    assert "bev-align" not in out
+    rr = {"recall": {"1": 0.625}, "conditions": {"clear": {"recall": {"1": 0.875}}, "rain": {"recall": {"1": 0.375}}}}
+    print_baseline_comparison(ev, {"camera": {"all": 0.4, "clear": 0.6, "rain": 0.125, "night": None}}, "crplace", rr)
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if "bev-align" in ln)
+    assert "62.5" in line and "87.5" in line and "37.5" in line
 
 
 def test_demo_does_not_validate_unless_asked():
