@@ -692,7 +692,7 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
              f"{ctx['load'][0]:.1f} / {ctx['load'][1]:.1f} on {os.cpu_count()} cores — times depend on what else ran.\n")
 
     L.append("## Reading notes (facts from this run)\n")
-    trained = [n for n in VARIANTS if n in results]
+    trained = [n for n in VARIANTS if n in results and n not in SAME_RUN]
     still = [n for n in trained if int(best_row(results[n]["history"])["epoch"]) == len(results[n]["history"])]
     L.append(f"- Training data: {counts['train']['n']} training queries against {counts['database']['n']} database "
              f"samples, {counts['train']['rain']} of the training queries rain and {counts['train']['night']} night "
@@ -828,7 +828,9 @@ def main(argv=None) -> int:
         from crplace_cli.viz import plot_learning_curves
 
         # each curve starts at the untrained network's validation (epoch 0), where recorded
-        plot_learning_curves({n: ([r["untrained"]] if r.get("untrained") else []) + r["history"] for n, r in results.items()}, curves_png)
+        # a row that re-ranks another row's run has that run's curve: drawn once
+        plot_learning_curves({n: ([r["untrained"]] if r.get("untrained") else []) + r["history"]
+                              for n, r in results.items() if n not in SAME_RUN}, curves_png)
     ctx = {"budget": budget, "counts": counts, "smoke": " ".join(smoke), "missing": missing,
            "command": ".venv/bin/python benchmarks/reproduce_tables.py " + shlex.join(sys.argv[1:] if argv is None else argv),
            "commit": commit, "when": time.strftime("%Y-%m-%d %H:%M %Z"),

@@ -65,11 +65,16 @@ def _city(tmp_path):
     return city, cache
 
 
-def test_the_bev_align_row_re_ranks_crplace_with_stored_maps(tmp_path):
-    """crplace-bevalign reuses crplace's run, encodes with the radar BEV maps, and re-ranks."""
+def test_the_bev_align_row_re_ranks_crplace_with_stored_maps(tmp_path, monkeypatch):
+    """crplace-bevalign reuses crplace's run, encodes with the radar BEV maps, and re-ranks; its
+    learning curve (crplace's) is drawn once."""
     import json
 
+    import crplace_cli.viz as viz
     from db.store import describe
+
+    drawn = []
+    monkeypatch.setattr(viz, "plot_learning_curves", lambda runs, path: drawn.extend(runs))
 
     city, cache = _city(tmp_path)
     work = tmp_path / "work"
@@ -85,6 +90,7 @@ def test_the_bev_align_row_re_ranks_crplace_with_stored_maps(tmp_path):
     assert res["checkpoint_sha256"] == json.loads((tables / "crplace" / "result.json").read_text())["checkpoint_sha256"]
     text = (tmp_path / "r.md").read_text()
     assert "| CRPlace + bev-align re-ranking (ours, not in the paper) (C+R) |  |  |  | `crplace-bevalign` |" in text
+    assert drawn == ["crplace"]
 
 
 def test_jobs_train_side_by_side_and_the_tables_reuse_them(tmp_path, capsys):
