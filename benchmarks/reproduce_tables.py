@@ -363,9 +363,23 @@ def subset_metrics(map_h5: str, queries_h5: str, radius: float = 9.0, ns=(1, 5, 
     return {"all": res_all, "clear": res_clear, "dim": int(m.descriptors.shape[1])}
 
 
+RESULT_FORMAT = 2  # result.json files of another format are evaluated again (2: re-ranked rows' clear subset and curve)
+
+
+def read_pr_csv(path: Path) -> dict:
+    """The curve dict (threshold, precision, recall, f1 lists) of a PR CSV from `crplace eval --pr-csv`."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {k: [float(r[k]) for r in rows] for k in ("threshold", "precision", "recall", "f1")}
+
+
 def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, device: str, out: Path | None = None) -> dict:
     """Encode the database and test queries with `run/best.pt` and score them into `out` (default
-    `run`; a row that re-ranks another row's model has its own); cached in `out/result.json`."""
+    `run`; a row that re-ranks another row's model has its own); cached in `out/result.json`.
+
+    A plain row's clear subset and PR curve come from `subset_metrics` (brute force; its R@1 checks
+    `crplace eval`'s); a re-ranked row's from `crplace eval --rerank` itself, which alone sees the
+    re-ranking."""
     from crplace_cli.encode import encode_cache, file_sha256
     from crplace_cli.evaluate import evaluate_files
 
@@ -376,7 +390,7 @@ def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, dev
     result_path = run / "result.json"
     if result_path.exists():
         res = json.loads(result_path.read_text())
-        if res.get("checkpoint_sha256") == sha:
+        if res.get("checkpoint_sha256") == sha and res.get("format") == RESULT_FORMAT:
             log(f"[{name}] evaluation up to date, reusing {result_path}")
             return res
     map_h5, q_h5 = run / "map.h5", run / "queries.h5"
@@ -394,10 +408,13 @@ def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, dev
     sub = subset_metrics(str(map_h5), str(q_h5))
     t_eval = time.time() - t0
     curve = sub["all"].pop("curve")
-    if abs(sub["all"]["recall"]["1"] - ev["recall"]["1"]) > 1e-9:
+    clear = sub["clear"]
+    if name in RERANK:  # the brute-force metrics are the plain descriptor's
+        curve, clear = read_pr_csv(run / "pr.csv"), ev["conditions"].get("clear")
+    elif abs(sub["all"]["recall"]["1"] - ev["recall"]["1"]) > 1e-9:
         log(f"[{name}] warning: brute-force R@1 {sub['all']['recall']['1']:.4f} != evaluate_files R@1 {ev['recall']['1']:.4f}")
     res = {"variant": name, "model": VARIANTS[name][0], "overrides": VARIANTS[name][1], "checkpoint_sha256": sha,
-           "dim": sub["dim"], "eval": ev, "clear": sub["clear"], "all_bruteforce": sub["all"], "curve": curve,
+           "format": RESULT_FORMAT, "dim": sub["dim"], "eval": ev, "clear": clear, "all_bruteforce": sub["all"], "curve": curve,
            "seconds": {"encode": round(t_enc, 1), "eval": round(t_eval, 1)}}
     tmp = result_path.with_suffix(".json.partial")
     tmp.write_text(json.dumps(res, indent=1))

@@ -88,6 +88,23 @@ def test_the_bev_align_row_re_ranks_crplace_with_stored_maps(tmp_path, monkeypat
     assert describe(tables / "crplace" / "map.h5")["bev_maps"] is None
     res = json.loads((tables / "crplace-bevalign" / "result.json").read_text())
     assert res["checkpoint_sha256"] == json.loads((tables / "crplace" / "result.json").read_text())["checkpoint_sha256"]
+    # its all / clear R@1 are the re-ranked ones: the brute-force top-5 re-sorted by rerank_bev
+    import numpy as np
+
+    from db.rerank import BEV_ALIGN_K, BEV_ALIGN_SHIFT, rerank_bev
+    from db.store import load
+
+    m, q = load(tables / "crplace-bevalign" / "map.h5", bev=True), load(tables / "crplace-bevalign" / "queries.h5", bev=True)
+    d = np.linalg.norm(q.descriptors[:, None].astype(np.float64) - m.descriptors[None], axis=-1)
+    top = np.argsort(d, axis=1, kind="stable")[:, :BEV_ALIGN_K]
+    _, idx = rerank_bev(q.bev_maps, m.bev_maps, np.take_along_axis(d, top, 1), top, BEV_ALIGN_K, BEV_ALIGN_SHIFT)
+    hit = np.linalg.norm(q.xy - m.xy[idx[:, 0]], axis=1) <= 9
+    assert res["eval"]["recall"]["1"] == pytest.approx(hit.mean())
+    rain, clear = (q.conditions & 1) > 0, q.conditions == 0
+    assert rain.any() and res["eval"]["conditions"]["rain"]["recall"]["1"] == pytest.approx(hit[rain].mean())
+    assert res["clear"] == res["eval"]["conditions"]["clear"]     # the re-ranked subset, not the brute-force one
+    assert res["clear"]["recall"]["1"] == (pytest.approx(hit[clear].mean()) if clear.any() else None)
+    assert len(res["curve"]["threshold"]) > 0
     text = (tmp_path / "r.md").read_text()
     assert "| CRPlace + bev-align re-ranking (ours, not in the paper) (C+R) |  |  |  | `crplace-bevalign` |" in text
     assert drawn == ["crplace"]
