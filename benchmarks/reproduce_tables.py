@@ -77,7 +77,7 @@ VARIANTS = {
     "crplace-bevalign": ("crplace", {}),
 }
 # query-time re-ranking of a row (crplace eval --rerank): AutoPlace's RCSHR, and ours (db/rerank.py,
-# not in the paper: crplace's top-5 re-sorted by their radar BEV maps, K and shift chosen on val)
+# not in the paper: crplace's top-K re-sorted by their radar BEV maps, K and shift chosen on val)
 RERANK = {"autoplace-rcshr": ("rcshr", 20, 0.5), "crplace-bevalign": ("bev-align", BEV_ALIGN_K, BEV_ALIGN_SHIFT)}
 SAME_RUN = {"autoplace-rcshr": "autoplace", "crplace-bevalign": "crplace"}  # rows that only re-rank another row's model
 CAMERA_ONLY = ("bevfusion-c", "netvlad-front", "vdisco")

@@ -1,15 +1,18 @@
 """Choose bev-align's K and shift on the validation queries (never the test set).
 
-    python benchmarks/tune_rerank.py RUN/best.pt CACHE [--workdir DIR] [--k 5,10,20] [--shift 0,1,2,3]
-                                     [--set val] [--threads N] [--json]
+    python benchmarks/tune_rerank.py RUN/best.pt CACHE [RUN2/best.pt CACHE2 ...] [--workdir DIR]
+                                     [--k 5,10,20] [--shift 0,1,2,3] [--set val] [--threads N] [--json]
 
-Encodes CACHE's database and --set samples with the checkpoint and their radar BEV maps
-(`build-db --bev-maps`; into --workdir, reused there when made from the same checkpoint, else a
-temporary folder), then scores the --set queries (`crplace eval`'s code) without re-ranking and
-with `--rerank bev-align` at every K x shift, and prints R@1 / R@5 of each beside the plain
-descriptor's. The pick is the best R@1, ties to the smaller K, then the smaller shift. db/rerank.py's
-BEV_ALIGN_K / BEV_ALIGN_SHIFT are this script's pick for the whole-frame tables' crplace on the demo
-city (issue 9, finding 71); on 71 val queries one query is 1.4 points, so close settings are level.
+For each checkpoint / cache pair: encodes the cache's database and --set samples with the
+checkpoint and their radar BEV maps (`build-db --bev-maps`; into --workdir/N, reused there when
+made from the same checkpoint, else a temporary folder), then scores the --set queries (`crplace
+eval`'s code) without re-ranking and with `--rerank bev-align` at every K x shift. It prints each
+run's R@1 and their mean; the pick is the best mean R@1, ties to the smaller K, then the smaller
+shift, so one setting serves every run (no per-run tuning). On 71 val queries one query is 1.4
+points: a single run's best setting is noise-prone (issue 9, findings 71 and 79), the reason for
+several runs. db/rerank.py's BEV_ALIGN_K / BEV_ALIGN_SHIFT are its pick over four runs: the
+tables' budget of crplace at training seeds 0, 1, 2 on the demo city and at seed 1 on the seed-1
+city (README, "Results on the synthetic city").
 """
 from __future__ import annotations
 
@@ -55,17 +58,18 @@ def sweep(map_h5: str, q_h5: str, ks: list[int], shifts: list[int]) -> dict:
     return out
 
 
-def pick(results: dict) -> tuple[int, int]:
-    """The (K, shift) of the best R@1; ties to the smaller K, then the smaller shift."""
-    keys = [k for k in results if k != "none"]
-    return min(keys, key=lambda ks: (-results[ks]["1"], ks[0], ks[1]))
+def pick(results: list[dict]) -> tuple[int, int]:
+    """The (K, shift) of the best mean R@1 over the runs' sweeps; ties to the smaller K, then the
+    smaller shift."""
+    keys = [k for k in results[0] if k != "none"]
+    return min(keys, key=lambda ks: (-sum(r[ks]["1"] for r in results) / len(results), ks[0], ks[1]))
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("checkpoint")
-    ap.add_argument("cache")
-    ap.add_argument("--workdir", default=None, help="Keep the encoded files here (reused when from the same checkpoint).")
+    ap.add_argument("runs", nargs="+", metavar="CHECKPOINT CACHE", help="One or more checkpoint / cache pairs.")
+    ap.add_argument("--workdir", default=None, help="Keep the encoded files here, one folder per pair (reused when "
+                                                     "from the same checkpoint).")
     ap.add_argument("--set", dest="set_name", default="val", help="Query set to tune on (default val; never test).")
     ap.add_argument("--k", default="5,10,20")
     ap.add_argument("--shift", default="0,1,2,3")
@@ -74,27 +78,41 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.set_name == "test":
         ap.error("tune on the validation set; the test set never steers a choice")
+    if len(a.runs) % 2:
+        ap.error("give CHECKPOINT CACHE pairs")
+    pairs = list(zip(a.runs[::2], a.runs[1::2]))
+    results, counts = [], []
     with tempfile.TemporaryDirectory(prefix="crplace-tune-") as tmp:
-        work = Path(a.workdir or tmp)
-        work.mkdir(parents=True, exist_ok=True)
-        map_h5 = encoded(a.cache, a.checkpoint, "database", work / "map.h5", a.threads)
-        q_h5 = encoded(a.cache, a.checkpoint, a.set_name, work / f"{a.set_name}.h5", a.threads)
-        res = sweep(map_h5, q_h5, _ints(a.k), _ints(a.shift))
         from db.store import describe
 
-        n = describe(q_h5, verify=False)["samples"]
-    best = pick(res)
+        for i, (ckpt, cache) in enumerate(pairs):
+            work = Path(a.workdir or tmp) / str(i)
+            work.mkdir(parents=True, exist_ok=True)
+            map_h5 = encoded(cache, ckpt, "database", work / "map.h5", a.threads)
+            q_h5 = encoded(cache, ckpt, a.set_name, work / f"{a.set_name}.h5", a.threads)
+            results.append(sweep(map_h5, q_h5, _ints(a.k), _ints(a.shift)))
+            counts.append(describe(q_h5, verify=False)["samples"])
+    best = pick(results)
+    keys = [k for k in results[0] if k != "none"]
     if a.json:
-        print(json.dumps({"checkpoint": os.path.abspath(a.checkpoint), "set": a.set_name, "queries": n,
-                          "none": res["none"], "pick": {"k": best[0], "shift": best[1]},
-                          "grid": [{"k": k, "shift": s, "recall": r} for (k, s), r in
-                                   ((key, v) for key, v in res.items() if key != "none")]}))
+        print(json.dumps({"set": a.set_name, "pick": {"k": best[0], "shift": best[1]},
+                          "runs": [{"checkpoint": os.path.abspath(c), "cache": os.path.abspath(d), "queries": n,
+                                    "none": r["none"], "grid": [{"k": k, "shift": s, "recall": r[(k, s)]} for k, s in keys]}
+                                   for (c, d), n, r in zip(pairs, counts, results)]}))
         return 0
-    print(f"{a.checkpoint} on {a.cache}, {a.set_name}: {n} queries (one query = {100 / max(n, 1):.1f} points)")
-    print(f"  no re-ranking          R@1 {100 * res['none']['1']:.1f}  R@5 {100 * res['none']['5']:.1f}")
-    for (k, s), r in ((key, v) for key, v in res.items() if key != "none"):
-        mark = "  <- pick" if (k, s) == best else ""
-        print(f"  bev-align K {k:2d} shift {s}  R@1 {100 * r['1']:.1f}  R@5 {100 * r['5']:.1f}{mark}")
+    for i, ((ckpt, cache), n) in enumerate(zip(pairs, counts)):
+        print(f"run {i}: {ckpt} on {cache}, {a.set_name}: {n} queries (one query = {100 / max(n, 1):.1f} points)")
+    head = "".join(f"  run {i:<4d}" for i in range(len(pairs)))
+    print(f"  R@1 [%]               {head}   mean")
+
+    def line(label, key):
+        vals = [100 * r[key]["1"] for r in results]
+        cells = "".join(f"  {v:8.1f}" for v in vals)
+        return f"  {label:22s}{cells}  {sum(vals) / len(vals):6.1f}"
+
+    print(line("no re-ranking", "none"))
+    for k, s in keys:
+        print(line(f"bev-align K {k:2d} shift {s}", (k, s)) + ("  <- pick" if (k, s) == best else ""))
     return 0
 
 

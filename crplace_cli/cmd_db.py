@@ -36,7 +36,7 @@ def rerank_options(f):
                      help="RCSHR weight: score = A * KL(RCS histograms) + (1 - A) * descriptor distance.")(f)
     f = click.option("--rerank-k", type=int, default=None,
                      help=f"Candidates per query the re-ranker re-sorts [default: {RCSHR_K} for rcshr, "
-                          f"{BEV_ALIGN_K} for bev-align, chosen on the demo city's val queries].")(f)
+                          f"{BEV_ALIGN_K} for bev-align (chosen on validation queries)].")(f)
     return click.option("--rerank", type=click.Choice(["none", "rcshr", "bev-align"]), default="none", show_default=True,
                         help="Query-time re-ranking: rcshr = AutoPlace's RCS-histogram re-ranking (files need RCS "
                              "histograms); bev-align = ours, not the paper's: the top-K re-sorted by the cosine of "
@@ -245,7 +245,7 @@ Examples:
   crplace eval map.h5 queries.h5 --by-condition --pr-curve pr.png --pr-csv pr.csv
   crplace eval map.h5 queries.h5 --json | jq '.recall["1"]'
   crplace eval map.h5 queries.h5 --rerank rcshr --rerank-k 20 --rerank-alpha 0.5
-  crplace eval map.h5 queries.h5 --rerank bev-align --rerank-k 5 --rerank-shift 2
+  crplace eval map.h5 queries.h5 --rerank bev-align --rerank-k 20 --rerank-shift 1
   crplace eval map.h5 queries.h5 --report report --images cache   # then open report/index.html""")
     @click.argument("map_path", metavar="MAP.h5", type=click.Path(dir_okay=False))
     @click.argument("queries_path", metavar="QUERIES")

@@ -197,7 +197,7 @@ def register_demo(group) -> None:
              "(a CPU budget: in-batch mining, database anchors, lr 0.01, no depth loss, photometric / camera-dropout / radar augmentation, the image backbone frozen at its random initialisation (a step in ~0.6x the time, val recall level), no validation (best.pt is the last epoch); bf16 on CPUs with native bf16 as in `crplace train`; `crplace train` defaults to the paper recipe), builds the map database from the database set, encodes the "
              "test queries, prints a few query results, the evaluation table with clear, rain and night rows and the "
              "trained model's R@1 beside a non-learned camera baseline on the same queries; for a model that reads radar also "
-             "the R@1 after the bev-align re-ranking (`crplace eval --rerank bev-align`, ours, not the paper's: the top-5 "
+             "the R@1 after the bev-align re-ranking (`crplace eval --rerank bev-align`, ours, not the paper's: the top-20 "
              "re-sorted by their radar BEV maps, DIR/eval-bev-align.json). "
              "Leaves DIR/map.h5, DIR/queries.h5, DIR/run/best.pt (and run/curves.png), DIR/eval.json (the `crplace eval --json` "
              "output), DIR/pr.png and the HTML report DIR/report/. A rerun reuses every finished step.", epilog=DEMO_EPILOG)

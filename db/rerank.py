@@ -26,8 +26,8 @@ candidate map M, with s = `max_shift` cells:
 both maps cropped to the central (g - 2s) x (g - 2s) window that every shift keeps inside Q,
 so each cosine compares equal areas. The top-K are re-sorted by it (descending, ties keep the
 index order) and their distances become 1 - score; ranks beyond K are unchanged. K and s were
-chosen on the demo city's validation queries (benchmarks/tune_rerank.py): `BEV_ALIGN_K`,
-`BEV_ALIGN_SHIFT`.
+chosen on validation queries, by the mean R@1 of four trained crplace runs (benchmarks/
+tune_rerank.py; issue 9, finding 79): `BEV_ALIGN_K`, `BEV_ALIGN_SHIFT`.
 """
 from __future__ import annotations
 
@@ -39,8 +39,8 @@ RCS_BINS = 20
 EPS = 1e-5
 RERANKERS = ("none", "rcshr", "bev-align")
 BEV_ALIGN_CELL = 3.2   # metres per cell of the stored radar BEV maps
-BEV_ALIGN_K = 5        # candidates re-sorted (chosen on val, benchmarks/tune_rerank.py)
-BEV_ALIGN_SHIFT = 2    # cells of translation tolerated (6.4 m)
+BEV_ALIGN_K = 20       # candidates re-sorted (chosen on val, benchmarks/tune_rerank.py)
+BEV_ALIGN_SHIFT = 1    # cells of translation tolerated (3.2 m)
 
 
 def rcs_histogram(rcs, bins: int = RCS_BINS) -> np.ndarray:

@@ -34,17 +34,25 @@ def test_sweep_scores_every_setting(tmp_path):
     assert res["none"]["1"] == 0.0
     assert res[(1, 1)]["1"] == 0.0 and res[(3, 0)]["1"] < 1.0
     assert res[(3, 1)]["1"] == 1.0 and res[(3, 2)]["1"] == 1.0
-    assert tr.pick(res) == (3, 1)                  # the smaller shift of the two ties
+    assert tr.pick([res]) == (3, 1)                # the smaller shift of the two ties
 
 
-def test_pick_breaks_ties_to_smaller_k_then_shift():
+def test_pick_takes_the_best_mean_and_breaks_ties_to_smaller_k_then_shift():
     r = {"none": {"1": 0.5}, (10, 1): {"1": 0.6}, (5, 2): {"1": 0.6}, (5, 3): {"1": 0.6}, (20, 0): {"1": 0.55}}
-    assert tr.pick(r) == (5, 2)
+    assert tr.pick([r]) == (5, 2)
     r[(20, 0)] = {"1": 0.7}
-    assert tr.pick(r) == (20, 0)
+    assert tr.pick([r]) == (20, 0)
+    # over two runs the mean decides: (5, 2) best in the first, (10, 1) best on average
+    r2 = {"none": {"1": 0.3}, (10, 1): {"1": 0.5}, (5, 2): {"1": 0.2}, (5, 3): {"1": 0.2}, (20, 0): {"1": 0.1}}
+    r[(20, 0)] = {"1": 0.55}
+    r[(5, 2)] = {"1": 0.65}
+    assert tr.pick([r]) == (5, 2) and tr.pick([r, r2]) == (10, 1)
 
 
-def test_the_test_set_is_refused(capsys):
+def test_the_test_set_and_odd_arguments_are_refused(capsys):
     with pytest.raises(SystemExit):
         tr.main(["ckpt.pt", "cache", "--set", "test"])
     assert "never steers" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        tr.main(["ckpt.pt", "cache", "other.pt"])
+    assert "pairs" in capsys.readouterr().err
