@@ -375,7 +375,8 @@ def read_pr_csv(path: Path) -> dict:
 
 def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, device: str, out: Path | None = None) -> dict:
     """Encode the database and test queries with `run/best.pt` and score them into `out` (default
-    `run`; a row that re-ranks another row's model has its own); cached in `out/result.json`.
+    `run`; a row that re-ranks another row's model has its own); cached in `out/result.json`, which
+    is reused while the checkpoint, the file's format and the row's re-ranking setting are the same.
 
     A plain row's clear subset and PR curve come from `subset_metrics` (brute force; its R@1 checks
     `crplace eval`'s); a re-ranked row's from `crplace eval --rerank` itself, which alone sees the
@@ -390,7 +391,8 @@ def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, dev
     result_path = run / "result.json"
     if result_path.exists():
         res = json.loads(result_path.read_text())
-        if res.get("checkpoint_sha256") == sha and res.get("format") == RESULT_FORMAT:
+        rerank = list(RERANK[name]) if name in RERANK else None
+        if res.get("checkpoint_sha256") == sha and res.get("format") == RESULT_FORMAT and res.get("rerank") == rerank:
             log(f"[{name}] evaluation up to date, reusing {result_path}")
             return res
     map_h5, q_h5 = run / "map.h5", run / "queries.h5"
@@ -414,7 +416,7 @@ def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, dev
     elif abs(sub["all"]["recall"]["1"] - ev["recall"]["1"]) > 1e-9:
         log(f"[{name}] warning: brute-force R@1 {sub['all']['recall']['1']:.4f} != evaluate_files R@1 {ev['recall']['1']:.4f}")
     res = {"variant": name, "model": VARIANTS[name][0], "overrides": VARIANTS[name][1], "checkpoint_sha256": sha,
-           "format": RESULT_FORMAT, "dim": sub["dim"], "eval": ev, "clear": clear, "all_bruteforce": sub["all"], "curve": curve,
+           "format": RESULT_FORMAT, "rerank": RERANK.get(name), "dim": sub["dim"], "eval": ev, "clear": clear, "all_bruteforce": sub["all"], "curve": curve,
            "seconds": {"encode": round(t_enc, 1), "eval": round(t_eval, 1)}}
     tmp = result_path.with_suffix(".json.partial")
     tmp.write_text(json.dumps(res, indent=1))

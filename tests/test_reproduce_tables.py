@@ -65,7 +65,7 @@ def _city(tmp_path):
     return city, cache
 
 
-def test_the_bev_align_row_re_ranks_crplace_with_stored_maps(tmp_path, monkeypatch):
+def test_the_bev_align_row_re_ranks_crplace_with_stored_maps(tmp_path, monkeypatch, capsys):
     """crplace-bevalign reuses crplace's run, encodes with the radar BEV maps, and re-ranks; its
     learning curve (crplace's) is drawn once."""
     import json
@@ -108,6 +108,16 @@ def test_the_bev_align_row_re_ranks_crplace_with_stored_maps(tmp_path, monkeypat
     text = (tmp_path / "r.md").read_text()
     assert "| CRPlace + bev-align re-ranking (ours, not in the paper) (C+R) |  |  |  | `crplace-bevalign` |" in text
     assert drawn == ["crplace"]
+    # another re-ranking setting is evaluated again, the same one is reused
+    args = ["--workdir", str(work), "--city", str(city), "--cache", str(cache), "--preset", "tiny", "--epochs", "1",
+            "--batch-size", "2", "--max-queries", "4", "--variants", "crplace,crplace-bevalign", "--threads", "1",
+            "--no-baselines", "--extra-cities", "0", "--out", str(tmp_path / "r2.md"), "--curves", str(tmp_path / "c2.png")]
+    monkeypatch.setitem(rt.RERANK, "crplace-bevalign", ("bev-align", 3, 0))
+    assert rt.main(args) == 0
+    assert json.loads((tables / "crplace-bevalign" / "result.json").read_text())["rerank"] == ["bev-align", 3, 0]
+    assert "[crplace-bevalign] evaluation up to date" not in capsys.readouterr().out
+    assert rt.main(args) == 0
+    assert "[crplace-bevalign] evaluation up to date" in capsys.readouterr().out
 
 
 def test_jobs_train_side_by_side_and_the_tables_reuse_them(tmp_path, capsys):
