@@ -2,7 +2,8 @@
 # The README's first command from a clean clone of this repository, timed: pip install, then
 # `crplace demo` (which prints the time and peak memory of each of its steps).
 #   bash benchmarks/time_demo.sh [--slowdown K] [CLONE_DIR]      # default: a new temporary folder
-# Prints the commit, the machine (CPU model, cores), pip and demo seconds, and the demo's own lines.
+# Prints the commit, the machine (CPU model, cores), pip and demo seconds, the demo's own timing lines
+# and its test R@1 (the model, it re-ranked by bev-align, the thumbnail baseline).
 #
 # --slowdown K emulates a machine whose cores are K times slower (issue 14: a 2-core Intel Xeon at
 # 2.0 GHz runs the demo about 2x slower than a recent 2-core host): K - 1 busy-looping processes
@@ -50,3 +51,20 @@ t1=$(date +%s.%N)
 t2=$(date +%s.%N)
 python3 -c "import sys; a, b, c = map(float, sys.argv[1:]); print(f'pip {b - a:.0f} s, demo {c - b:.0f} s, total {c - a:.0f} s')" "$t0" "$t1" "$t2"
 grep -E "^timings|^peak memory" demo.out
+# the demo's test R@1 per condition: the trained model, it re-ranked by bev-align (models that read
+# radar), and the non-learned camera baseline
+.venv/bin/python - <<'PY'
+import json, os
+def r1(path):
+    if not os.path.exists(path):
+        return None
+    e = json.load(open(path))
+    return [e["recall"]["1"]] + [e["conditions"][c]["recall"]["1"] for c in ("clear", "rain", "night")]
+rows = {"model": r1("demo-work/eval.json"), "model + bev-align": r1("demo-work/eval-bev-align.json")}
+b = json.load(open("demo-work/baseline.json"))["camera"]
+rows["thumbnail baseline"] = [b.get(c) for c in ("all", "clear", "rain", "night")]
+fmt = lambda v: "-" if v is None else f"{100 * v:.1f}"
+for name, v in rows.items():
+    if v is not None:
+        print(f"test R@1 all / clear / rain / night, {name}: " + " / ".join(fmt(x) for x in v))
+PY
