@@ -80,6 +80,12 @@ def main(argv=None) -> int:
         ap.error("tune on the validation set; the test set never steers a choice")
     if len(a.runs) % 2:
         ap.error("give CHECKPOINT CACHE pairs")
+    try:
+        ks, shifts = _ints(a.k), _ints(a.shift)
+    except ValueError:
+        ap.error("--k and --shift take comma-separated whole numbers")
+    if not ks or not shifts or min(ks) < 1 or min(shifts) < 0:
+        ap.error("--k needs values >= 1 and --shift values >= 0")
     pairs = list(zip(a.runs[::2], a.runs[1::2]))
     results, counts = [], []
     with tempfile.TemporaryDirectory(prefix="crplace-tune-") as tmp:
@@ -90,7 +96,7 @@ def main(argv=None) -> int:
             work.mkdir(parents=True, exist_ok=True)
             map_h5 = encoded(cache, ckpt, "database", work / "map.h5", a.threads)
             q_h5 = encoded(cache, ckpt, a.set_name, work / f"{a.set_name}.h5", a.threads)
-            results.append(sweep(map_h5, q_h5, _ints(a.k), _ints(a.shift)))
+            results.append(sweep(map_h5, q_h5, ks, shifts))
             counts.append(describe(q_h5, verify=False)["samples"])
     best = pick(results)
     keys = [k for k in results[0] if k != "none"]

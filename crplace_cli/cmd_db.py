@@ -31,7 +31,7 @@ def rerank_options(f):
     from db.rerank import BEV_ALIGN_K, BEV_ALIGN_SHIFT
 
     f = click.option("--rerank-shift", type=int, default=BEV_ALIGN_SHIFT, show_default=True,
-                     help="bev-align: cells (3.2 m) of translation the BEV matching tolerates.")(f)
+                     help="bev-align: cells (about 3.2 m) of translation the BEV matching tolerates.")(f)
     f = click.option("--rerank-alpha", type=float, default=0.5, show_default=True,
                      help="RCSHR weight: score = A * KL(RCS histograms) + (1 - A) * descriptor distance.")(f)
     f = click.option("--rerank-k", type=int, default=None,
@@ -151,8 +151,8 @@ An existing OUT is replaced only with --overwrite.""")
     @click.option("--model", "model_name", default=None, help="Model name recorded with --from-npz (default 'external').")
     @click.option("--skip-bad", is_flag=True, help="With a dataroot: skip samples with unreadable files (as preprocess does).")
     @click.option("--bev-maps", "bev_maps", is_flag=True,
-                  help="Also store each sample's radar BEV, average-pooled to 3.2 m cells (float16, C x 32 x 32 over "
-                       "+-51.2 m: 64 KB a sample at the small preset, 160 KB at the paper's), for query/eval "
+                  help="Also store each sample's radar BEV, average-pooled to cells of about 3.2 m (float16, C x 32 x 32 "
+                       "over +-51.2 m: 64 KB a sample at the small preset, 160 KB at the paper's), for query/eval "
                        "--rerank bev-align. Models with a radar stream only.")
     @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
     @click.option("--json", "as_json", is_flag=True, help="Print the file summary as JSON.")

@@ -81,7 +81,8 @@ def align_maps(radar_bev, cell: float) -> np.ndarray:
     if radar_bev.shape[-1] % f:
         raise CRPlaceError(f"a {radar_bev.shape[-1]}-cell BEV grid cannot be pooled by {f} to {BEV_ALIGN_CELL} m cells")
     x = radar_bev.float()
-    return (F.avg_pool2d(x, f) if f > 1 else x).cpu().numpy().astype(np.float16)
+    with np.errstate(over="ignore"):  # an overflow becomes inf, which the writer refuses in one line
+        return (F.avg_pool2d(x, f) if f > 1 else x).cpu().numpy().astype(np.float16)
 
 
 def rcs_histograms(batch) -> np.ndarray:

@@ -119,6 +119,23 @@ def _needs_bev(rerank) -> bool:
     return rerank is not None and rerank[0] == "bev-align"
 
 
+def _check_bev_map(map_path: str, rerank) -> None:
+    """For bev-align, before any query is encoded: the map holds BEV maps, unedited (checked against
+    their hash, read in blocks), and the shift fits them."""
+    if not _needs_bev(rerank):
+        return
+    from db.store import damage_guard, open_descriptors, verify_datasets
+
+    with open_descriptors(map_path) as f, damage_guard(map_path):
+        if "bev_maps" not in f:
+            raise CRPlaceError(f"{map_path}: has no BEV maps (bev_maps); rebuild it with build-db --bev-maps "
+                               "to re-rank with bev-align")
+        g, s = int(f["bev_maps"].shape[-1]), int(rerank[2])
+        if not 0 <= 2 * s < g:
+            raise CRPlaceError(f"--rerank-shift must be in [0, {(g - 1) // 2}] for the {g}x{g} BEV maps of {map_path}, got {s}")
+        verify_datasets(f, map_path, ("bev_maps",))
+
+
 def _reranker(rerank, m_path: str, q, f, k_out: int):
     """The `retrieve(rerank=...)` callable of `rerank` = (name, K, alpha for rcshr or the shift in
     cells for bev-align) or None, reading map rows from `f`; it keeps the first `k_out` ranks."""
@@ -175,6 +192,7 @@ def query_files(map_path: str, input_path: str, top_k: int = 10, *, set_name: st
     from db.retrieval import is_approximate, matches_to_records, retrieve
 
     m, index, iinfo = _open_map(map_path, threads)
+    _check_bev_map(map_path, rerank)
     q = _load_queries(input_path, set_name, checkpoint, m.attrs, yaw=True, bev=_needs_bev(rerank), version=version,
                       scenes=scenes, samples=samples, device=device, batch_size=batch_size, threads=threads)
     check_compatible(m.attrs, q.attrs, map_path, input_path, allow_mismatch)
@@ -204,6 +222,7 @@ def evaluate_files(map_path: str, queries_path: str, radius: float = 9.0, recall
     if not (0 < radius < float("inf")):  # also refuses nan (every comparison false: all queries "no positive")
         raise CRPlaceError(f"--radius must be a positive number of metres, got {radius}")
     m, index, iinfo = _open_map(map_path, threads)
+    _check_bev_map(map_path, rerank)
     q = _load_queries(queries_path, set_name, checkpoint, m.attrs, yaw=report is not None, bev=_needs_bev(rerank),
                       device=device, threads=threads)
     check_compatible(m.attrs, q.attrs, map_path, queries_path, allow_mismatch)

@@ -114,27 +114,33 @@ def aligned_cosine(query_map: np.ndarray, cand_maps: np.ndarray, max_shift: int)
     return (ref @ _unit(np.stack(views)).T).max(axis=1)
 
 
+RERANK_BLOCK = 64  # queries whose candidates' maps are read at once (bounds memory: <= 64 x K maps)
+
+
 def rerank_bev(query_maps: np.ndarray, map_maps, dist: np.ndarray, idx: np.ndarray, k: int, max_shift: int):
     """(distances, indices) [Q, n] with the first `k` ranks of each query re-sorted by bev-align.
 
-    `map_maps`: the map's `bev_maps` (array or h5py dataset; only the retrieved rows are read)."""
+    `map_maps`: the map's `bev_maps` (array or h5py dataset; only the retrieved rows are read,
+    `RERANK_BLOCK` queries at a time)."""
     from .retrieval import gather_rows
 
     if k < 1:
         raise DBError(f"--rerank-k must be >= 1, got {k}")
     k = min(k, idx.shape[1])
     dist, idx = np.array(dist, np.float64), np.array(idx)
-    got = gather_rows(map_maps, idx[:, :k])
-    if got is None:
-        return dist, idx
-    block, pos, valid = got
     qm = np.asarray(query_maps)
-    if qm.shape[1:] != block.shape[1:]:
-        raise DBError(f"BEV maps of shape {tuple(qm.shape[1:])} and {tuple(block.shape[1:])} cannot be compared")
-    score = np.stack([aligned_cosine(qm[i], block[pos[i]], max_shift) for i in range(len(qm))]).astype(np.float64)
-    score = 1.0 - score
-    score[~valid] = np.inf
-    order = np.argsort(score, axis=1, kind="stable")
-    dist[:, :k] = np.take_along_axis(score, order, 1)
-    idx[:, :k] = np.take_along_axis(idx[:, :k], order, 1)
+    if qm.shape[1:] != tuple(map_maps.shape[1:]):
+        raise DBError(f"BEV maps of shape {tuple(qm.shape[1:])} and {tuple(map_maps.shape[1:])} cannot be compared")
+    for lo in range(0, len(idx), RERANK_BLOCK):
+        rows = slice(lo, lo + RERANK_BLOCK)
+        got = gather_rows(map_maps, idx[rows, :k])
+        if got is None:
+            continue
+        block, pos, valid = got
+        score = 1.0 - np.stack([aligned_cosine(qm[lo + i], block[pos[i]], max_shift)
+                                for i in range(len(pos))]).astype(np.float64)
+        score[~valid] = np.inf
+        order = np.argsort(score, axis=1, kind="stable")
+        dist[rows, :k] = np.take_along_axis(score, order, 1)
+        idx[rows, :k] = np.take_along_axis(idx[rows, :k], order, 1)
     return dist, idx

@@ -272,7 +272,7 @@ class DescriptorWriter:
                 differ.append("RCS histogram bins")
             bev = tuple(f["bev_maps"].shape[1:]) if "bev_maps" in f else None
             if bev != self.bev_shape:
-                differ.append("BEV map shape")
+                differ.append("BEV maps (--bev-maps)" if None in (bev, self.bev_shape) else "BEV map shape")
         except Exception:  # a damaged partial file: start over
             differ = ["unreadable"]
         if differ:
@@ -443,9 +443,18 @@ def array_sha256(a: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def dataset_sha256(f: h5py.File, name: str, path: str, rows: int = 65536) -> str:
-    """sha256 of one dataset's rows (the integrity hash of every dataset but descriptors)."""
+def _rows_of(ds, cap: int = 65536) -> int:
+    """Rows of `ds` per read: about READ_BYTES (large rows such as BEV maps or yaw signatures
+    take few), at most `cap`."""
+    row_bytes = ds.dtype.itemsize * int(np.prod(ds.shape[1:], dtype=np.int64))
+    return max(1, min(cap, READ_BYTES // max(1, row_bytes)))
+
+
+def dataset_sha256(f: h5py.File, name: str, path: str, rows: int | None = None) -> str:
+    """sha256 of one dataset's rows (the integrity hash of every dataset but descriptors), read
+    in blocks of about READ_BYTES (the hash does not depend on the block size)."""
     h = hashlib.sha256()
+    rows = rows or _rows_of(f[name])
     for i in range(0, f[name].shape[0], rows):
         _hash_block(h, _read(f, name, path, slice(i, i + rows)))
     return h.hexdigest()
@@ -711,10 +720,13 @@ def identity_mismatch(a: dict, b: dict) -> list[str]:
 
 
 def iter_rows(path, chunk: int | None = None):
-    """Yield dicts of row blocks of a complete file (flat memory: used by merge-db)."""
+    """Yield dicts of row blocks of a complete file (flat memory: used by merge-db; the block
+    size follows the largest row of any dataset)."""
     path = os.fspath(path)
     with open_descriptors(path) as f, damage_guard(path):
         has_yaw = "yaw_signatures" in f
+        if chunk is None:
+            chunk = min([rows_per_read(f["descriptors"].shape[1])] + [_rows_of(f[k]) for k in OPTIONAL if k in f])
         for i, block in scan_descriptors(f, path, chunk):
             sl = slice(i, i + len(block))
             yield dict(descriptors=block, sample_tokens=_read(f, "sample_tokens", path, sl),

@@ -83,6 +83,14 @@ def test_rerank_bev_matches_the_loop_and_keeps_the_tail():
     got_d, got_i = rerank_bev(qm, mm, dist, idx, 5, 1)
     assert got_i[:, 0].tolist() == [3, 5] and np.allclose(got_d[:, 0], 0.0, atol=1e-5)
     assert rerank_bev(qm, mm, dist, idx, 2, 1)[1][0].tolist()[2:] == [3, 2, 4]  # only the first 2 move
+    import db.rerank as rr
+
+    one = rr.RERANK_BLOCK
+    try:                                                        # query blocks of one: the same result
+        rr.RERANK_BLOCK = 1
+        np.testing.assert_array_equal(rerank_bev(qm, mm, dist, idx, 5, 1)[1], got_i)
+    finally:
+        rr.RERANK_BLOCK = one
     idx_m = np.array([[3, -1, -1, -1, -1], [6, 5, 0, 1, 2]])
     assert rerank_bev(qm, mm, dist, idx_m, 5, 1)[1][0].tolist() == [3, -1, -1, -1, -1]
     with pytest.raises(DBError, match="cannot be compared"):
@@ -163,9 +171,13 @@ def test_bev_align_errors_are_one_line(files):
         r = run("eval", *args, "--rerank", "bev-align", "--allow-mismatch", "--recall-at", "1")
         assert r.exit_code == 1 and msg in r.stderr and "Traceback" not in r.output, r.output
         assert len(r.stderr.strip().splitlines()) == 1
+    with h5py.File(d / "map.h5", "r+") as f:                        # an edited map is refused at eval
+        f["bev_maps"][1, 0, 0, 0] += 1
+    r = run("eval", d / "map.h5", d / "q.h5", "--rerank", "bev-align")
+    assert r.exit_code == 1 and "bev_maps does not match" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
-def test_build_db_stores_the_pooled_radar_bev(tmp_path_factory, tmp_path):
+def test_build_db_stores_the_pooled_radar_bev(tmp_path_factory, tmp_path, monkeypatch):
     """build-db --bev-maps writes F_R average-pooled to ~3.2 m cells, as the model computes it; a
     query encoded on the fly from the cache gets maps too; a model without radar is refused."""
     import torch
@@ -199,6 +211,29 @@ def test_build_db_stores_the_pooled_radar_bev(tmp_path_factory, tmp_path):
     r = run("eval", tmp_path / "map.h5", cache, "--set", "database", "--rerank", "bev-align", "--json")
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout)["recall"]["1"] == 1.0                 # every database sample finds itself
+    # a map without maps is refused before the queries are encoded from the cache
+    from crplace_cli import encode
+
+    assert run("build-db", cache, "--set", "database", "--checkpoint", ckpt, "-o", tmp_path / "plain.h5").exit_code == 0
+    calls = []
+    real = encode.encode_batch
+    monkeypatch.setattr(encode, "encode_batch", lambda *a: calls.append(1) or real(*a))
+    r = run("eval", tmp_path / "plain.h5", cache, "--set", "database", "--rerank", "bev-align")
+    assert r.exit_code == 1 and "has no BEV maps" in r.stderr and calls == []
+    # an interrupted build without --bev-maps is not resumed by one with it (and says so)
+    def crashing(model, batch, device, *a):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(model, batch, device, *a)
+
+    monkeypatch.setattr(encode, "encode_batch", crashing)
+    r = run("build-db", cache, "--set", "database", "--checkpoint", ckpt, "-o", tmp_path / "re.h5", "--batch-size", 2)
+    assert r.exit_code == 130 and (tmp_path / "re.h5.partial").exists()
+    monkeypatch.setattr(encode, "encode_batch", real)
+    r = run("build-db", cache, "--set", "database", "--checkpoint", ckpt, "-o", tmp_path / "re.h5", "--bev-maps")
+    assert r.exit_code == 0 and "not resumed" in r.stderr and "--bev-maps" in r.stderr, r.output
+    np.testing.assert_array_equal(load(tmp_path / "re.h5", bev=True).bev_maps, m.bev_maps)
     cam = models.build_model("bevfusion-c", preset="tiny", image_size=hw)
     models.save_checkpoint(tmp_path / "cam.pt", cam)
     r = run("build-db", cache, "--set", "database", "--checkpoint", tmp_path / "cam.pt", "--bev-maps", "-o", tmp_path / "c.h5")

@@ -52,6 +52,7 @@ def test_demo_runs_every_step_then_reuses_them(tmp_path):
     k = min(BEV_ALIGN_K, len(mb))
     _, idx = rerank_bev(qb.bev_maps, mb.bev_maps, np.take_along_axis(dd, ranked[:, :k], 1), ranked[:, :k], k, BEV_ALIGN_SHIFT)
     r1 = (np.linalg.norm(q.xy - m.xy[idx[:, 0]], axis=1) <= 9).mean()
+    assert (idx[:, 0] != ranked[:, 0]).any()     # the re-ranking moved something: a real check of it
     assert json.loads(open(p["eval_rerank"]).read()) == res["eval_rerank"]
     assert abs(res["eval_rerank"]["recall"]["1"] - r1) < 1e-9 and set(res["eval_rerank"]["conditions"]) == {"rain", "night", "clear"}
 

@@ -99,6 +99,7 @@ def test_the_bev_align_row_re_ranks_crplace_with_stored_maps(tmp_path, monkeypat
     top = np.argsort(d, axis=1, kind="stable")[:, :BEV_ALIGN_K]
     _, idx = rerank_bev(q.bev_maps, m.bev_maps, np.take_along_axis(d, top, 1), top, BEV_ALIGN_K, BEV_ALIGN_SHIFT)
     hit = np.linalg.norm(q.xy - m.xy[idx[:, 0]], axis=1) <= 9
+    assert (idx[:, 0] != top[:, 0]).any()        # the re-ranking moved something: a real check of it
     assert res["eval"]["recall"]["1"] == pytest.approx(hit.mean())
     rain, clear = (q.conditions & 1) > 0, q.conditions == 0
     assert rain.any() and res["eval"]["conditions"]["rain"]["recall"]["1"] == pytest.approx(hit[rain].mean())

@@ -56,3 +56,7 @@ def test_the_test_set_and_odd_arguments_are_refused(capsys):
     with pytest.raises(SystemExit):
         tr.main(["ckpt.pt", "cache", "other.pt"])
     assert "pairs" in capsys.readouterr().err
+    for bad in (["--k", "0"], ["--shift", "-1"], ["--k", "five"]):
+        with pytest.raises(SystemExit):
+            tr.main(["ckpt.pt", "cache", *bad])
+        assert "--k" in capsys.readouterr().err
