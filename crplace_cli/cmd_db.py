@@ -41,7 +41,8 @@ def rerank_options(f):
                         help="Query-time re-ranking: rcshr = AutoPlace's RCS-histogram re-ranking (files need RCS "
                              "histograms); bev-align = ours, not the paper's: the top-K re-sorted by the cosine of "
                              "their radar BEV maps, tolerating a shift and the 180-degree turn (both files made "
-                             "with build-db --bev-maps).")(f)
+                             "with build-db --bev-maps). The re-sorted ranks' distances become the re-ranker's "
+                             "score (RCSHR's mix; 1 - that cosine), the ranks beyond K keep theirs.")(f)
 
 
 def parse_rerank(name: str, k: int | None, alpha: float, shift: int):
