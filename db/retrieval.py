@@ -40,8 +40,15 @@ def gather_rows(src, idx: np.ndarray):
     rows = np.unique(idx[valid])
     if len(rows) == 0:
         return None
-    block = np.asarray(src[rows] if isinstance(src, np.ndarray) else src[rows.tolist()])
-    return block, np.searchsorted(rows, np.where(valid, idx, rows[0])), valid
+    block = src[rows] if isinstance(src, np.ndarray) else read_rows(src, rows)
+    return np.asarray(block), np.searchsorted(rows, np.where(valid, idx, rows[0])), valid
+
+
+def read_rows(ds, rows: np.ndarray) -> np.ndarray:
+    """Rows `rows` (sorted, unique) of an h5py dataset, one slice per run of consecutive rows: h5py's
+    list indexing is 7-12x slower for scattered rows (benchmarks/bench_rerank.py)."""
+    runs = np.split(rows, np.flatnonzero(np.diff(rows) != 1) + 1)
+    return np.concatenate([ds[int(r[0]):int(r[-1]) + 1] for r in runs])
 
 
 def rerank_exact(map_descriptors, query_descriptors: np.ndarray, dist: np.ndarray, idx: np.ndarray):

@@ -239,3 +239,29 @@ def test_build_db_stores_the_pooled_radar_bev(tmp_path_factory, tmp_path, monkey
     r = run("build-db", cache, "--set", "database", "--checkpoint", tmp_path / "cam.pt", "--bev-maps", "-o", tmp_path / "c.h5")
     assert r.exit_code == 1 and "radar BEV" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "c.h5").exists()
+
+
+def test_read_rows_equals_list_indexing(tmp_path):
+    from db.retrieval import read_rows
+
+    rng = np.random.default_rng(3)
+    data = rng.normal(size=(50, 2, 3)).astype(np.float16)
+    with h5py.File(tmp_path / "x.h5", "w") as f:
+        f.create_dataset("a", data=data, chunks=(1, 2, 3))
+    with h5py.File(tmp_path / "x.h5", "r") as f:
+        for rows in ([0], [49], [3, 4, 5, 9, 10, 30], sorted(set(rng.integers(0, 50, 20).tolist()))):
+            np.testing.assert_array_equal(read_rows(f["a"], np.array(rows)), data[rows])
+
+
+def test_bench_rerank_runs_side_by_side(capsys):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import bench_rerank
+
+    assert bench_rerank.main(["--map", "30", "--queries", "7", "--dim", "8", "--channels", "2", "--grid", "8",
+                              "--k", "5", "--repeats", "1", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert set(res["seconds"]) == {"plain", "rcshr", "bev-align"} and res["ratio_to_plain"]["plain"] == 1.0
+    assert res["map_bytes"] > res["map_bytes_without_maps"]
