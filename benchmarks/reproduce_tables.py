@@ -366,13 +366,6 @@ def subset_metrics(map_h5: str, queries_h5: str, radius: float = 9.0, ns=(1, 5, 
 RESULT_FORMAT = 2  # result.json files of another format are evaluated again (2: re-ranked rows' clear subset and curve)
 
 
-def read_pr_csv(path: Path) -> dict:
-    """The curve dict (threshold, precision, recall, f1 lists) of a PR CSV from `crplace eval --pr-csv`."""
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    return {k: [float(r[k]) for r in rows] for k in ("threshold", "precision", "recall", "f1")}
-
-
 def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, device: str, out: Path | None = None) -> dict:
     """Encode the database and test queries with `run/best.pt` and score them into `out` (default
     `run`; a row that re-ranks another row's model has its own); cached in `out/result.json`, which
@@ -383,6 +376,7 @@ def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, dev
     re-ranking."""
     from crplace_cli.encode import encode_cache, file_sha256
     from crplace_cli.evaluate import evaluate_files
+    from db.plots import read_pr_csv
 
     ckpt = run / "best.pt"
     sha = file_sha256(str(ckpt))

@@ -144,12 +144,10 @@ def _reranker(rerank, m_path: str, q, f, k_out: int):
     from db.rerank import rerank_bev, rerank_rcshr
 
     name, k, alpha = rerank
-    if name == "bev-align":
-        why = "rebuild it with build-db --bev-maps to re-rank with bev-align"
-        if "bev_maps" not in f:
-            raise CRPlaceError(f"{m_path}: has no BEV maps (bev_maps); {why}")
+    if name == "bev-align":  # the map's BEV maps were checked by _check_bev_map
         if q.bev_maps is None:
-            raise CRPlaceError(f"{q.path}: has no BEV maps (bev_maps); {why}")
+            raise CRPlaceError(f"{q.path}: has no BEV maps (bev_maps); rebuild it with build-db --bev-maps "
+                               "to re-rank with bev-align")
         if tuple(q.bev_maps.shape[1:]) != tuple(f["bev_maps"].shape[1:]):
             raise CRPlaceError(f"{q.path}: BEV maps of shape {tuple(q.bev_maps.shape[1:])} do not match the map "
                                f"{m_path} ({tuple(f['bev_maps'].shape[1:])})")

@@ -42,6 +42,13 @@ def write_pr_csv(path, curve: dict) -> str:
     return path
 
 
+def read_pr_csv(path) -> dict:
+    """The curve dict (threshold, precision, recall, f1 lists) of a file `write_pr_csv` wrote."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return {k: [float(r[k]) for r in rows] for k in ("threshold", "precision", "recall", "f1")}
+
+
 def pyplot():
     """matplotlib.pyplot on the headless Agg backend (no display needed)."""
     import matplotlib

@@ -84,11 +84,18 @@ def rerank_rcshr(query_hist: np.ndarray, map_hist, dist: np.ndarray, idx: np.nda
     if qh.shape[-1] != block.shape[-1]:
         raise DBError(f"RCS histograms of {qh.shape[-1]} and {block.shape[-1]} bins cannot be compared")
     score = alpha * kl_divergence(qh[:, None, :], block[pos]) + (1.0 - alpha) * dist[:, :k]
+    _resort(dist, idx, slice(None), score, valid)
+    return dist, idx
+
+
+def _resort(dist: np.ndarray, idx: np.ndarray, rows: slice, score: np.ndarray, valid: np.ndarray) -> None:
+    """In place: the first K = score.shape[1] ranks of queries `rows` re-sorted by `score`
+    (ascending, ties in index order, missing candidates last), their distances become the scores."""
+    k = score.shape[1]
     score[~valid] = np.inf
     order = np.argsort(score, axis=1, kind="stable")
-    dist[:, :k] = np.take_along_axis(score, order, 1)
-    idx[:, :k] = np.take_along_axis(idx[:, :k], order, 1)
-    return dist, idx
+    dist[rows, :k] = np.take_along_axis(score, order, 1)
+    idx[rows, :k] = np.take_along_axis(idx[rows, :k], order, 1)
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -139,8 +146,5 @@ def rerank_bev(query_maps: np.ndarray, map_maps, dist: np.ndarray, idx: np.ndarr
         block, pos, valid = got
         score = 1.0 - np.stack([aligned_cosine(qm[lo + i], block[pos[i]], max_shift)
                                 for i in range(len(pos))]).astype(np.float64)
-        score[~valid] = np.inf
-        order = np.argsort(score, axis=1, kind="stable")
-        dist[rows, :k] = np.take_along_axis(score, order, 1)
-        idx[rows, :k] = np.take_along_axis(idx[rows, :k], order, 1)
+        _resort(dist, idx, rows, score, valid)
     return dist, idx

@@ -200,3 +200,14 @@ def test_evaluate_rejects_empty_and_bad_shapes():
         evaluate(np.zeros((0, 2)), np.zeros((3, 2)), np.zeros((0, 1), int), np.zeros((0, 1)))
     with pytest.raises(DBError):
         evaluate(np.zeros((2, 2)), np.zeros((3, 2)), np.zeros((3, 1), int), np.zeros((3, 1)))
+
+
+def test_pr_csv_round_trip(tmp_path):
+    from db.plots import read_pr_csv, write_pr_csv
+
+    curve = {"threshold": [0.1, 0.25, 0.5], "precision": [1.0, 0.5, 2 / 3], "recall": [0.2, 0.2, 0.4],
+             "f1": [1 / 3, 0.2857142857, 0.5052]}
+    back = read_pr_csv(write_pr_csv(tmp_path / "pr.csv", curve))
+    assert set(back) == set(curve)
+    for k in curve:
+        np.testing.assert_allclose(back[k], curve[k], rtol=1e-8)
