@@ -73,6 +73,11 @@ def register_train(group) -> None:
     @click.option("--lr-gamma", default=0.5, show_default=True, type=click.FloatRange(0, 1, min_open=True), help="Factor of the step lr schedule (paper: 0.5; 1 keeps the lr constant).")
     @click.option("--mining", default="cached", show_default=True, type=click.Choice(["cached", "inbatch", "grouped"]), help="cached = the paper's; inbatch = cheap; grouped = inbatch with batches of look-alike places.")
     @click.option("--negatives", default=10, show_default=True, type=click.IntRange(1), help="k negatives per query.")
+    @click.option("--loss", default="triplet", show_default=True, type=click.Choice(["triplet", "infonce"]),
+                  help="triplet = the paper's eq. (7) with --margin; infonce = a softmax over the negatives at --temperature "
+                       "(not the paper: every negative weighs in, the nearer the more; with inbatch mining all in-batch negatives, not k).")
+    @click.option("--temperature", default=0.05, show_default=True, type=click.FloatRange(0, min_open=True),
+                  help="InfoNCE temperature on the cosine of unit descriptors (--loss infonce).")
     @click.option("--margin", default=0.1, show_default=True, type=click.FloatRange(0, min_open=True),
                   help="Triplet margin m on the Euclidean distance of unit descriptors (paper: 0.1).")
     @click.option("--anchors", default="train", show_default=True, type=click.Choice(["train", "train+database"]), help="Anchor samples: the training queries (paper), or also the database frames.")
@@ -118,7 +123,7 @@ def register_train(group) -> None:
     @click.option("--seed", default=0, show_default=True, type=int)
     @click.option("--resume", is_flag=True, help="Continue from RUN/last.pt.")
     @click.option("--json", "as_json", is_flag=True, help="Print the training summary as JSON.")
-    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, lr_step, lr_gamma, mining, negatives, margin, anchors, cross_scene_positives, positive_heading, extra_anchors, main_share, max_queries, no_depth_loss, optimizer, warmup_steps, backbone_lr_scale, augment, device, no_amp, workers,
+    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, lr_step, lr_gamma, mining, negatives, loss, temperature, margin, anchors, cross_scene_positives, positive_heading, extra_anchors, main_share, max_queries, no_depth_loss, optimizer, warmup_steps, backbone_lr_scale, augment, device, no_amp, workers,
                   loader_workers, in_memory, in_memory_gb, chunk, checkpointing, val_every, val_database, val_initial, save_every, seed, resume, as_json):
         from . import train as T
         from .augment import Augment
@@ -138,7 +143,7 @@ def register_train(group) -> None:
         check_outputs([os.path.join(run_dir, n) for n in ("config.json", "last.pt", "best.pt", "metrics.csv")],
                       [cache, *extra_anchors, overrides.get("backbone_weights")])
         cfg = T.TrainConfig(model=model, preset=preset, overrides=overrides, epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step, lr_gamma=lr_gamma,
-                            mining=mining, negatives=negatives, margin=margin, anchors=anchors, cross_scene_positives=cross_scene_positives, positive_heading=positive_heading, extra_anchors=list(extra_anchors), main_share=main_share, max_queries=max_queries, depth_loss=not no_depth_loss,
+                            mining=mining, negatives=negatives, loss=loss, temperature=temperature, margin=margin, anchors=anchors, cross_scene_positives=cross_scene_positives, positive_heading=positive_heading, extra_anchors=list(extra_anchors), main_share=main_share, max_queries=max_queries, depth_loss=not no_depth_loss,
                             seed=seed, device=device, amp=not no_amp, optimizer=optimizer, warmup_steps=warmup_steps, backbone_lr_scale=backbone_lr_scale, augment=augment,
                             loader_workers=loader_workers, in_memory=in_memory, in_memory_gb=T.TrainConfig.in_memory_gb if in_memory_gb is None else in_memory_gb,
                             chunk=chunk, checkpointing=checkpointing, val_every=val_every, val_database=val_database, val_initial=val_initial, save_every=save_every)

@@ -58,6 +58,8 @@ class TrainConfig:
     lr_step: int = 5
     lr_gamma: float = 0.5
     margin: float = 0.1
+    loss: str = "triplet"          # "triplet" (paper eq. 7) | "infonce" (softmax over the negatives; not the paper)
+    temperature: float = 0.05      # InfoNCE temperature on the cosine of unit descriptors
     negatives: int = 10            # k
     pos_radius: float = 9.0
     neg_radius: float = 18.0
@@ -291,6 +293,32 @@ def inbatch_triplet_loss(q, p, q_xy, p_xy, k: int, margin: float, neg_radius: fl
     ok = torch.isfinite(dn)
     terms = torch.clamp(dp[:, None] - dn.masked_fill(~ok, 0) + margin, min=0) * ok
     return terms.sum(1).mean()
+
+
+def infonce_loss(q, p, n, temperature: float, valid=None):
+    """InfoNCE (van den Oord et al., 2018) on unit descriptors, not the paper's loss: per query
+    -log(e^{q.p / t} / (e^{q.p / t} + sum_k e^{q.n_k / t})), mean over queries. Every negative
+    contributes, weighted by how close it is, where the triplet loss sees only those within the
+    margin. q, p: [B, D]; n: [B, k, D]; valid: [B, k] bool (False: not a negative), or None."""
+    import torch
+
+    pos = (q * p).sum(-1, keepdim=True)                                 # [B, 1]
+    neg = torch.einsum("bd,bkd->bk", q, n)
+    if valid is not None:
+        neg = neg.masked_fill(~valid, float("-inf"))
+    logits = torch.cat([pos, neg], 1) / temperature
+    return (torch.logsumexp(logits, 1) - logits[:, 0]).mean()
+
+
+def inbatch_infonce_loss(q, p, q_xy, p_xy, temperature: float, neg_radius: float):
+    """In-batch InfoNCE: for query i the negatives are all other samples of the batch (queries and
+    positives) farther than `neg_radius` from it, all of them (no k)."""
+    import torch
+
+    allv = torch.cat([q, p], 0)                                    # [2B, D]
+    valid = torch.cdist(q_xy, torch.cat([q_xy, p_xy], 0)) > neg_radius
+    b = q.shape[0]
+    return infonce_loss(q, p, allv[None].expand(b, -1, -1), temperature, valid)
 
 
 # --------------------------------------------------------------------------- encoding and validation
@@ -642,9 +670,14 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
                 def tuple_loss(d):
                     q, p = d[:b], d[b:2 * b]
                     if neg_i is not None:
-                        return triplet_loss(q, p, d[2 * b:].reshape(b, cfg.negatives, -1), cfg.margin)
+                        n = d[2 * b:].reshape(b, cfg.negatives, -1)
+                        if cfg.loss == "infonce":
+                            return infonce_loss(q, p, n, cfg.temperature)
+                        return triplet_loss(q, p, n, cfg.margin)
                     qxy = torch.as_tensor(idx.query_xy[qs], dtype=torch.float32, device=device)
                     pxy = torch.as_tensor(idx.database_xy[ps], dtype=torch.float32, device=device)
+                    if cfg.loss == "infonce":
+                        return inbatch_infonce_loss(q, p, qxy, pxy, cfg.temperature, cfg.neg_radius)
                     return inbatch_triplet_loss(q, p, qxy, pxy, cfg.negatives, cfg.margin, cfg.neg_radius)
 
                 opt.zero_grad(set_to_none=True)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import math
 import json
 import os
 import socket
@@ -18,7 +19,8 @@ from conftest_split import SceneSpec, make_dataset
 from crplace_cli.cli import cli
 from crplace_cli.errors import CRPlaceError
 from crplace_cli.preprocess import PreprocessConfig, preprocess
-from crplace_cli.train import TrainConfig, group_batches, inbatch_triplet_loss, mine_cached, pairwise_within, train, triplet_loss
+from crplace_cli.train import (TrainConfig, group_batches, inbatch_infonce_loss, inbatch_triplet_loss, infonce_loss, mine_cached,
+                               pairwise_within, train, triplet_loss)
 
 HW = (64, 160)
 # Two early drives (database + training queries) and two late ones (val/test), 25 m/s apart in x
@@ -67,6 +69,39 @@ def test_inbatch_loss_uses_only_geographic_negatives():
     d = lambda a, b: float((a - b).norm())
     ref = ((d(q[0], p[0]) - d(q[0], p[1]) + 5.0) + (d(q[1], p[1]) - d(q[1], p[0]) + 5.0)) / 2
     assert float(loss) == pytest.approx(ref, rel=1e-5)
+
+
+def test_infonce_loss_matches_its_formula():
+    g = torch.Generator().manual_seed(1)
+    unit = lambda x: torch.nn.functional.normalize(x, dim=-1)
+    q, p, n = unit(torch.randn(3, 5, generator=g)), unit(torch.randn(3, 5, generator=g)), unit(torch.randn(3, 4, 5, generator=g))
+    t, ref = 0.07, 0.0
+    for i in range(3):
+        e = [math.exp(float(q[i] @ p[i]) / t)] + [math.exp(float(q[i] @ n[i, k]) / t) for k in range(4)]
+        ref += -math.log(e[0] / sum(e))
+    assert float(infonce_loss(q, p, n, t)) == pytest.approx(ref / 3, rel=1e-5)
+    valid = torch.tensor([[True, False, True, True]] * 3)      # a masked negative does not count
+    ref = sum(-math.log(math.exp(float(q[i] @ p[i]) / t) / (math.exp(float(q[i] @ p[i]) / t)
+                        + sum(math.exp(float(q[i] @ n[i, k]) / t) for k in (0, 2, 3)))) for i in range(3)) / 3
+    assert float(infonce_loss(q, p, n, t, valid)) == pytest.approx(ref, rel=1e-5)
+    # the gradient pulls the query towards its positive and away from the negatives
+    qq = q.clone().requires_grad_(True)
+    infonce_loss(qq, p, n, t).backward()
+    assert float(((-qq.grad) * (p - n.mean(1))).sum()) > 0
+
+
+def test_inbatch_infonce_uses_only_geographic_negatives():
+    q = torch.tensor([[1.0, 0.0], [0.0, 1.0], [0.6, 0.8]])
+    p = torch.tensor([[0.8, 0.6], [0.6, 0.8], [0.0, 1.0]])
+    xy = torch.tensor([[0.0, 0.0], [100.0, 0.0], [105.0, 0.0]])  # queries 1 and 2 are within 18 m of each other
+    loss = inbatch_infonce_loss(q, p, xy, xy, 0.1, 18.0)
+    negs = {0: [1, 2, 4, 5], 1: [0, 3], 2: [0, 3]}                 # indices into [q0 q1 q2 p0 p1 p2]
+    allv = torch.cat([q, p])
+    ref = 0.0
+    for i, js in negs.items():
+        pos = math.exp(float(q[i] @ p[i]) / 0.1)
+        ref += -math.log(pos / (pos + sum(math.exp(float(q[i] @ allv[j]) / 0.1) for j in js)))
+    assert float(loss) == pytest.approx(ref / 3, rel=1e-5)
 
 
 def test_mining_picks_closest_positive_and_hardest_negatives():
@@ -157,6 +192,27 @@ def test_val_every_0_never_validates_and_keeps_the_last_epoch(cache, tmp_path, m
                                  "--epochs", "1", "--batch-size", "2", "--max-queries", "2", "--no-depth-loss", "--val-every", "0"])
     assert r.exit_code == 0, r.output
     assert "last epoch 1 (not validated)" in r.output
+
+
+@pytest.mark.parametrize("mining", ["inbatch", "cached"])
+def test_cli_loss_infonce_trains_with_infonce_only(cache, tmp_path, monkeypatch, mining):
+    import crplace_cli.train as T
+
+    def refuse(*a, **k):
+        raise AssertionError("triplet loss used with --loss infonce")
+
+    used = []
+    real = T.infonce_loss
+    monkeypatch.setattr(T, "triplet_loss", refuse)
+    monkeypatch.setattr(T, "inbatch_triplet_loss", refuse)
+    monkeypatch.setattr(T, "infonce_loss", lambda *a, **k: used.append(k) or real(*a, **k))
+    r = CliRunner().invoke(cli, ["train", str(cache), "-o", str(tmp_path / "n"), "--preset", "tiny", "--mining", mining,
+                                 "--negatives", "2", "--epochs", "1", "--batch-size", "2", "--max-queries", "2",
+                                 "--no-depth-loss", "--val-every", "0", "--loss", "infonce", "--temperature", "0.2"])
+    assert r.exit_code == 0, r.output
+    assert used
+    saved = json.load(open(tmp_path / "n" / "config.json"))["train"]
+    assert saved["loss"] == "infonce" and saved["temperature"] == 0.2
 
 
 def test_cli_lr_step_and_gamma_set_the_schedule(cache, tmp_path):
