@@ -77,5 +77,8 @@ def test_sparse_ray_casting_equals_the_dense_reference():
         fin = np.isfinite(a[0])
         assert np.array_equal(a[0], b[0]) and np.array_equal(a[2], b[2])
         assert np.array_equal(a[1][fin], b[1][fin])
+        depth = R.ray_walls_dense(xy, ang, ww, 1, 110.0)[0][:, 0]          # the radar's depth buffer
+        assert np.array_equal(R.ray_depth(xy, ang, ww.seg, 110.0), depth)
+        assert np.array_equal(R.ray_depth(xy, ang, ww.seg[::-1].copy(), 110.0), depth)   # the walls' order does not matter
         ties += int(np.any(fin[:, 1:] & (a[0][:, 1:] == a[0][:, :-1])))
     assert ties > 0          # the tie path was exercised

@@ -61,7 +61,7 @@ def ray_walls(origin, angles, walls: W.Walls, k: int = 8, max_range: float = 200
     R = len(angles)
     if len(walls) == 0 or R == 0:
         return np.full((R, k), np.inf), np.zeros((R, k), int), np.zeros((R, k))
-    t, ri, wi, u = _crossings(o, angles, walls, max_range)
+    t, ri, wi, u = _crossings(o, angles, walls.seg, max_range)
     e = walls.seg[:, 2:] - walls.seg[:, :2]
     order = np.lexsort((t, ri))                                   # by ray, then distance
     t, ri, wi, u = t[order], ri[order], wi[order], u[order]
@@ -81,24 +81,26 @@ def ray_walls(origin, angles, walls: W.Walls, k: int = 8, max_range: float = 200
     return dist, widx, along
 
 
-def ray_depth(origin, angles, walls: W.Walls, max_range: float = 200.0) -> np.ndarray:
-    """Distance [R] along each ray to its nearest wall crossing (inf where none): the same
-    numbers as `ray_walls(..., k=1)[0][:, 0]`, without sorting the crossings (a 1-D depth buffer)."""
+def ray_depth(origin, angles, seg: np.ndarray, max_range: float = 200.0) -> np.ndarray:
+    """Distance [R] along each ray to its nearest crossing of a wall segment (seg [S, 4], e.g.
+    `Walls.seg`; inf where none): the same numbers as `ray_walls(..., k=1)[0][:, 0]`, without
+    sorting the crossings (a 1-D depth buffer; the minimum does not depend on the walls' order)."""
     o = np.asarray(origin, np.float64)
     dist = np.full(len(angles), np.inf)
-    if len(walls) and len(angles):
-        t, ri, _, _ = _crossings(o, angles, walls, max_range)
+    if len(seg) and len(angles):
+        t, ri, _, _ = _crossings(o, angles, seg, max_range)
         np.minimum.at(dist, ri, t)
     return dist
 
 
-def _crossings(o: np.ndarray, angles, walls: W.Walls, max_range: float):
+def _crossings(o: np.ndarray, angles, seg: np.ndarray, max_range: float):
     """(distance t, ray index, wall index, fraction u along the wall) of every crossing of a ray
-    with a wall within (0.05, max_range), testing each ray against its `_candidate_pairs` walls."""
+    with a wall segment (seg [S, 4]) within (0.05, max_range), testing each ray against its
+    `_candidate_pairs` walls."""
     d = np.stack([np.cos(angles), np.sin(angles)], 1)            # [R, 2]
-    a = walls.seg[:, :2] - o                                      # [S, 2]
-    e = walls.seg[:, 2:] - walls.seg[:, :2]
-    ri, wi = _candidate_pairs(d, a, walls.seg[:, 2:] - o)
+    a = seg[:, :2] - o                                            # [S, 2]
+    e = seg[:, 2:] - seg[:, :2]
+    ri, wi = _candidate_pairs(d, a, seg[:, 2:] - o)
     dx, dy = d[:, 0].take(ri), d[:, 1].take(ri)                   # per pair (take: faster than d[ri, 0])
     den = dx * e[:, 1].take(wi) - dy * e[:, 0].take(wi)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -134,7 +136,8 @@ def _candidate_pairs(d: np.ndarray, a: np.ndarray, b: np.ndarray, margin: float 
     w1 = np.where(everything, 0, w1)
     starts = np.concatenate([s0, w0])
     counts = np.maximum(np.concatenate([s1, w1]) - starts, 0)
-    walls = np.tile(np.arange(len(a)), 2)
+    walls = np.arange(len(a))
+    walls = np.concatenate([walls, walls])                        # (np.tile's Python overhead, per call)
     total = int(counts.sum())
     first = np.cumsum(counts) - counts
     pos = np.arange(total) - np.repeat(first - starts, counts)
@@ -366,6 +369,9 @@ def _sky_elevation_terms(look: Look, elev: np.ndarray):
     return hor * (1 - t) + zen * t, None if look.night else np.sin(elev * 9 + look.cloud_phase * 0.7)
 
 
+_CLOUD, _CLOUD_RAIN = np.array([0.95, 0.95, 0.96]), np.array([0.4, 0.41, 0.43])
+
+
 def _sky_clouds(look: Look, c: np.ndarray, sine, columns) -> np.ndarray:
     """Sky colour from the elevation terms and the azimuth terms (a3, a7) of the same points."""
     if not look.night:
@@ -377,7 +383,7 @@ def _sky_clouds(look: Look, c: np.ndarray, sine, columns) -> np.ndarray:
         cloud *= 0.6 if not look.rain else 0.3
         cloud = cloud[..., None]
         c = c * (1 - cloud)
-        c += (np.array([0.95, 0.95, 0.96]) if not look.rain else np.array([0.4, 0.41, 0.43])) * cloud
+        c += (_CLOUD_RAIN if look.rain else _CLOUD) * cloud
     return c.astype(np.float32)
 
 

@@ -211,17 +211,17 @@ def _starts(start: np.ndarray, idx: np.ndarray) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(start[idx + 1] - start[idx])]).astype(np.intp)
 
 
-def _in_fan(walls: W.Walls, xy, yaw: float, half_angle: float) -> W.Walls:
-    """The walls not wholly outside the fan of directions yaw +- half_angle (< 90 deg) from xy:
-    the others cannot be crossed by a ray of the fan."""
-    p0, p1 = walls.seg[:, :2] - xy, walls.seg[:, 2:] - xy
-    keep = np.ones(len(walls), bool)
+def _in_fan(seg: np.ndarray, xy, yaw: float, half_angle: float) -> np.ndarray:
+    """[S] bool: is wall segment seg[i] not wholly outside the fan of directions yaw +- half_angle
+    (< 90 deg) from xy? The others cannot be crossed by a ray of the fan."""
+    p0, p1 = seg[:, :2] - xy, seg[:, 2:] - xy
+    keep = np.ones(len(seg), bool)
     for side in (1.0, -1.0):            # the fan lies to the right of its left edge, left of its right edge
         ex, ey = np.cos(yaw + side * half_angle), np.sin(yaw + side * half_angle)
         c0 = side * (ex * p0[:, 1] - ey * p0[:, 0])
         c1 = side * (ex * p1[:, 1] - ey * p1[:, 0])
         keep &= (c0 < 1e-6) | (c1 < 1e-6)
-    return walls.take(np.flatnonzero(keep))
+    return keep
 
 
 def simulate_radar(city: W.City, walls: W.Walls, objects: W.Objects | None, radar_xy, radar_yaw: float,
@@ -253,7 +253,9 @@ def simulate_radar(city: W.City, walls: W.Walls, objects: W.Objects | None, rada
     cxy, crcs, cvel, cid, rng_, az = cxy[inside], crcs[inside], cvel[inside], cid[inside], rng_[inside], az[inside]
     # occlusion: a 1-D depth buffer over azimuth from the walls (structure and vehicles)
     nb = len(RADAR_BINS)
-    occ = _in_fan(W.Walls.concat([walls, parts.walls]), radar_xy, radar_yaw, RADAR_FOV + 1e-3).near(radar_xy, RADAR_RANGE)
+    occ = np.concatenate([walls.seg, parts.walls.seg])     # only the segments: the depth is their nearest crossing
+    occ = occ[_in_fan(occ, radar_xy, radar_yaw, RADAR_FOV + 1e-3)]
+    occ = occ[W.near_mask(occ, radar_xy, RADAR_RANGE)]
     depth = ray_depth(radar_xy, radar_yaw + RADAR_BINS, occ, max_range=RADAR_RANGE + 10)
     b = np.clip(np.rint((az + RADAR_FOV) / (2 * RADAR_FOV) * (nb - 1)).astype(int), 0, nb - 1)
     visible = rng_ <= depth[b] + 0.6

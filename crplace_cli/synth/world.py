@@ -111,11 +111,16 @@ class Walls(_Columns):
         """The walls whose closest point lies within `radius` of `xy`."""
         if not len(self):
             return self
-        a, b = self.seg[:, :2], self.seg[:, 2:]
-        e = b - a
-        t = np.clip(((np.asarray(xy) - a) * e).sum(1) / np.maximum((e * e).sum(1), 1e-12), 0, 1)
-        d = a + t[:, None] * e - xy
-        return self.take(np.flatnonzero((d * d).sum(1) < radius * radius))
+        return self.take(np.flatnonzero(near_mask(self.seg, xy, radius)))
+
+
+def near_mask(seg: np.ndarray, xy, radius: float) -> np.ndarray:
+    """[S] bool: does segment seg[i] (x0, y0, x1, y1) pass within `radius` of `xy`?"""
+    a, b = seg[:, :2], seg[:, 2:]
+    e = b - a
+    t = np.clip(((np.asarray(xy) - a) * e).sum(1) / np.maximum((e * e).sum(1), 1e-12), 0, 1)
+    d = a + t[:, None] * e - xy
+    return (d * d).sum(1) < radius * radius
 
 
 def polygon_walls(poly, zlo, zhi, mat, obj=-1) -> Walls:
@@ -236,8 +241,8 @@ class City:
         hw, sw = c.half_road, c.sidewalk
         ix = np.clip(np.searchsorted(self.xs, x), 1, len(self.xs) - 1)
         iy = np.clip(np.searchsorted(self.ys, y), 1, len(self.ys) - 1)
-        xl, xr = self.xs[ix - 1], self.xs[ix]
-        yl, yr = self.ys[iy - 1], self.ys[iy]
+        xl, xr = self.xs.take(ix - 1), self.xs.take(ix)         # (take: faster than indexing, same values)
+        yl, yr = self.ys.take(iy - 1), self.ys.take(iy)
         dxl, dxr = x - xl, xr - x
         dyl, dyr = y - yl, yr - y
         near_x = dxl < dxr
