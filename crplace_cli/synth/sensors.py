@@ -172,12 +172,13 @@ def object_reflectors(objects: W.Objects) -> tuple[np.ndarray, np.ndarray, np.nd
 
 @dataclass
 class ObjectParts:
-    """What the radar derives from objects: their point reflectors (`object_reflectors`) and vehicle
-    walls (`Objects.geometry`), with each object's first row, so that the parts of a subset of the
-    objects are a cheap `take` (they are computed object by object, so equal to computing anew)."""
+    """What the radar derives from objects: their point reflectors (`object_reflectors`) and the
+    segments of their vehicle walls (`Objects.geometry`; the occlusion buffer needs no other wall
+    field), with each object's first row, so that the parts of a subset of the objects are a cheap
+    `take` (they are computed object by object, so equal to computing anew)."""
 
     reflectors: tuple          # xy [N, 2], rcs [N], velocity [N, 2], object id [N]
-    walls: W.Walls
+    wall_seg: np.ndarray       # [S, 4] x0, y0, x1, y1
     refl_start: np.ndarray     # [objects + 1]
     wall_start: np.ndarray
 
@@ -185,18 +186,18 @@ class ObjectParts:
     def of(cls, objects: W.Objects) -> "ObjectParts":
         ped = objects.is_ped()
         start = lambda n: np.concatenate([[0], np.cumsum(n)]).astype(np.intp)
-        return cls(object_reflectors(objects), objects.geometry()[0], start(np.where(ped, 1, 8)), start(np.where(ped, 0, 4)))
+        return cls(object_reflectors(objects), objects.geometry()[0].seg, start(np.where(ped, 1, 8)), start(np.where(ped, 0, 4)))
 
     def take(self, idx) -> "ObjectParts":
         idx = np.asarray(idx, np.intp)
         r, w = _rows(self.refl_start, idx), _rows(self.wall_start, idx)
-        return ObjectParts(tuple(a[r] for a in self.reflectors), self.walls.take(w),
+        return ObjectParts(tuple(a.take(r, axis=0) for a in self.reflectors), self.wall_seg.take(w, axis=0),
                            _starts(self.refl_start, idx), _starts(self.wall_start, idx))
 
     @staticmethod
     def concat(a: "ObjectParts", b: "ObjectParts") -> "ObjectParts":
         return ObjectParts(tuple(np.concatenate([x, y]) for x, y in zip(a.reflectors, b.reflectors)),
-                           W.Walls.concat([a.walls, b.walls]),
+                           np.concatenate([a.wall_seg, b.wall_seg]),
                            np.concatenate([a.refl_start, b.refl_start[1:] + a.refl_start[-1]]),
                            np.concatenate([a.wall_start, b.wall_start[1:] + a.wall_start[-1]]))
 
@@ -253,7 +254,7 @@ def simulate_radar(city: W.City, walls: W.Walls, objects: W.Objects | None, rada
     cxy, crcs, cvel, cid, rng_, az = cxy[inside], crcs[inside], cvel[inside], cid[inside], rng_[inside], az[inside]
     # occlusion: a 1-D depth buffer over azimuth from the walls (structure and vehicles)
     nb = len(RADAR_BINS)
-    occ = np.concatenate([walls.seg, parts.walls.seg])     # only the segments: the depth is their nearest crossing
+    occ = np.concatenate([walls.seg, parts.wall_seg])      # only the segments: the depth is their nearest crossing
     occ = occ[_in_fan(occ, radar_xy, radar_yaw, RADAR_FOV + 1e-3)]
     occ = occ[W.near_mask(occ, radar_xy, RADAR_RANGE)]
     depth = ray_depth(radar_xy, radar_yaw + RADAR_BINS, occ, max_range=RADAR_RANGE + 10)
