@@ -235,21 +235,29 @@ class SampleCache:
         """Raw arrays of one sample: images uint8 [N,H,W,3] (the first `cameras` cameras, default
         all), intrinsics, cam2lidar, img_aug (the same N), radar [P, F] (columns `radar_fields`)
         unless `with_radar` is false, and depth [N,H,W] float32 when asked."""
-        g = self._group(token)
+        grp = self._group(token)
+
+        def g(name):            # a dataset of the sample; a missing one is a damaged cache, not a bug
+            try:
+                return grp[name]
+            except KeyError:
+                raise CRPlaceError(f"{self.h5_path}: sample {token} lacks its {name!r} dataset (the cache is damaged; "
+                                   "run crplace preprocess again)") from None
+
         H, W = self.image_size
         n = len(self.cameras) if cameras is None else cameras
         out = {
-            "images": decode_images(g["images"][:n] if n else (), (H, W), f"{self.h5_path}: sample {token}"),
-            "intrinsics": g["intrinsics"][:n],
-            "cam2lidar": g["cam2lidar"][:n],
-            "img_aug": g["img_aug"][:n],
+            "images": decode_images(g("images")[:n] if n else (), (H, W), f"{self.h5_path}: sample {token}"),
+            "intrinsics": g("intrinsics")[:n],
+            "cam2lidar": g("cam2lidar")[:n],
+            "img_aug": g("img_aug")[:n],
         }
         if with_radar:
-            out["radar"] = g["radar"][()].reshape(-1, len(self.radar_fields))
+            out["radar"] = g("radar")[()].reshape(-1, len(self.radar_fields))
         if with_depth:
-            if "depth" not in g:
+            if "depth" not in grp:
                 raise CRPlaceError(f"{self.h5_path}: sample {token} has no LiDAR depth")
-            out["depth"] = rasterise_depth(g["depth"][()], g["depth_offsets"][()][: n + 1], (H, W))
+            out["depth"] = rasterise_depth(g("depth")[()], g("depth_offsets")[()][: n + 1], (H, W))
         return out
 
     def decode(self, token: str, needs: Needs = Needs()) -> dict:

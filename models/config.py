@@ -98,6 +98,7 @@ class ModelConfig:
         return int(round((hi - lo) / step))
 
     def validate(self) -> "ModelConfig":
+        _check_types(self)
         if self.variant not in VARIANTS:
             raise ModelError(f"unknown model {self.variant!r}; choose one of {', '.join(VARIANTS)}")
         if self.aggregator not in AGGREGATORS:
@@ -149,6 +150,59 @@ class ModelConfig:
 
     def replace(self, **overrides) -> "ModelConfig":
         return ModelConfig.from_dict({**self.to_dict(), **overrides}).validate()
+
+
+# Sizes and counts that must be >= 1 (the other integer fields must be >= 0), and lengths that must be > 0.
+_POSITIVE_INTS = {"cameras", "fpn_channels", "feature_stride", "context_channels", "camera_z_bins", "bev_downsample",
+                  "bev_channels", "radar_features", "pillar_channels", "attn_heads", "attn_points", "polar_rings",
+                  "polar_sectors", "dft_crop", "polar_supersample", "dft_channels", "netvlad_clusters", "sequence_length",
+                  "lstm_hidden", "former_layers", "former_points", "former_ffn"}
+_POSITIVE_FLOATS = {"camera_bev_cell", "half_range", "bamg_temperature", "radar_image_range", "radar_image_cell", "gem_p"}
+_SEQUENCES = {"image_size": (2, int), "dbound": (3, float), "vgg_channels": (4, int), "former_heights": (None, float)}
+
+
+def _is_number(v) -> bool:
+    import math
+
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_types(cfg: ModelConfig) -> None:
+    """Each field of the type (and sign) its default has, so that a bad `--set key=value` or
+    config file is refused with its name rather than failing deep inside the network."""
+    for f in dataclasses.fields(cfg):
+        v, name = getattr(cfg, f.name), f.name
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        bad = None
+        if name in _SEQUENCES:
+            n, kind = _SEQUENCES[name]
+            ok = isinstance(v, (tuple, list)) and len(v) > 0 and (n is None or len(v) == n) and all(
+                _is_number(x) and (kind is float or isinstance(x, int)) for x in v)
+            if not ok:
+                bad = f"{n or 'one or more'} {'integers' if kind is int else 'numbers'}"
+            elif kind is int and min(v) < 1:
+                bad = "positive integers"
+        elif isinstance(default, bool):
+            bad = None if isinstance(v, bool) else "true or false"
+        elif isinstance(default, int):
+            if not (isinstance(v, int) and not isinstance(v, bool)):
+                bad = "an integer"
+            elif v < (1 if name in _POSITIVE_INTS else 0):
+                bad = "a positive integer" if name in _POSITIVE_INTS else "an integer >= 0"
+        elif isinstance(default, float):
+            if not _is_number(v):
+                bad = "a number"
+            elif name in _POSITIVE_FLOATS and v <= 0:
+                bad = "a number > 0"
+        elif isinstance(default, str) or (default is None and name == "backbone_weights"):
+            bad = None if isinstance(v, str) or (default is None and v is None) else "a string"
+        elif isinstance(default, dict):
+            bad = None if isinstance(v, dict) else "a JSON object"
+        if bad:
+            raise ModelError(f"model option {name}: expected {bad}, got {v!r}")
+    lo, hi, step = cfg.dbound
+    if not (step > 0 and hi > lo):
+        raise ModelError(f"model option dbound: expected [lo, hi, step] with hi > lo and step > 0, got {list(cfg.dbound)}")
 
 
 PRESETS: dict[str, ModelConfig] = {

@@ -161,6 +161,17 @@ def test_errors(cache_dir, tmp_path):
         SampleCache(other)
 
 
+@pytest.mark.parametrize("name", ["images", "intrinsics", "cam2lidar", "img_aug", "radar"])
+def test_a_sample_missing_a_dataset_is_a_one_line_cache_error(cache_dir, name):
+    path, _ = cache_dir
+    with h5py.File(os.path.join(path, "samples.h5"), "a") as f:
+        del f["samples"]["tok001"][name]
+    c = SampleCache(path)
+    with pytest.raises(CRPlaceError, match=f"sample tok001 lacks its '{name}' dataset .*preprocess again"):
+        c.batch(["tok000", "tok001"])
+    assert c.batch(["tok000"]).batch_size == 1          # the other samples still read
+
+
 def test_empty_set_and_training_check(tmp_path):
     rng = np.random.default_rng(1)
     recs = [make_record(i, rng) for i in range(2)]

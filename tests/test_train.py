@@ -791,3 +791,22 @@ def test_condition_coverage_warns_when_val_has_a_condition_training_never_pairs(
     assert len(warnings) == 1 and warnings[0].startswith("no training anchor or positive is rain, though 1 val queries are")
     idx.positives = [np.array([0, 3]), np.array([2])]       # a rain frame as a positive: covered
     assert condition_coverage(FakeCache(), idx)[1] == []
+
+
+@pytest.mark.parametrize("setting, expected", [
+    ("bev_channels=abc", "bev_channels: expected an integer, got 'abc'"),
+    ("bev_channels=-4", "bev_channels: expected a positive integer, got -4"),
+    ("bev_channels=2.5", "bev_channels: expected an integer, got 2.5"),
+    ("cameras=0", "cameras: expected a positive integer, got 0"),
+    ("backbone_frozen=maybe", "backbone_frozen: expected true or false, got 'maybe'"),
+    ("depth_loss_weight=abc", "depth_loss_weight: expected a number, got 'abc'"),
+    ("dbound=[1,2]", "dbound: expected 3 numbers"),
+    ("image_size=abc", "image_size: expected 2 integers"),
+])
+def test_cli_set_with_a_value_of_the_wrong_type_is_a_one_line_error(cache, tmp_path, setting, expected):
+    r = CliRunner().invoke(cli, ["train", str(cache), "-o", str(tmp_path / "r"), "--preset", "tiny", "--mining", "inbatch",
+                                 "--epochs", "1", "--batch-size", "2", "--max-queries", "2", "--no-depth-loss",
+                                 "--val-every", "0", "--set", setting])
+    assert r.exit_code == 1, r.output
+    assert expected in r.output and "Traceback" not in r.output and "internal error" not in r.output
+    assert not (tmp_path / "r" / "last.pt").exists()
