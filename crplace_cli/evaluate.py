@@ -23,6 +23,12 @@ def resolve_descriptors(input_path: str, set_name: str | None, checkpoint: str |
     from db.store import is_descriptor_file
 
     if is_descriptor_file(input_path):
+        if scenes or samples:       # a user would take the results for the selection's
+            raise CRPlaceError(f"{input_path}: is a descriptor file, whose queries are all used; --scene/--sample "
+                               "select samples of a cache or dataroot (or use merge-db / build-db to make a smaller file)")
+        unused = [o for o, v in (("--checkpoint", checkpoint), ("--version", version)) if v]   # (--set has a default)
+        if unused:
+            warn(f"{' and '.join(unused)} not used: {input_path} is a descriptor file (already encoded)")
         return input_path
     if not os.path.exists(input_path):
         if os.path.exists(input_path + ".partial"):

@@ -73,6 +73,19 @@ def test_query_json_lines_and_outputs(mapq):
     assert len(json.loads(r.stdout.splitlines()[0])["matches"]) == 120
 
 
+@pytest.mark.parametrize("cmd", ["query", "eval"])
+def test_selection_options_on_a_descriptor_file_are_refused_or_warned(mapq, cmd):
+    tmp = mapq[0]
+    for sel in (["--scene", "scene-0001"], ["--sample", "q3"]) if cmd == "query" else ():   # (eval has no selection)
+        r = run(cmd, tmp / "map.h5", tmp / "q.h5", *sel, "--json")
+        assert r.exit_code == 1 and "is a descriptor file, whose queries are all used" in r.output, r.output
+        assert r.stdout == ""
+    r = run(cmd, tmp / "map.h5", tmp / "q.h5", "--checkpoint", tmp / "none.pt", "--json")
+    assert r.exit_code == 0, r.output
+    assert "--checkpoint not used" in r.stderr
+    assert json.loads(r.stdout.splitlines()[0])                     # the data still on stdout, as JSON
+
+
 def test_eval_json_shape_and_values(mapq):
     tmp, m, qd, qxy = mapq
     r = run("eval", tmp / "map.h5", tmp / "q.h5", "--json", "--by-condition", "--pr-curve", tmp / "pr.png",
