@@ -302,15 +302,17 @@ Examples:
     @click.option("--index", "index_kind", default=None, help=INDEX_HELP + " Default: the first input's kind.")
     @click.option("--threads", type=int, default=None)
     @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
+    @click.option("--allow-missing-shards", is_flag=True,
+                  help="Merge shards of build-db --shard K/N that do not cover 1..N (refused by default: the merged map would lack their samples).")
     @click.option("--json", "as_json", is_flag=True, help="Print the merged file's summary as JSON.")
-    def merge_db(inputs, out, index_kind, threads, overwrite, as_json):
+    def merge_db(inputs, out, index_kind, threads, overwrite, allow_missing_shards, as_json):
         from db.store import describe, partial_path
 
         check_counts(threads=threads)
         check_outputs([out, partial_path(out)], inputs)
         refuse_existing(out, overwrite)
         check_writable(out, "merged file")
-        path = merge_files(list(inputs), out, index_kind, threads)
+        path = merge_files(list(inputs), out, index_kind, threads, allow_missing_shards=allow_missing_shards)
         d = describe(path, verify=False)
         if as_json:
             emit_json(d)

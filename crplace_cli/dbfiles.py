@@ -226,7 +226,8 @@ def build_from_npz(npz: str, out: str, index: str = "flat", shard=None, model: s
         return w.finish(before_rename=index_for_build(index, threads))
 
 
-def merge_files(inputs: list[str], out: str, index_kind: str | None = None, threads: int | None = None) -> str:
+def merge_files(inputs: list[str], out: str, index_kind: str | None = None, threads: int | None = None,
+                allow_missing_shards: bool = False) -> str:
     """Concatenate descriptor files of one model; refuses other models, checkpoints or shared tokens."""
     from db.index import index_for_build, stored_index_info
     from db.store import (DescriptorWriter, identity_mismatch, iter_rows, open_descriptors, partial_path, read_attrs,
@@ -269,8 +270,14 @@ def merge_files(inputs: list[str], out: str, index_kind: str | None = None, thre
         if parsed:
             ns = {n for _, n in parsed}
             ks = sorted(k for k, _ in parsed)
-            if len(ns) == 1 and ks != list(range(1, next(iter(ns)) + 1)):
-                warn(f"shards {', '.join(shards)} do not cover 1..{next(iter(ns))}; the map is incomplete")
+            n = next(iter(ns))
+            if len(ns) == 1 and ks != list(range(1, n + 1)):
+                missing = [str(k) for k in range(1, n + 1) if k not in ks]
+                msg = (f"shards {', '.join(shards)} do not cover 1..{n} (missing {', '.join(missing) or 'none'}"
+                       f"{', repeated ' + ', '.join(sorted({str(k) for k in ks if ks.count(k) > 1})) if len(set(ks)) < len(ks) else ''})")
+                if not allow_missing_shards:   # a merged file looks complete: a silent gap would be lost data
+                    raise CRPlaceError(f"{metas[0][0]}: {msg}; pass --allow-missing-shards to merge them anyway")
+                warn(f"{msg}; the map is incomplete")
             metas = [m for _, m in sorted(zip(parsed, metas), key=lambda t: t[0][0])]
     kind = index_kind or ((st0 or {}).get("factory") or "flat")
     attrs = {k: v for k, v in a0.items() if k in ("model", "config", "checkpoint_sha256", "checkpoint", "dataset", "metric")}

@@ -222,6 +222,13 @@ def test_shards_merge_to_the_unsharded_file(tmp_path):
         np.testing.assert_array_equal(getattr(merged, k), getattr(full, k))
     with h5py.File(tmp_path / "merged.h5", "r") as f:
         assert f.attrs["descriptors_sha256"] == load(tmp_path / "full.h5").attrs["descriptors_sha256"]
+    # a missing shard is refused (the merged map would look complete), unless asked for
+    r = run("merge-db", parts[0], parts[2], "-o", tmp_path / "gap.h5")
+    assert r.exit_code == 1 and "do not cover 1..3 (missing 2)" in r.stderr and "--allow-missing-shards" in r.stderr
+    assert not (tmp_path / "gap.h5").exists() and not (tmp_path / "gap.h5.partial").exists()
+    r = run("merge-db", parts[0], parts[2], "-o", tmp_path / "gap.h5", "--allow-missing-shards", "--json")
+    assert r.exit_code == 0 and "the map is incomplete" in r.stderr
+    assert json.loads(r.stdout)["samples"] == sizes[0] + sizes[2]
     # overlapping tokens and other models are refused
     r = run("merge-db", parts[0], tmp_path / "full.h5", "-o", tmp_path / "x.h5")
     assert r.exit_code == 1 and "overlapping" in r.stderr and not (tmp_path / "x.h5").exists()
