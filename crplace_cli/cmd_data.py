@@ -8,7 +8,7 @@ import click
 
 from .common import check_writable, command, emit_json, info, progress, warn
 from .errors import CRPlaceError
-from .guards import CACHE_FILES, DATA_FOLDERS, check_outputs
+from .guards import CACHE_FILES, DATA_FOLDERS, check_output_folder, check_outputs
 
 PREPROCESS_EPILOG = """\b
 Examples:
@@ -77,6 +77,7 @@ def register(group) -> None:
         from .preprocess import PreprocessConfig, preprocess
         from .split import SplitParams
 
+        check_output_folder(out_dir, [dataroot], "cache")
         versions = versions or default_version(dataroot)
         check_outputs([os.path.join(out_dir, n) for n in CACHE_FILES],
                       [os.path.join(dataroot, d) for d in (*versions, *DATA_FOLDERS)])

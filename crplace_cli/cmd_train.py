@@ -6,7 +6,7 @@ import click
 import os
 
 from .common import command, emit_json, info, progress
-from .guards import check_outputs
+from .guards import check_output_folder, check_outputs
 
 TRAIN_EPILOG = """\b
 Examples:
@@ -140,6 +140,7 @@ def register_train(group) -> None:
         overrides = parse_set_options(sets)
         if aggregator:
             overrides["aggregator"] = aggregator
+        check_output_folder(run_dir, [cache, *extra_anchors], "run")
         check_outputs([os.path.join(run_dir, n) for n in ("config.json", "last.pt", "best.pt", "metrics.csv")],
                       [cache, *extra_anchors, overrides.get("backbone_weights")])
         cfg = T.TrainConfig(model=model, preset=preset, overrides=overrides, epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step, lr_gamma=lr_gamma,

@@ -69,6 +69,14 @@ def check_outputs(outputs, inputs) -> None:
                 raise CRPlaceError(f"{o}: the output would replace a file of the input {src}; write it elsewhere")
 
 
+def check_output_folder(out_dir, input_dirs, what: str) -> None:
+    """Raise CRPlaceError when the output folder `out_dir` is one of the input folders: its files
+    would be mixed into the input (a cache written into its dataroot, a run into its cache)."""
+    for src in input_dirs:
+        if src is not None and os.path.isdir(src) and os.path.realpath(out_dir) == os.path.realpath(src):
+            raise CRPlaceError(f"{os.fspath(out_dir)}: is also the input folder {os.fspath(src)}; write the {what} to a folder of its own")
+
+
 def refuse_existing(out, overwrite: bool) -> None:
     """A complete output is only replaced when `--overwrite` is given."""
     if not overwrite and os.path.exists(os.fspath(out)):

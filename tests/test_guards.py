@@ -75,6 +75,22 @@ def test_preprocess_refuses_to_write_over_its_dataset(tmp_path):
     assert (root / "v1.0-mini" / "split.json").read_text() == "[]"
 
 
+def test_an_output_folder_that_is_the_input_folder_is_refused(encoded, tmp_path):
+    root, cache, ckpt = encoded
+    before = sorted(os.listdir(cache)), sorted(os.listdir(root))
+    for args, what in (((("preprocess", root, "--version", "v1.0-mini", "-o", root)), "cache"),
+                       (("preprocess", root, "--version", "v1.0-mini", "-o", os.path.join(str(root), ".")), "cache"),
+                       (("train", cache, "-o", cache, "--preset", "tiny", "--epochs", "1"), "run"),
+                       (("train", cache, "-o", tmp_path / "x", "--extra-anchors", tmp_path / "x"), None)):
+        if what is None:                     # an extra-anchors cache is an input folder too
+            (tmp_path / "x").mkdir()
+            what = "run"
+        r = run(*args)
+        assert r.exit_code == 1, (args, r.output)
+        assert "is also the input folder" in r.stderr and f"write the {what} to a folder of its own" in r.stderr, r.output
+    assert (sorted(os.listdir(cache)), sorted(os.listdir(root))) == before
+
+
 def test_complete_outputs_need_overwrite(built):
     t = built
     before = _bytes(t / "m.h5")
