@@ -158,10 +158,19 @@ def _reranker(rerank, m_path: str, q, f, k_out: int):
             raise CRPlaceError(f"{q.path}: BEV maps of shape {tuple(q.bev_maps.shape[1:])} do not match the map "
                                f"{m_path} ({tuple(f['bev_maps'].shape[1:])})")
         return lambda dist, idx: tuple(a[:, :k_out] for a in rerank_bev(q.bev_maps, f["bev_maps"], dist, idx, k, alpha))
+    def no_histograms(path, model):
+        from models.config import VARIANTS
+        from models.network import USES_RADAR
+
+        if model in VARIANTS and model not in USES_RADAR:     # rebuilding would not help: the model reads no radar
+            return CRPlaceError(f"{path}: has no RCS histograms: re-ranking with {name} needs a model that reads radar; "
+                                f"{model} does not")
+        return CRPlaceError(f"{path}: has no RCS histograms (rcs_histograms); rebuild it with build-db to re-rank with {name}")
+
     if "rcs_histograms" not in f:
-        raise CRPlaceError(f"{m_path}: has no RCS histograms (rcs_histograms); rebuild it with build-db to re-rank with {name}")
+        raise no_histograms(m_path, str(f.attrs.get("model", "")))
     if q.rcs_histograms is None:
-        raise CRPlaceError(f"{q.path}: has no RCS histograms (rcs_histograms); rebuild it with build-db to re-rank with {name}")
+        raise no_histograms(q.path, str(q.attrs.get("model", "")))
     return lambda dist, idx: tuple(a[:, :k_out] for a in rerank_rcshr(q.rcs_histograms, f["rcs_histograms"], dist, idx, k, alpha))
 
 

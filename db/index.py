@@ -97,6 +97,10 @@ def _faiss_msg(e: Exception) -> str:
 
 def new_index(factory: str, dim: int):
     faiss = _faiss()
+    if any(part.strip().startswith("IDMap") for part in str(factory).split(",")):
+        # add() fails on an IDMap (it needs add_with_ids); the rows' order is the id here anyway
+        raise DBError(f"index factory string {factory!r}: IDMap is not supported (search results are already the "
+                      "map's row numbers); drop the IDMap prefix")
     try:
         index = faiss.index_factory(int(dim), factory, faiss.METRIC_L2)
     except (RuntimeError, ValueError) as e:

@@ -76,7 +76,11 @@ def plot_pr(path, curves: dict, title: str = "Precision-recall (top-1)") -> str:
     ax.set_ylim(0, 1.02)
     ax.grid(True, alpha=0.3)
     ax.set_title(title)
-    ax.legend(loc="lower left", fontsize=8)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="lower left", fontsize=8)
+    else:                       # every curve empty: an empty plot, without matplotlib's legend warning
+        ax.text(0.5, 0.5, "no points to draw", ha="center", va="center",
+                transform=ax.transAxes, fontsize=9)
     return save_figure(fig, path)
 
 

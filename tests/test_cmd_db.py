@@ -395,3 +395,15 @@ def test_image_fit_follows_the_checkpoint(encoded, tmp_path):
     np.testing.assert_allclose(load(tmp_path / "dr.h5").descriptors, load(tmp_path / "m.h5").descriptors, atol=1e-5)
     d_crop, _ = _direct(cache, ckpt, load(tmp_path / "m.h5").sample_tokens.tolist())
     assert np.abs(d_crop - load(tmp_path / "m.h5").descriptors).max() > 1e-3   # the fit reaches the descriptor
+
+
+def test_an_empty_pr_curve_plots_without_a_warning(tmp_path):
+    import warnings
+
+    from db import plots
+
+    empty = {"recall": [], "precision": [], "f1": [], "thresholds": []}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")          # matplotlib's "No artists with labels" leaked to stderr under -q
+        plots.plot_pr(tmp_path / "pr.png", {"q": empty})
+    assert (tmp_path / "pr.png").stat().st_size > 0

@@ -60,6 +60,9 @@ def test_ivfpq_builds_on_small_sets():
 def test_bad_factory_is_one_line_error():
     with pytest.raises(DBError, match="invalid FAISS index factory"):
         build_index(np.zeros((3, 4), np.float32), "NoSuchIndex99")
+    for fac in ("IDMap,Flat", "IDMap2,HNSW8"):          # add() would fail inside FAISS (it needs add_with_ids)
+        with pytest.raises(DBError, match="IDMap is not supported"):
+            build_index(np.zeros((3, 4), np.float32), fac)
 
 
 def test_index_stored_in_file_and_rebuilt_when_stale(tmp_path):

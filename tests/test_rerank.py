@@ -75,8 +75,8 @@ def test_rerank_matches_the_reference_on_crafted_histograms():
     assert got[0].tolist()[2:] == [-1, -1]
 
 
-def _write(path, desc, xy, tokens, hist):
-    with DescriptorWriter(path, desc.shape[1], {"model": "m", "checkpoint_sha256": "s"},
+def _write(path, desc, xy, tokens, hist, model="m"):
+    with DescriptorWriter(path, desc.shape[1], {"model": model, "checkpoint_sha256": "s"},
                           rcs_bins=None if hist is None else hist.shape[1]) as w:
         w.append(desc, tokens, xy, rcs_histograms=hist)
         return w.finish(before_rename=index_for_build("flat", None))
@@ -126,3 +126,8 @@ def test_rerank_errors_are_one_line(files):
         r = run("eval", *args, "--rerank", "rcshr", "--allow-mismatch", "--recall-at", "1")
         assert r.exit_code == 1 and msg in r.stderr and "Traceback" not in r.output, r.output
         assert len(r.stderr.strip().splitlines()) == 1
+    # a camera-only model never has histograms: rebuilding is no advice
+    _write(files / "cam.h5", np.eye(5, 8, dtype=np.float32), np.zeros((5, 2)), [f"c{i}" for i in range(5)], None, "bevfusion-c")
+    r = run("eval", files / "map.h5", files / "cam.h5", "--rerank", "rcshr", "--allow-mismatch", "--recall-at", "1")
+    assert r.exit_code == 1 and "needs a model that reads radar; bevfusion-c does not" in r.stderr, r.output
+    assert "rebuild" not in r.stderr
