@@ -30,6 +30,9 @@ def versions_of(dataroot: str, version: str | None) -> list[str]:
         return [v for v in version.split(",") if v]
     found = sorted(p for p in os.listdir(dataroot) if os.path.isfile(os.path.join(dataroot, p, "scene.json")))
     if not found:
+        if os.path.exists(os.path.join(dataroot, "split.json")):   # a cache that lost its samples.h5
+            raise CRPlaceError(f"{dataroot}: a sample cache without samples.h5 (incomplete or damaged; run crplace "
+                               "preprocess again), and no nuScenes version folder either")
         raise CRPlaceError(f"{dataroot}: no nuScenes version folder (with scene.json) found; pass --version")
     return found
 

@@ -181,3 +181,15 @@ def test_select_tokens_reference():
     order = [("a1", "A"), ("b1", "B"), ("a2", "A"), ("c1", "C")]
     assert select_tokens(order, ["C", "A"], ["b1", "a1"]) == ["c1", "a1", "a2", "b1"]
     assert select_tokens(order, (), ["c1", "c1"]) == ["c1"]
+
+
+def test_a_cache_without_samples_h5_is_not_called_a_dataroot(tmp_path):
+    from crplace_cli.dataroot import versions_of
+    from crplace_cli.errors import CRPlaceError
+
+    (tmp_path / "split.json").write_text("{}")
+    with pytest.raises(CRPlaceError, match="a sample cache without samples.h5 .*preprocess again"):
+        versions_of(str(tmp_path), None)
+    (tmp_path / "split.json").unlink()
+    with pytest.raises(CRPlaceError, match="no nuScenes version folder"):
+        versions_of(str(tmp_path), None)
