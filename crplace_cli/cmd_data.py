@@ -81,9 +81,15 @@ def register(group) -> None:
         versions = versions or default_version(dataroot)
         check_outputs([os.path.join(out_dir, n) for n in CACHE_FILES],
                       [os.path.join(dataroot, d) for d in (*versions, *DATA_FOLDERS)])
+        made = not os.path.exists(out_dir)
         check_writable(os.path.join(out_dir, "samples.h5"), "cache")
         cfg = PreprocessConfig(sweeps=sweeps, image_size=image_size, image_fit=image_fit, split=SplitParams(location=location))
-        res = preprocess(dataroot, list(versions), out_dir, cfg, workers=workers, skip_bad=skip_bad, progress=progress)
+        try:
+            res = preprocess(dataroot, list(versions), out_dir, cfg, workers=workers, skip_bad=skip_bad, progress=progress)
+        except BaseException:
+            if made and os.path.isdir(out_dir) and not os.listdir(out_dir):
+                os.rmdir(out_dir)       # a failed run leaves no empty cache folder behind
+            raise
         for token, err in res["skipped"]:
             warn(f"skipped sample {token}: {err}")
         c = res["counts"]

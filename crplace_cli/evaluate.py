@@ -77,6 +77,15 @@ def check_compatible(map_attrs: dict, q_attrs: dict, map_path: str, q_path: str,
         warn(where)
 
 
+def warn_shared_samples(m, q, map_path: str, q_path: str) -> None:
+    """Warn when queries are also map entries: each finds itself at distance 0, which inflates recall
+    (e.g. the same file given as map and queries)."""
+    shared = len(set(map(str, m.sample_tokens)) & set(map(str, q.sample_tokens)))
+    if shared:
+        warn(f"{q_path}: {shared} of {len(q)} queries are also samples of the map {map_path}; they find themselves "
+             "(recall counts them as correct)")
+
+
 def _open_map(map_path: str, threads):
     from db.index import load_index
     from db.store import load
@@ -239,6 +248,7 @@ def evaluate_files(map_path: str, queries_path: str, radius: float = 9.0, recall
     q = _load_queries(queries_path, set_name, checkpoint, m.attrs, yaw=report is not None, bev=_needs_bev(rerank),
                       device=device, threads=threads)
     check_compatible(m.attrs, q.attrs, map_path, queries_path, allow_mismatch)
+    warn_shared_samples(m, q, map_path, queries_path)
     if not m.has_poses().all():
         raise CRPlaceError(f"{map_path}: {int((~m.has_poses()).sum())} map entries have no pose; cannot evaluate")
     if not q.has_poses().all():

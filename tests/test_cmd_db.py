@@ -407,3 +407,12 @@ def test_an_empty_pr_curve_plots_without_a_warning(tmp_path):
         warnings.simplefilter("error")          # matplotlib's "No artists with labels" leaked to stderr under -q
         plots.plot_pr(tmp_path / "pr.png", {"q": empty})
     assert (tmp_path / "pr.png").stat().st_size > 0
+
+
+def test_eval_warns_when_the_queries_are_map_samples(mapq):
+    tmp = mapq[0]
+    r = run("eval", tmp / "map.h5", tmp / "map.h5", "--json")
+    assert r.exit_code == 0 and json.loads(r.stdout)["recall"]["1"] == 1.0
+    assert "120 of 120 queries are also samples of the map" in r.stderr
+    r = run("eval", tmp / "map.h5", tmp / "q.h5", "--json")
+    assert r.exit_code == 0 and "also samples of the map" not in r.stderr

@@ -281,6 +281,16 @@ def test_two_versions_and_location(dataset, tmp_path):
     assert res["processed"] == 6
 
 
+def test_a_failed_preprocess_leaves_no_empty_cache_folder(dataset, tmp_path):
+    out = tmp_path / "new" / "c"
+    r = CliRunner().invoke(cli, ["preprocess", str(dataset.root), "-o", str(out), "--location", "nowhere"])
+    assert r.exit_code == 1 and "nowhere" in r.output, r.output
+    assert not out.exists()
+    (tmp_path / "kept").mkdir()                  # a folder the user made stays
+    r = CliRunner().invoke(cli, ["preprocess", str(dataset.root), "-o", str(tmp_path / "kept"), "--location", "nowhere"])
+    assert r.exit_code == 1 and (tmp_path / "kept").is_dir()
+
+
 def test_version_defaults_to_the_only_version_folder(dataset, cache, tmp_path):
     src, _ = cache
     out = tmp_path / "c"
