@@ -131,7 +131,9 @@ class SampleCache:
             with open(split_path) as f:
                 doc = json.load(f)
             self.split = {s: list(doc["sets"][s]) for s in doc["sets"]}
-        except (ValueError, KeyError, TypeError) as e:
+        except KeyError as e:
+            raise CRPlaceError(f"{split_path}: malformed split file (no {e} entry; run crplace preprocess again)") from None
+        except (ValueError, TypeError) as e:
             raise CRPlaceError(f"{split_path}: malformed split file ({e})") from None
         self.params = doc.get("params", {})
         self.counts = doc.get("counts", {})

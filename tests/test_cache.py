@@ -153,6 +153,11 @@ def test_errors(cache_dir, tmp_path):
     other.mkdir()
     with pytest.raises(CRPlaceError, match="not a sample cache"):
         SampleCache(other)
+    # a split file without its sets
+    bad = write_cache(tmp_path / "bad", recs[:2], {"database": ["tok000"], "train": ["tok001"], "val": [], "test": []})
+    (bad / "split.json").write_text(json.dumps({"params": {}}))
+    with pytest.raises(CRPlaceError, match=r"split.json: malformed split file \(no 'sets' entry; run crplace preprocess again\)"):
+        SampleCache(bad)
     # a wrong kind
     (other / "split.json").write_text(json.dumps({"sets": {}}))
     with h5py.File(other / "samples.h5", "w") as f:
