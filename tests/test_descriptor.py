@@ -291,5 +291,5 @@ def test_camera_global_dim_0_is_the_standardised_pooled_features_with_nothing_to
     z = (pooled - pooled.mean(0)) / torch.sqrt(pooled.var(0, unbiased=False) + 1e-5)
     ref = torch.nn.functional.normalize(z, dim=-1).reshape(3, -1) / 6 ** 0.5
     torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-4)
-    with pytest.raises(models.ModelError, match="camera_global_dim >= 0"):
+    with pytest.raises(models.ModelError, match="camera_global_dim: expected an integer >= 0, got -1"):
         models.config_for("crplace", "tiny", camera_global="ordered", camera_global_dim=-1)

@@ -13,6 +13,7 @@ import torch
 import models
 from crplace_cli import cache as cache_mod
 from crplace_cli.cache import Needs, SampleCache
+from crplace_cli.errors import CRPlaceError
 from crplace_cli.loader import SampleDataset, iter_batches
 from test_cache import make_record, write_cache
 
@@ -118,7 +119,7 @@ def test_camera_only_model_never_reads_radar(cache_dir):
     with SampleCache(cache_dir) as c:
         b = c.batch(TOKENS[:2], needs=Needs.of(models.build_model("bevfusion-c", preset="tiny")))
         assert b.images.shape[:2] == (2, 6) and b.radar_points.shape == (0, len(models.RADAR_FEATURES))
-        with pytest.raises(KeyError):
+        with pytest.raises(CRPlaceError, match="lacks its 'radar' dataset"):
             c.batch(TOKENS[:2])
 
 
