@@ -77,8 +77,8 @@ def register(group) -> None:
         from .preprocess import PreprocessConfig, preprocess
         from .split import SplitParams
 
-        check_output_folder(out_dir, [dataroot], "cache")
         versions = versions or default_version(dataroot)
+        check_output_folder(out_dir, [dataroot, *(os.path.join(dataroot, d) for d in (*versions, *DATA_FOLDERS))], "cache")
         check_outputs([os.path.join(out_dir, n) for n in CACHE_FILES],
                       [os.path.join(dataroot, d) for d in (*versions, *DATA_FOLDERS)])
         made = not os.path.exists(out_dir)

@@ -268,15 +268,17 @@ def merge_files(inputs: list[str], out: str, index_kind: str | None = None, thre
         except ValueError:
             parsed = None
         if parsed:
-            ns = {n for _, n in parsed}
+            ns = sorted({n for _, n in parsed})
             ks = sorted(k for k, _ in parsed)
-            n = next(iter(ns))
-            if len(ns) == 1 and ks != list(range(1, n + 1)):
-                missing = [str(k) for k in range(1, n + 1) if k not in ks]
-                msg = (f"shards {', '.join(shards)} do not cover 1..{n} (missing {', '.join(missing) or 'none'}"
-                       f"{', repeated ' + ', '.join(sorted({str(k) for k in ks if ks.count(k) > 1})) if len(set(ks)) < len(ks) else ''})")
-                if not allow_missing_shards:   # a merged file looks complete: a silent gap would be lost data
-                    raise CRPlaceError(f"{metas[0][0]}: {msg}; pass --allow-missing-shards to merge them anyway")
+            msg = None
+            if len(ns) > 1:                    # parts of different splits can never make one whole map
+                msg = f"shards {', '.join(shards)} come from splits into {' and '.join(map(str, ns))} parts"
+            elif ks != list(range(1, ns[0] + 1)):   # (repeats are refused above as overlapping tokens)
+                missing = [str(k) for k in range(1, ns[0] + 1) if k not in ks]
+                msg = f"shards {', '.join(shards)} do not cover 1..{ns[0]} (missing {', '.join(missing)})"
+            if msg and not allow_missing_shards:   # a merged file looks complete: a silent gap would be lost data
+                raise CRPlaceError(f"{metas[0][0]}: {msg}; pass --allow-missing-shards to merge them anyway")
+            if msg:
                 warn(f"{msg}; the map is incomplete")
             metas = [m for _, m in sorted(zip(parsed, metas), key=lambda t: t[0][0])]
     kind = index_kind or ((st0 or {}).get("factory") or "flat")

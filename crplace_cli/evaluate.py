@@ -167,11 +167,13 @@ def _reranker(rerank, m_path: str, q, f, k_out: int):
             raise CRPlaceError(f"{q.path}: BEV maps of shape {tuple(q.bev_maps.shape[1:])} do not match the map "
                                f"{m_path} ({tuple(f['bev_maps'].shape[1:])})")
         return lambda dist, idx: tuple(a[:, :k_out] for a in rerank_bev(q.bev_maps, f["bev_maps"], dist, idx, k, alpha))
+
     def no_histograms(path, model):
         from models.config import VARIANTS
         from models.network import USES_RADAR
 
-        if model in VARIANTS and model not in USES_RADAR:     # rebuilding would not help: the model reads no radar
+        reads_radar = USES_RADAR | {"autoplace"}          # (autoplace reads radar without a BEV radar stream)
+        if model in VARIANTS and model not in reads_radar:    # rebuilding would not help: the model reads no radar
             return CRPlaceError(f"{path}: has no RCS histograms: re-ranking with {name} needs a model that reads radar; "
                                 f"{model} does not")
         return CRPlaceError(f"{path}: has no RCS histograms (rcs_histograms); rebuild it with build-db to re-rank with {name}")

@@ -295,15 +295,17 @@ def inbatch_triplet_loss(q, p, q_xy, p_xy, k: int, margin: float, neg_radius: fl
     return terms.sum(1).mean()
 
 
-def infonce_loss(q, p, n, temperature: float, valid=None):
+def infonce_loss(q, p, n, temperature: float, valid=None, neg=None):
     """InfoNCE (van den Oord et al., 2018) on unit descriptors, not the paper's loss: per query
     -log(e^{q.p / t} / (e^{q.p / t} + sum_k e^{q.n_k / t})), mean over queries. Every negative
     contributes, weighted by how close it is, where the triplet loss sees only those within the
-    margin. q, p: [B, D]; n: [B, k, D]; valid: [B, k] bool (False: not a negative), or None."""
+    margin. q, p: [B, D]; n: [B, k, D]; valid: [B, k] bool (False: not a negative), or None;
+    `neg` [B, k]: the cosines q . n_k when already at hand (n is then unused)."""
     import torch
 
     pos = (q * p).sum(-1, keepdim=True)                                 # [B, 1]
-    neg = torch.einsum("bd,bkd->bk", q, n)
+    if neg is None:
+        neg = torch.einsum("bd,bkd->bk", q, n)
     if valid is not None:
         neg = neg.masked_fill(~valid, float("-inf"))
     logits = torch.cat([pos, neg], 1) / temperature
@@ -317,8 +319,7 @@ def inbatch_infonce_loss(q, p, q_xy, p_xy, temperature: float, neg_radius: float
 
     allv = torch.cat([q, p], 0)                                    # [2B, D]
     valid = torch.cdist(q_xy, torch.cat([q_xy, p_xy], 0)) > neg_radius
-    b = q.shape[0]
-    return infonce_loss(q, p, allv[None].expand(b, -1, -1), temperature, valid)
+    return infonce_loss(q, p, None, temperature, valid, neg=q @ allv.T)
 
 
 # --------------------------------------------------------------------------- encoding and validation
@@ -537,6 +538,11 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         cache = CacheUnion(cache, [SampleCache(p, keep_decoded=store) for p in cfg.extra_anchors])
     if cfg.mining not in ("cached", "inbatch", "grouped"):
         raise CRPlaceError(f"unknown mining mode {cfg.mining!r}; choose cached, inbatch or grouped")
+    if cfg.loss not in ("triplet", "infonce"):
+        raise CRPlaceError(f"unknown loss {cfg.loss!r}; choose triplet or infonce")
+    for name, v in (("temperature", cfg.temperature), ("margin", cfg.margin)):
+        if not (math.isfinite(v) and v > 0):      # (click's FloatRange lets nan and inf through)
+            raise CRPlaceError(f"--{name} must be a finite number > 0, got {v}")
     run = Path(run_dir)
     ws, rank, device = _init_distributed(cfg.device)
     workers = default_workers(device) if cfg.loader_workers is None else cfg.loader_workers
@@ -553,6 +559,10 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         saved_cfg = TrainConfig(**extra["train_config"])
         if saved_cfg.model != cfg.model or saved_cfg.preset != cfg.preset:
             raise CRPlaceError(f"{last}: run was trained as {saved_cfg.model}/{saved_cfg.preset}, not {cfg.model}/{cfg.preset}")
+        loss_of = lambda c: c.loss + (f" --temperature {c.temperature}" if c.loss == "infonce" else "")
+        if loss_of(saved_cfg) != loss_of(cfg):      # a resume must not switch the loss silently
+            raise CRPlaceError(f"{last}: run was trained with --loss {loss_of(saved_cfg)}, not {loss_of(cfg)}; "
+                               "pass the same to resume it")
         start_epoch, best, history = extra["epoch"] + 1, extra["best"], extra["history"]
     elif resume:
         raise CRPlaceError(f"{last}: nothing to resume (no last.pt in {run})")

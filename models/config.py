@@ -111,12 +111,10 @@ class ModelConfig:
             raise ModelError(f"unknown image_norm {self.image_norm!r}; choose imagenet or instance")
         if self.camera_pool not in ("sum", "mean"):
             raise ModelError(f"unknown camera_pool {self.camera_pool!r}; choose sum or mean")
-        if self.camera_z_bins < 1:
-            raise ModelError(f"camera_z_bins must be >= 1, got {self.camera_z_bins}")
         if self.camera_global not in ("none", "ordered", "cyclic"):
             raise ModelError(f"unknown camera_global {self.camera_global!r}; choose none, ordered or cyclic")
-        if self.camera_global != "none" and (self.camera_global_dim < 0 or self.camera_global_weight <= 0):
-            raise ModelError("camera_global needs camera_global_dim >= 0 and camera_global_weight > 0")
+        if self.camera_global != "none" and self.camera_global_weight <= 0:   # (the dim's sign: _check_types)
+            raise ModelError("camera_global needs camera_global_weight > 0")
         h, w = self.image_size
         if h % 32 or w % 32:
             raise ModelError(f"image_size {h}x{w} must be multiples of 32")

@@ -229,6 +229,11 @@ def test_shards_merge_to_the_unsharded_file(tmp_path):
     r = run("merge-db", parts[0], parts[2], "-o", tmp_path / "gap.h5", "--allow-missing-shards", "--json")
     assert r.exit_code == 0 and "the map is incomplete" in r.stderr
     assert json.loads(r.stdout)["samples"] == sizes[0] + sizes[2]
+    # parts of different splits are refused too
+    r = run("build-db", "--from-npz", tmp_path / "a.npz", "-o", tmp_path / "half2.h5", "--shard", "2/2")
+    assert r.exit_code == 0, r.output
+    r = run("merge-db", parts[0], tmp_path / "half2.h5", "-o", tmp_path / "mix.h5")
+    assert r.exit_code == 1 and "come from splits into 2 and 3 parts" in r.stderr, r.output
     # overlapping tokens and other models are refused
     r = run("merge-db", parts[0], tmp_path / "full.h5", "-o", tmp_path / "x.h5")
     assert r.exit_code == 1 and "overlapping" in r.stderr and not (tmp_path / "x.h5").exists()

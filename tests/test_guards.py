@@ -71,7 +71,10 @@ def test_preprocess_refuses_to_write_over_its_dataset(tmp_path):
     (root / "v1.0-mini" / "scene.json").write_text("[]")
     (root / "v1.0-mini" / "split.json").write_text("[]")  # a table file named like a cache file
     r = run("preprocess", root, "--version", "v1.0-mini", "-o", root / "v1.0-mini")
-    assert r.exit_code == 1 and "replace a file of the input" in r.stderr, r.output
+    assert r.exit_code == 1 and "is also the input folder" in r.stderr, r.output      # a version folder is an input
+    (root / "maps").mkdir()
+    r = run("preprocess", root, "--version", "v1.0-mini", "-o", root / "maps")
+    assert r.exit_code == 1 and "is also the input folder" in r.stderr, r.output      # so are the data folders
     assert (root / "v1.0-mini" / "split.json").read_text() == "[]"
 
 

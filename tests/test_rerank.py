@@ -131,3 +131,6 @@ def test_rerank_errors_are_one_line(files):
     r = run("eval", files / "map.h5", files / "cam.h5", "--rerank", "rcshr", "--allow-mismatch", "--recall-at", "1")
     assert r.exit_code == 1 and "needs a model that reads radar; bevfusion-c does not" in r.stderr, r.output
     assert "rebuild" not in r.stderr
+    _write(files / "ap.h5", np.eye(5, 8, dtype=np.float32), np.zeros((5, 2)), [f"a{i}" for i in range(5)], None, "autoplace")
+    r = run("eval", files / "map.h5", files / "ap.h5", "--rerank", "rcshr", "--allow-mismatch", "--recall-at", "1")
+    assert r.exit_code == 1 and "rebuild it with build-db" in r.stderr, r.output      # autoplace does read radar

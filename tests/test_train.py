@@ -215,6 +215,23 @@ def test_cli_loss_infonce_trains_with_infonce_only(cache, tmp_path, monkeypatch,
     assert saved["loss"] == "infonce" and saved["temperature"] == 0.2
 
 
+def test_loss_settings_are_checked_and_kept_on_resume(cache, tmp_path):
+    base = ["train", str(cache), "--preset", "tiny", "--mining", "inbatch", "--epochs", "1", "--batch-size", "2",
+            "--max-queries", "2", "--no-depth-loss", "--val-every", "0"]
+    for opt in (["--temperature", "nan"], ["--temperature", "inf"], ["--margin", "nan"]):
+        r = CliRunner().invoke(cli, base + ["-o", str(tmp_path / "bad")] + opt + ["--loss", "infonce"])
+        assert r.exit_code == 1 and "must be a finite number > 0" in r.output, (opt, r.output)
+    with pytest.raises(CRPlaceError, match="unknown loss 'InfoNCE'"):
+        train(cache, tmp_path / "api", _cfg(mining="inbatch", loss="InfoNCE", val_every=0))
+    r = CliRunner().invoke(cli, base + ["-o", str(tmp_path / "r"), "--loss", "infonce", "--temperature", "0.2"])
+    assert r.exit_code == 0, r.output
+    more = [a if a != "1" else "2" for a in base] + ["-o", str(tmp_path / "r"), "--resume"]
+    r = CliRunner().invoke(cli, more)                       # the default (triplet) would switch the loss
+    assert r.exit_code == 1 and "trained with --loss infonce --temperature 0.2, not triplet" in r.output, r.output
+    r = CliRunner().invoke(cli, more + ["--loss", "infonce", "--temperature", "0.2"])
+    assert r.exit_code == 0, r.output
+
+
 def test_cli_lr_step_and_gamma_set_the_schedule(cache, tmp_path):
     base = ["train", str(cache), "--preset", "tiny", "--mining", "inbatch", "--epochs", "2", "--batch-size", "2",
             "--max-queries", "2", "--no-depth-loss", "--val-every", "0", "--lr", "0.01"]
