@@ -78,9 +78,9 @@ def register(group) -> None:
         from .split import SplitParams
 
         versions = versions or default_version(dataroot)
-        check_output_folder(out_dir, [dataroot, *(os.path.join(dataroot, d) for d in (*versions, *DATA_FOLDERS))], "cache")
-        check_outputs([os.path.join(out_dir, n) for n in CACHE_FILES],
-                      [os.path.join(dataroot, d) for d in (*versions, *DATA_FOLDERS)])
+        inputs = [os.path.join(dataroot, d) for d in (*versions, *DATA_FOLDERS)]
+        check_output_folder(out_dir, [dataroot, *inputs], "cache")
+        check_outputs([os.path.join(out_dir, n) for n in CACHE_FILES], inputs)
         made = not os.path.exists(out_dir)
         check_writable(os.path.join(out_dir, "samples.h5"), "cache")
         cfg = PreprocessConfig(sweeps=sweeps, image_size=image_size, image_fit=image_fit, split=SplitParams(location=location))

@@ -276,9 +276,9 @@ def merge_files(inputs: list[str], out: str, index_kind: str | None = None, thre
             elif ks != list(range(1, ns[0] + 1)):   # (repeats are refused above as overlapping tokens)
                 missing = [str(k) for k in range(1, ns[0] + 1) if k not in ks]
                 msg = f"shards {', '.join(shards)} do not cover 1..{ns[0]} (missing {', '.join(missing)})"
-            if msg and not allow_missing_shards:   # a merged file looks complete: a silent gap would be lost data
-                raise CRPlaceError(f"{metas[0][0]}: {msg}; pass --allow-missing-shards to merge them anyway")
             if msg:
+                if not allow_missing_shards:   # a merged file looks complete: a silent gap would be lost data
+                    raise CRPlaceError(f"{metas[0][0]}: {msg}; pass --allow-missing-shards to merge them anyway")
                 warn(f"{msg}; the map is incomplete")
             metas = [m for _, m in sorted(zip(parsed, metas), key=lambda t: t[0][0])]
     kind = index_kind or ((st0 or {}).get("factory") or "flat")

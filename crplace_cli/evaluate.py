@@ -170,10 +170,9 @@ def _reranker(rerank, m_path: str, q, f, k_out: int):
 
     def no_histograms(path, model):
         from models.config import VARIANTS
-        from models.network import USES_RADAR
+        from models.network import READS_RADAR
 
-        reads_radar = USES_RADAR | {"autoplace"}          # (autoplace reads radar without a BEV radar stream)
-        if model in VARIANTS and model not in reads_radar:    # rebuilding would not help: the model reads no radar
+        if model in VARIANTS and model not in READS_RADAR:    # rebuilding would not help: the model reads no radar
             return CRPlaceError(f"{path}: has no RCS histograms: re-ranking with {name} needs a model that reads radar; "
                                 f"{model} does not")
         return CRPlaceError(f"{path}: has no RCS histograms (rcs_histograms); rebuild it with build-db to re-rank with {name}")

@@ -192,7 +192,7 @@ def _check_types(cfg: ModelConfig) -> None:
                 bad = "a number"
             elif name in _POSITIVE_FLOATS and v <= 0:
                 bad = "a number > 0"
-        elif isinstance(default, str) or (default is None and name == "backbone_weights"):
+        elif isinstance(default, str) or default is None:     # (None: an optional string, backbone_weights)
             bad = None if isinstance(v, str) or (default is None and v is None) else "a string"
         elif isinstance(default, dict):
             bad = None if isinstance(v, dict) else "a JSON object"

@@ -33,7 +33,8 @@ from .fusers import ConvFuser
 from .radar import RadarStream
 
 USES_CAMERA = {"crplace", "crplace-no-bamg", "bamg-convfuser", "bevfusion-cr", "bevfusion-c"}
-USES_RADAR = {"crplace", "crplace-no-bamg", "bamg-convfuser", "bevfusion-cr", "bevfusion-r"}
+USES_RADAR = {"crplace", "crplace-no-bamg", "bamg-convfuser", "bevfusion-cr", "bevfusion-r"}   # a radar BEV stream
+READS_RADAR = USES_RADAR | {"autoplace"}                           # radar points in any form (AutoPlace: its own image)
 USES_BAMG = {"crplace", "bamg-convfuser"}
 USES_BSF = {"crplace", "crplace-no-bamg"}
 USES_CONVFUSER = {"bamg-convfuser", "bevfusion-cr"}
@@ -131,7 +132,7 @@ class CRPlaceNet(nn.Module):
         leading cameras (images and geometry; 0 = none, netvlad-front only CAM_FRONT), `radar`."""
         v = self.config.variant
         cameras = 1 if v == "netvlad-front" else (self.config.cameras if (self.has_camera or self.former is not None) else 0)
-        return {"cameras": cameras, "radar": v in USES_RADAR or self.autoplace is not None}
+        return {"cameras": cameras, "radar": v in READS_RADAR}
 
     # -- stages (kept separate for benchmarks) -----------------------------------------------
     def radar_bev(self, batch: Batch) -> torch.Tensor:
