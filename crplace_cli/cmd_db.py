@@ -296,7 +296,8 @@ Examples:
              epilog="""\b
 Examples:
   crplace merge-db map.1.h5 map.2.h5 map.3.h5 map.4.h5 -o map.h5
-  crplace merge-db a.h5 b.h5 -o map.h5 --index hnsw""")
+  crplace merge-db a.h5 b.h5 -o map.h5 --index hnsw
+  crplace merge-db map.1.h5 map.3.h5 -o part.h5 --allow-missing-shards   # knowingly without shard 2""")
     @click.argument("inputs", nargs=-1, required=True, type=click.Path(dir_okay=False))
     @click.option("-o", "--output", "out", required=True, type=click.Path(dir_okay=False))
     @click.option("--index", "index_kind", default=None, help=INDEX_HELP + " Default: the first input's kind.")

@@ -22,6 +22,7 @@ Examples:
   crplace train cache -o run --val-every 0 --epochs 4         # no validation: best.pt = last epoch
   crplace train cache -o run --extra-anchors ../city2/cache   # train on the places of a second map too
   crplace train cache -o run --epochs 24 --lr-step 8          # a longer run, lr halved every 8 epochs
+  crplace train cache -o run --mining inbatch --loss infonce --temperature 0.1   # InfoNCE, not the paper's loss
 """
 
 
