@@ -268,15 +268,17 @@ def best_row(history: list[dict]) -> dict:
 
 
 def check_run_matches(run: Path, cfg) -> None:
-    """Refuse to reuse a run trained with another recipe (anything but the epoch count)."""
+    """Refuse to reuse a run trained with another recipe (anything but the epoch count). A setting
+    the saved config lacks was added to TrainConfig after the run, whose default is what the run did."""
     path = run / "config.json"
     if not path.exists():
         return
     saved = json.loads(path.read_text())["train"]
-    want = dataclasses.asdict(cfg)
-    diff = [k for k in want if k not in ("epochs", "device") and json.dumps(saved.get(k), default=str) != json.dumps(want[k], default=str)]
+    want, default = dataclasses.asdict(cfg), dataclasses.asdict(type(cfg)())
+    diff = [k for k in want if k not in ("epochs", "device")
+            and json.dumps(saved.get(k, default[k]), default=str) != json.dumps(want[k], default=str)]
     if diff:
-        raise SystemExit(f"{path}: run was trained with other settings ({', '.join(f'{k}={saved.get(k)!r} (asked {want[k]!r})' for k in diff)}); "
+        raise SystemExit(f"{path}: run was trained with other settings ({', '.join(f'{k}={saved.get(k, default[k])!r} (asked {want[k]!r})' for k in diff)}); "
                          "use another --workdir or delete the run")
 
 

@@ -257,3 +257,22 @@ def test_a_baselines_file_without_random_cnn_is_scored_again(tmp_path, monkeypat
     res = rt.run_baselines(city, tmp_path)
     assert calls == [city] and "random-cnn" in res
     assert rt.run_baselines(city, tmp_path) == res and calls == [city]       # complete now: reused
+
+
+def test_a_run_from_before_a_new_train_setting_is_still_reused(tmp_path):
+    import dataclasses
+    import json
+
+    from crplace_cli.train import TrainConfig
+
+    cfg = TrainConfig(mining="inbatch", epochs=4)
+    saved = dataclasses.asdict(cfg)
+    del saved["loss"], saved["temperature"]            # a run trained before --loss existed
+    (tmp_path / "config.json").write_text(json.dumps({"train": saved}))
+    rt.check_run_matches(tmp_path, cfg)                # its defaults are what the run did
+    with pytest.raises(SystemExit, match="loss='triplet' \\(asked 'infonce'\\)"):
+        rt.check_run_matches(tmp_path, dataclasses.replace(cfg, loss="infonce"))
+    saved["mining"] = "cached"
+    (tmp_path / "config.json").write_text(json.dumps({"train": saved}))
+    with pytest.raises(SystemExit, match="mining='cached' \\(asked 'inbatch'\\)"):
+        rt.check_run_matches(tmp_path, cfg)
