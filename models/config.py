@@ -140,7 +140,7 @@ class ModelConfig:
         unknown = set(d) - known
         if unknown:
             raise ModelError(f"unknown config keys: {', '.join(sorted(unknown))}")
-        d = dict(d)
+        d = {k: _plain(v) for k, v in d.items()}
         for k in ("image_size", "dbound", "vgg_channels", "former_heights"):
             if k in d:
                 d[k] = tuple(d[k])
@@ -163,6 +163,16 @@ def _is_number(v) -> bool:
     import math
 
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _plain(v):
+    """A numpy scalar (np.int64(32), np.float32(0.5), np.bool_) as the Python number it holds, in
+    sequences too, so that values from a numpy sweep pass the type checks and the JSON of the config."""
+    if type(v).__module__ == "numpy" and hasattr(v, "item") and getattr(v, "ndim", None) == 0:
+        return v.item()
+    if isinstance(v, (tuple, list)):
+        return type(v)(_plain(x) for x in v)
+    return v
 
 
 def _check_types(cfg: ModelConfig) -> None:

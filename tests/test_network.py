@@ -192,3 +192,21 @@ def test_backbone_frozen_holds_for_every_image_backbone(batch, variant, backbone
             assert any(p.grad is not None for p in net.parameters())      # the rest still trains
         else:
             assert any(g is not None and g.abs().sum() > 0 for g in grads) and not kept
+
+
+def test_numpy_scalars_in_overrides_are_taken_as_python_numbers():
+    """A sweep written with numpy (np.int64, np.float32, np.bool_) gives the same config as plain
+    Python values, and the config's JSON still writes (it could not hold numpy scalars)."""
+    import json
+
+    import numpy as np
+
+    from models.config import preset
+
+    a = preset("tiny", bev_channels=np.int64(32), depth_loss_weight=np.float32(0.5), backbone_frozen=np.bool_(True),
+               dbound=(np.float64(1.0), 40.0, np.float64(1.0)))
+    b = preset("tiny", bev_channels=32, depth_loss_weight=0.5, backbone_frozen=True, dbound=(1.0, 40.0, 1.0))
+    assert a == b and type(a.bev_channels) is int and type(a.backbone_frozen) is bool
+    assert json.loads(a.to_json()) == json.loads(b.to_json())
+    with pytest.raises(models.errors.ModelError, match="bev_channels"):
+        preset("tiny", bev_channels=np.float64(2.5))    # still checked after the conversion
