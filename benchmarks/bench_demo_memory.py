@@ -66,13 +66,14 @@ def demo_model(cache):
 
     import models
     from crplace_cli.cache import Needs
-    from crplace_cli.demo import DemoConfig
+    from crplace_cli.demo import DemoConfig, model_overrides
     from crplace_cli.train import TrainConfig, make_optimizer
 
     demo = DemoConfig()
     cfg = TrainConfig(model=demo.model, preset=demo.preset, batch_size=demo.batch_size, lr=demo.lr)
     torch.manual_seed(0)
-    model = models.build_model(cfg.model, preset=cfg.preset, image_size=tuple(cache.image_size), image_fit=cache.image_fit)
+    model = models.build_model(cfg.model, preset=cfg.preset, image_size=tuple(cache.image_size), image_fit=cache.image_fit,
+                               **model_overrides(demo))    # the demo's options: its image backbone frozen
     return cfg, model, make_optimizer(model, cfg), Needs.of(model, depth=False)
 
 

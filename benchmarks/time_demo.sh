@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The README's first command from a clean clone of this repository, timed: pip install, then
 # `crplace demo` (which prints the time and peak memory of each of its steps).
-#   bash benchmarks/time_demo.sh [--slowdown K] [CLONE_DIR]      # default: a new temporary folder
+#   bash benchmarks/time_demo.sh [--slowdown K] [--isa ISA] [CLONE_DIR]   # default: a new temporary folder
 # Prints the commit, the machine (CPU model, cores), pip and demo seconds, the demo's own timing lines
 # and its test R@1 (the model, it re-ranked by bev-align, the thumbnail baseline).
 #
@@ -13,9 +13,23 @@
 # pessimistic for torch's steps (train, build-db, encode): its two OpenMP threads wait for each other
 # whenever the scheduler gives a core to a spinner, so there they slow ~3x, not 2x (measured at
 # 34d307a on a 2-core AMD EPYC: synth 1.95x, train 3.0x, build-db 2.8x, encode queries 2.9x).
+#
+# --isa ISA caps oneDNN (torch's CPU convolutions) at that instruction set (ONEDNN_MAX_CPU_ISA), for
+# pip and the demo: AVX512_CORE_VNNI runs it as a Skylake / Cascade Lake Xeon would (AVX-512, no
+# bf16), so training takes the fp32 path (crplace_cli/train.py cpu_has_native_bf16) instead of this
+# CPU's native bf16. Numpy, synth's engine, is not capped: such a Xeon has its AVX-512 paths too.
 set -euo pipefail
 slow=1
-if [ "${1:-}" = "--slowdown" ]; then slow="${2:-}"; shift; [ $# -eq 0 ] || shift; fi
+isa=""
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --slowdown) slow="${2:-}"; shift; [ $# -eq 0 ] || shift;;
+    --isa) isa="${2:-}"; shift; [ $# -eq 0 ] || shift
+           [ -n "$isa" ] || { echo "time_demo.sh: --isa takes a oneDNN ISA name, e.g. AVX512_CORE_VNNI" >&2; exit 2; }
+           export ONEDNN_MAX_CPU_ISA="$isa";;
+    *) break;;
+  esac
+done
 case "$slow" in ''|0|*[!0-9]*) echo "time_demo.sh: --slowdown takes a whole number >= 1, not '$slow'" >&2; exit 2;; esac
 repo="$(cd "$(dirname "$0")/.." && pwd)"
 dir="${1:-$(mktemp -d)}"
@@ -43,7 +57,7 @@ if [ "$slow" -gt 1 ]; then
   after=$(calibrate)
   python3 -c "import sys; print(f'emulation check: a fixed CPU task on every core {float(sys.argv[1]):.2f} s alone, {float(sys.argv[2]):.2f} s beside the spinners: {float(sys.argv[2]) / float(sys.argv[1]):.2f}x slower')" "$before" "$after"
 fi
-echo "commit $(git rev-parse --short HEAD); $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores$([ "$slow" -gt 1 ] && echo ", each shared with $((slow - 1)) spinner(s): ~${slow}x slower cores (--slowdown $slow)")"
+echo "commit $(git rev-parse --short HEAD); $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores$([ "$slow" -gt 1 ] && echo ", each shared with $((slow - 1)) spinner(s): ~${slow}x slower cores (--slowdown $slow)")$([ -n "$isa" ] && echo ", oneDNN capped at $isa (--isa)")"
 t0=$(date +%s.%N)
 python3 -m venv .venv && .venv/bin/pip install -q --no-compile -e '.[dev]' torch==2.14.1 torchvision==0.29.1 2> pip.err
 t1=$(date +%s.%N)

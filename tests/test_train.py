@@ -556,6 +556,25 @@ def test_cpu_bf16_autocast_only_where_the_cpu_has_native_bf16(monkeypatch):
             assert conv(x).dtype == want, (native, amp)
 
 
+@pytest.mark.parametrize("cap, want", [(None, True), ("AVX512_CORE_VNNI", False), ("avx2", False),
+                                       ("AVX512_CORE_BF16", True), ("AVX512_CORE_AMX", True)])
+def test_onednn_isa_cap_below_bf16_counts_as_no_native_bf16(monkeypatch, cap, want):
+    """A CPU with AVX512-BF16 (faked) whose oneDNN is capped below AVX512_CORE_BF16 (how
+    time_demo.sh --isa emulates an older Xeon) trains in fp32, not in emulated bf16."""
+    from crplace_cli import train as T
+
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: True, raising=False)
+    monkeypatch.delenv("DNNL_MAX_CPU_ISA", raising=False)
+    if cap is None:
+        monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
+    else:
+        monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", cap)
+    assert T.cpu_has_native_bf16() is want
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False, raising=False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
+    assert T.cpu_has_native_bf16() is False         # a cap never adds what the CPU lacks
+
+
 @pytest.mark.parametrize("native", [True, False])
 def test_train_in_bf16_on_cpu_with_native_bf16(cache, tmp_path, monkeypatch, native):
     """With native bf16 (faked) a training epoch runs in bf16: its loss differs from --no-amp's,
