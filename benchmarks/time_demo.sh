@@ -25,8 +25,13 @@ while [ $# -gt 0 ]; do
   case "$1" in
     --slowdown) slow="${2:-}"; shift; [ $# -eq 0 ] || shift;;
     --isa) isa="${2:-}"; shift; [ $# -eq 0 ] || shift
-           [ -n "$isa" ] || { echo "time_demo.sh: --isa takes a oneDNN ISA name, e.g. AVX512_CORE_VNNI" >&2; exit 2; }
+           # oneDNN ignores a name it does not know, which would leave the run in bf16 unnoticed
+           case "${isa^^}" in
+             SSE41|AVX|AVX2|AVX2_VNNI|AVX2_VNNI_2|AVX512_CORE|AVX512_CORE_VNNI|AVX512_CORE_BF16|AVX512_CORE_FP16|AVX512_CORE_AMX|AVX512_CORE_AMX_FP16|AVX10_1_512|AVX10_1_512_AMX|AVX10_1_512_AMX_FP16) ;;
+             *) echo "time_demo.sh: --isa takes a oneDNN ISA name (e.g. AVX512_CORE_VNNI), not '$isa'" >&2; exit 2;;
+           esac
            export ONEDNN_MAX_CPU_ISA="$isa";;
+    -*) echo "time_demo.sh: unknown option '$1' (--slowdown K, --isa ISA, then CLONE_DIR)" >&2; exit 2;;
     *) break;;
   esac
 done

@@ -449,11 +449,11 @@ def cpu_has_native_bf16() -> bool:
     """Whether this CPU computes bf16 matrix products in hardware (AMX tiles or AVX512-BF16:
     Intel Xeon since Cooper Lake / Sapphire Rapids, AMD Zen 4), where oneDNN runs bf16
     convolutions faster than fp32; elsewhere bf16 is emulated and slower. oneDNN's ISA cap
-    (ONEDNN_MAX_CPU_ISA, or the older DNNL_MAX_CPU_ISA) below AVX512_CORE_BF16 counts as no: with
+    (ONEDNN_MAX_CPU_ISA, or the older DNNL_MAX_CPU_ISA) at an ISA without bf16 dot products counts as no: with
     it, `benchmarks/time_demo.sh --isa AVX512_CORE_VNNI` runs the demo as a CPU without bf16 would."""
     import torch
 
-    cap = (os.environ.get("ONEDNN_MAX_CPU_ISA") or os.environ.get("DNNL_MAX_CPU_ISA") or "").strip().upper()
+    cap = (os.environ.get("ONEDNN_MAX_CPU_ISA") or os.environ.get("DNNL_MAX_CPU_ISA") or "").upper()  # (oneDNN does not strip)
     if cap in ISAS_WITHOUT_BF16:
         return False
     probes = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")

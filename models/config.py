@@ -166,12 +166,17 @@ def _is_number(v) -> bool:
 
 
 def _plain(v):
-    """A numpy scalar (np.int64(32), np.float32(0.5), np.bool_) as the Python number it holds, in
-    sequences too, so that values from a numpy sweep pass the type checks and the JSON of the config."""
-    if type(v).__module__ == "numpy" and hasattr(v, "item") and getattr(v, "ndim", None) == 0:
-        return v.item()
-    if isinstance(v, (tuple, list)):
-        return type(v)(_plain(x) for x in v)
+    """A numpy scalar (np.int64(32), np.float32(0.5), np.bool_) or array as the Python value it
+    holds, in lists, tuples and dicts too, so that values from a numpy sweep pass the type checks
+    and the JSON of the config."""
+    if type(v).__module__ == "numpy" and hasattr(v, "tolist"):
+        return v.tolist()           # a scalar or 0-d array -> a number, an array -> a list
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_plain(x) for x in v]
+    if isinstance(v, tuple):
+        return tuple(_plain(x) for x in v)
     return v
 
 

@@ -210,3 +210,9 @@ def test_numpy_scalars_in_overrides_are_taken_as_python_numbers():
     assert json.loads(a.to_json()) == json.loads(b.to_json())
     with pytest.raises(models.errors.ModelError, match="bev_channels"):
         preset("tiny", bev_channels=np.float64(2.5))    # still checked after the conversion
+    from collections import namedtuple
+
+    size = namedtuple("Size", "h w")
+    c = preset("tiny", image_size=np.array([64, 128]), extra={"k": np.int64(3)})
+    assert c.image_size == (64, 128) == preset("tiny", image_size=size(64, 128)).image_size
+    assert json.loads(c.to_json())["extra"] == {"k": 3}
