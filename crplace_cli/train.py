@@ -460,17 +460,21 @@ def cpu_has_native_bf16() -> bool:
     return any(bool(getattr(torch.cpu, p, lambda: False)()) for p in probes)
 
 
+def precision(device, amp: bool) -> str:
+    """"bf16" (mixed precision: with amp, on CUDA and on CPUs with native bf16) or "fp32"."""
+    return "bf16" if amp and (device.type == "cuda" or (device.type == "cpu" and cpu_has_native_bf16())) else "fp32"
+
+
 def _autocast(device, amp: bool):
-    """bf16 mixed precision: on CUDA, and on CPUs with native bf16 (a training step of the demo
-    ~2x faster on a 2-core Xeon with AMX, benchmarks/bench_amp.py); fp32 elsewhere."""
+    """bf16 mixed precision where `precision` says so (a training step of the demo with its image
+    backbone trained was ~2x faster on a 2-core Xeon with AMX, benchmarks/bench_amp.py; with it
+    frozen 1.07x on an AVX512-BF16 EPYC); fp32 elsewhere."""
     import contextlib
 
     import torch
 
-    if amp and device.type == "cuda":
-        return torch.autocast("cuda", dtype=torch.bfloat16)
-    if amp and device.type == "cpu" and cpu_has_native_bf16():
-        return torch.autocast("cpu", dtype=torch.bfloat16)
+    if precision(device, amp) == "bf16":
+        return torch.autocast(device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
 
 
@@ -616,7 +620,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     if is_main:
         run.mkdir(parents=True, exist_ok=True)
         (run / "config.json").write_text(json.dumps({"train": dataclasses.asdict(cfg), "model": mcfg.to_dict(), "cache": str(cache_path)}, indent=2, default=str))
-        log(f"training {cfg.model}/{cfg.preset} on {len(idx.queries)} queries, {len(idx.database)} database samples, {cfg.mining} mining, device {device}, world size {ws}")
+        log(f"training {cfg.model}/{cfg.preset} on {len(idx.queries)} queries, {len(idx.database)} database samples, {cfg.mining} mining, device {device} ({precision(device, cfg.amp)}), world size {ws}")
         coverage, uncovered = condition_coverage(cache, idx)
         log(coverage)
         for w in uncovered:

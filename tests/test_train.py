@@ -582,11 +582,17 @@ def test_train_in_bf16_on_cpu_with_native_bf16(cache, tmp_path, monkeypatch, nat
     from crplace_cli import train as T
 
     monkeypatch.setattr(T, "cpu_has_native_bf16", lambda: native)
-    runs = {amp: train(cache, tmp_path / f"amp{amp}", _cfg(epochs=1, depth_loss=False, amp=amp, device="cpu"))
+    logs = {True: [], False: []}
+    runs = {amp: train(cache, tmp_path / f"amp{amp}", _cfg(epochs=1, depth_loss=False, amp=amp, device="cpu"),
+                       log=logs[amp].append)
             for amp in (True, False)}
     loss = {amp: r["history"][0]["loss"] for amp, r in runs.items()}
     assert all(np.isfinite(v) for v in loss.values())
     assert (loss[True] != loss[False]) == native, loss
+    # the log says which path ran (a CPU without native bf16 gives other numbers, README)
+    said = {amp: next(line for line in lines if line.startswith("training ")) for amp, lines in logs.items()}
+    assert "device cpu (bf16)" in said[True] if native else "device cpu (fp32)" in said[True], said
+    assert "device cpu (fp32)" in said[False], said
 
 
 def test_ranked_hits_marks_each_rank_within_the_radius():
