@@ -5,9 +5,11 @@
 For the anchors `crplace train` builds (the demo's: training queries + database frames, positives
 from other scenes only), counts the anchors of each condition (clear / rain / night) and the
 conditions of their positives; then, for the val and test queries, the conditions of their
-database positives (within 9 m). A condition pair that evaluation asks for (rain query, clear
-frame) but no training anchor offers can only be learned from augmentation or from a sensor that
-the condition does not change. No model is run.
+database positives (within 9 m) and the median distance to the nearest database frame (on the
+demo city night queries lie ~2.5x farther from it than clear ones: harder for every sensor, radar
+too). A condition pair that evaluation asks for (rain query, clear frame) but no training anchor
+offers can only be learned from augmentation or from a sensor that the condition does not change.
+No model is run.
 """
 from __future__ import annotations
 
@@ -42,6 +44,17 @@ def condition_table(query_cond, positives, db_cond) -> dict:
     return {k: {"queries": v["queries"], "positives": dict(v["positives"])} for k, v in out.items()}
 
 
+def median_nearest(query_cond, query_xy, db_xy) -> dict:
+    """{query condition: median metres from each query to its nearest database frame} (None where
+    the condition has no query)."""
+    import numpy as np
+
+    q, d = np.asarray(query_xy, float), np.asarray(db_xy, float)
+    near = np.sqrt(((q[:, None, :] - d[None, :, :]) ** 2).sum(-1)).min(1) if len(q) and len(d) else np.zeros(len(q))
+    names = np.array([condition_name(int(c)) for c in query_cond])
+    return {n: (float(np.median(near[names == n])) if (names == n).any() else None) for n in NAMES}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("cache")
@@ -63,15 +76,18 @@ def main() -> None:
         m = cache.meta(cache.tokens(name))
         tables[f"{name} queries"] = condition_table(m["conditions"], pairwise_within(m["xy"], db["xy"], cfg.pos_radius),
                                                     db["conditions"])
+        for cond, metres in median_nearest(m["conditions"], m["xy"], db["xy"]).items():
+            tables[f"{name} queries"][cond]["nearest_m"] = metres
     if a.json:
         print(json.dumps(tables))
         return
-    print(f"{'set':18s} {'query':6s} {'n':>5s}  positives by condition")
+    print(f"{'set':18s} {'query':6s} {'n':>5s}  {'nearest db':>10s}  positives by condition")
     for name, t in tables.items():
         for cond in NAMES:
             row = t[cond]
             pos = ", ".join(f"{k} {v}" for k, v in sorted(row["positives"].items())) or "-"
-            print(f"{name:18s} {cond:6s} {row['queries']:5d}  {pos}")
+            near = "-" if row.get("nearest_m") is None else f"{row['nearest_m']:.1f} m"
+            print(f"{name:18s} {cond:6s} {row['queries']:5d}  {near:>10s}  {pos}")
 
 
 if __name__ == "__main__":

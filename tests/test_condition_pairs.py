@@ -6,7 +6,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-from condition_pairs import condition_name, condition_table  # noqa: E402
+from condition_pairs import condition_name, condition_table, median_nearest  # noqa: E402
 from fit_vs_generalise import breakdown, miss_distances, seen_places, val_masks  # noqa: E402
 
 from crplace_cli.nuscenes.geometry import yaw_to_quat  # noqa: E402
@@ -23,6 +23,15 @@ def test_condition_table_counts_the_positives_of_each_query_condition_and_skips_
     assert t["rain"] == {"queries": 1, "positives": {"rain": 1}}          # the query without positives is left out
     assert t["night"] == {"queries": 1, "positives": {"clear": 1, "night": 2}}  # rain + night counts as night
     assert condition_name(COND_RAIN | COND_NIGHT) == "night"
+
+
+def test_median_nearest_is_per_query_condition_and_none_without_queries():
+    db_xy = np.array([[0.0, 0.0], [10.0, 0.0]])
+    q_xy = np.array([[1.0, 0.0], [0.0, 3.0], [10.0, 4.0], [6.0, 0.0]])
+    q_cond = np.array([0, 0, COND_NIGHT, 0], np.uint8)
+    m = median_nearest(q_cond, q_xy, db_xy)
+    assert m["clear"] == 3.0           # nearest 1, 3, 4 -> median 3
+    assert m["night"] == 4.0 and m["rain"] is None
 
 
 def test_seen_places_marks_queries_within_the_radius_of_an_anchor():
