@@ -103,7 +103,7 @@ def register_train(group) -> None:
                        "(drop all static radar points of a fusion model's sample, never one whose cameras are blanked, so the "
                        "camera stream must carry the descriptor alone).")
     @click.option("--device", default="auto", show_default=True, type=click.Choice(["auto", "cpu", "cuda"]))
-    @click.option("--no-amp", is_flag=True, help="Train and validate in fp32: no bf16 mixed precision (on by default on CUDA and on CPUs with native bf16, AMX or AVX512-BF16, where a step of the demo runs ~2x faster; fp32 on other CPUs either way).")
+    @click.option("--no-amp", is_flag=True, help="Train and validate in fp32: no bf16 mixed precision (on by default on CUDA and on CPUs with native bf16, AMX or AVX512-BF16, where a training step ran ~2x faster with the image backbone trained, 1.07x with it frozen as in the demo; fp32 on other CPUs either way). The first log line names the precision that runs.")
     @click.option("--workers", default=0, show_default=True, type=click.IntRange(0), help="torch intra-op threads (0: torch default).")
     @click.option("--loader-workers", default=None, type=click.IntRange(0),
                   help="Processes that read and decode samples ahead of the model (not --workers); 0 = in this process. Only what the model uses is read (no JPEGs for bevfusion-r, no radar for bevfusion-c). [default: on CUDA one per two CPU cores, at most 8; on CPU 0]")
