@@ -49,8 +49,10 @@ def median_nearest(query_cond, query_xy, db_xy) -> dict:
     the condition has no query)."""
     import numpy as np
 
+    from crplace_cli.baselines import nearest
+
     q, d = np.asarray(query_xy, float), np.asarray(db_xy, float)
-    near = np.sqrt(((q[:, None, :] - d[None, :, :]) ** 2).sum(-1)).min(1) if len(q) and len(d) else np.zeros(len(q))
+    near = np.linalg.norm(q - d[nearest(q, d)], axis=1) if len(q) and len(d) else np.zeros(len(q))
     names = np.array([condition_name(int(c)) for c in query_cond])
     return {n: (float(np.median(near[names == n])) if (names == n).any() else None) for n in NAMES}
 
