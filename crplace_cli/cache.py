@@ -255,7 +255,11 @@ class SampleCache:
             "img_aug": g("img_aug")[:n],
         }
         if with_radar:
-            out["radar"] = g("radar")[()].reshape(-1, len(self.radar_fields))
+            radar, nf = g("radar")[()], len(self.radar_fields)
+            if radar.ndim > 2 or radar.size % nf or (radar.ndim == 2 and radar.size and radar.shape[1] != nf):
+                raise CRPlaceError(f"{self.h5_path}: sample {token}: radar is {list(radar.shape)}, not points x {nf} "
+                                   "fields (the cache is damaged; run crplace preprocess again)")
+            out["radar"] = radar.reshape(-1, nf)
         if with_depth:
             if "depth" not in grp:
                 raise CRPlaceError(f"{self.h5_path}: sample {token} has no LiDAR depth")

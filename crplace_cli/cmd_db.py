@@ -17,7 +17,8 @@ from .errors import CRPlaceError
 from .evaluate import evaluate_files, query_files
 from .guards import check_outputs, map_checkpoint, refuse_existing
 
-INDEX_HELP = "Index: flat (exact L2, default), hnsw, ivfpq, or any FAISS factory string (e.g. 'IVF1024,Flat')."
+INDEX_HELP = ("Index: flat (exact L2, default), hnsw, ivfpq (compressed; a map of fewer than 64 vectors, too few to train "
+              "it, gets flat), or any FAISS factory string (e.g. 'IVF1024,Flat').")
 SCENE_HELP = ("Only the samples of this scene (repeatable): read and preprocessed from a dataroot batch by batch, "
               "no split, any location.")
 SAMPLE_HELP = "Only this sample token (repeatable; '-' reads tokens from stdin, one a line); read like --scene."
@@ -206,7 +207,7 @@ Examples:
     @click.option("--set", "set_name", default=None, help="Split set of a cache or of a whole dataroot (default test). Not used with --scene/--sample.")
     @click.option("--top-k", "top_k", type=int, default=10, show_default=True)
     @click.option("--json", "as_json", is_flag=True, help="One JSON object per query per line on stdout.")
-    @click.option("-o", "--output", "out", type=click.Path(dir_okay=False), default=None, help="Write the results to a .jsonl or .csv file.")
+    @click.option("-o", "--output", "out", type=click.Path(dir_okay=False), default=None, help="Write the results to a file: CSV when its name ends in .csv, JSON lines otherwise (e.g. .jsonl).")
     @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None, help="Checkpoint to encode INPUT (default: the map's).")
     @click.option("--version", default=None, help="nuScenes version(s) when INPUT is a dataroot.")
     @click.option("--scene", "scenes", multiple=True, help=SCENE_HELP)

@@ -73,6 +73,9 @@ its DFT magnitude (the block the descriptor keeps is boxed).""")
     @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None, help="Also draw this model's views of the sample.")
     @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
     def show(source, token, out, checkpoint, device):
+        from .guards import check_outputs
+
+        check_outputs([out], [source, checkpoint])
         check_writable(out, "picture")
         path = show_sample(source, token, out, checkpoint, device)
         info(f"wrote {path}")

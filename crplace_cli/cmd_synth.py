@@ -50,7 +50,7 @@ def register(group) -> None:
     def synth(out, preset, seed, version, image_size, workers, overwrite, as_json):
         from .synth.generate import SynthOptions, generate
 
-        check_writable(out, "dataset")
+        check_writable(out, "dataset", folder=True)
         opts = SynthOptions(preset=preset, seed=seed, version=version, image_size=image_size, workers=workers,
                             overwrite=overwrite)
         res = generate(out, opts, progress=progress)

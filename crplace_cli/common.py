@@ -73,11 +73,16 @@ def user_error_message(e: BaseException) -> str:
     return " ".join(msg.split()) or type(e).__name__
 
 
-def check_writable(path, what: str = "output") -> None:
+def check_writable(path, what: str = "output", folder: bool = False) -> None:
     """Fail before any work when `path` cannot be written: make its folder if missing and try a
-    file there, so that a typo or a read-only disk is not found only after hours of encoding."""
+    file there, so that a typo or a read-only disk is not found only after hours of encoding.
+    A file output (`folder` False) named like a folder (a trailing slash, an existing directory)
+    is refused: the error would otherwise come at the end and name a temporary file."""
     import tempfile
 
+    p = os.fspath(path)
+    if not folder and (p.endswith(("/", os.sep)) or os.path.isdir(p)):
+        raise CRPlaceError(f"{p}: is a folder; give the {what} a file name")
     parent = os.path.dirname(os.path.abspath(os.fspath(path)))
     try:
         os.makedirs(parent, exist_ok=True)

@@ -124,7 +124,10 @@ class DatarootSamples:
         return select_tokens(self.order, scenes, samples, self.where)
 
     def _ds(self, token):
-        return self.datasets[self.version_of[token]]
+        try:
+            return self.datasets[self.version_of[token]]
+        except KeyError:
+            raise CRPlaceError(f"{self.where}: no sample {token!r}") from None
 
     def meta(self, tokens) -> dict:
         """poses [N,7], timestamps, scene_names, conditions of `tokens` (from the tables alone)."""

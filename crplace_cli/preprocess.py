@@ -267,7 +267,10 @@ def _write_index(h5, tokens: list) -> None:
     idx.create_dataset("conditions", data=cond)
 
 
-def _check_compatible(h5, path: str, cfg: PreprocessConfig, dataroot: str) -> None:
+def _check_compatible(h5, path: str, cfg: PreprocessConfig, dataroot: str, needed=()) -> None:
+    """Refuse to add to a cache made otherwise (another kind of file, image size, sweeps, format)
+    or from other data: another dataroot with no sample in common with this run's `needed` (a
+    dataroot that moved, or more versions of the same data, share samples and are resumed)."""
     a = h5.attrs
     if a.get("kind") != "sample_cache":
         raise CRPlaceError(f"{path}: not a crplace sample cache (kind={a.get('kind')!r}); choose another -o")
@@ -277,6 +280,13 @@ def _check_compatible(h5, path: str, cfg: PreprocessConfig, dataroot: str) -> No
             raise CRPlaceError(f"{path}: made with {k}={a.get(k)} but this run asks for {v}; use another -o or delete it")
     if a.get("image_fit", "crop") != cfg.image_fit:
         raise CRPlaceError(f"{path}: made with image_fit={a.get('image_fit', 'crop')} but this run asks for {cfg.image_fit}; use another -o or delete it")
+    made_from = a.get("dataroot")
+    made_from = made_from.decode() if isinstance(made_from, bytes) else made_from
+    if made_from and made_from != os.path.abspath(dataroot) and "samples" in h5:
+        have = set(h5["samples"].keys())
+        if have and not have.intersection(needed):
+            raise CRPlaceError(f"{path}: a cache of {made_from}, which shares no sample with {dataroot}; "
+                               "use another -o or delete it")
 
 
 def _open_h5(path: str, mode: str, **kw):
@@ -334,7 +344,7 @@ def preprocess(dataroot: str, versions: list, out_dir: str, cfg: PreprocessConfi
     # Nothing may look complete while we work: split.json goes first, a complete file becomes partial.
     if os.path.exists(final):
         with _open_h5(final, "r") as h5:
-            _check_compatible(h5, final, cfg, dataroot)
+            _check_compatible(h5, final, cfg, dataroot, needed)
             indexed = set(_index_tokens(h5))
         if all(t in indexed for t in needed):  # complete already: nothing to read, only the split to (re)write
             return _finish(split_path, split, {}, cfg, versions, dataroot, out_dir, [], 0, len(needed), 0.0)
@@ -351,7 +361,7 @@ def preprocess(dataroot: str, versions: list, out_dir: str, cfg: PreprocessConfi
     pool = None
     try:
         if "kind" in h5.attrs:
-            _check_compatible(h5, partial, cfg, dataroot)
+            _check_compatible(h5, partial, cfg, dataroot, needed)
         else:
             from . import __version__
 

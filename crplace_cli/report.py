@@ -155,18 +155,46 @@ def gallery_table(shown: list[dict], kinds: list[str], pics: list) -> str:
     return "\n".join(out)
 
 
+REPORT_FILES = ("pr.png", "recall.png", "trajectory.png", "gallery", "eval.json", "index.html")  # index.html last
+
+
 def write_report(out_dir: str, res: dict, curve: dict, matches, q, m, radius: float, ns, has_pos, *,
                  title: str, sources: dict, images=None, cfg: ReportConfig = ReportConfig()) -> dict:
     """Write the report; returns {"index": DIR/index.html, "failures": [rows, worst first]}.
 
     `res`: the `crplace eval --json` dict; `matches`: db.retrieval.Matches with k >= 1 columns
-    (the Recall@N curve uses up to `cfg.recall_curve_n` of them)."""
+    (the Recall@N curve uses up to `cfg.recall_curve_n` of them). Every file is first written to a
+    staging folder inside DIR and moved in only once all are done, index.html last: a run that
+    fails midway leaves an earlier report in DIR as it was, not a mix of two runs."""
+    import shutil
+
+    os.makedirs(out_dir, exist_ok=True)
+    stage = os.path.join(out_dir, f".partial-{os.getpid()}")
+    shutil.rmtree(stage, ignore_errors=True)
+    os.makedirs(stage)
+    try:
+        failures = _write_report_files(stage, res, curve, matches, q, m, radius, ns, has_pos, title=title,
+                                       sources=sources, images=images, cfg=cfg)
+        for name in REPORT_FILES:
+            src, dst = os.path.join(stage, name), os.path.join(out_dir, name)
+            if os.path.isdir(dst) and not os.path.islink(dst):   # the old gallery: replaced whole
+                old = os.path.join(stage, f".old-{name}")
+                os.replace(dst, old)
+            if os.path.exists(src):
+                os.replace(src, dst)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return {"index": os.path.join(out_dir, "index.html"), "failures": failures}
+
+
+def _write_report_files(out_dir: str, res: dict, curve: dict, matches, q, m, radius: float, ns, has_pos, *,
+                        title: str, sources: dict, images, cfg: ReportConfig) -> list:
+    """The report's files in `out_dir` (write_report's staging folder); returns the failures."""
     from db.metrics import planar_distances, recall_at
     from db.plots import atomic_path, plot_pr
 
     from . import viz
 
-    os.makedirs(out_dir, exist_ok=True)
     rows = query_rows(q, m, matches, radius, has_pos)
     failures = failures_of(rows)
     n_fail = min(len(failures), cfg.failures)
@@ -212,7 +240,6 @@ confident. Heading: the query's yaw relative to the retrieved frame, from the ya
 {gallery_table(shown, kinds, pics)}
 </body></html>
 """
-    index = os.path.join(out_dir, "index.html")
-    with atomic_path(index) as tmp, open(tmp, "w", encoding="utf-8") as fh:
+    with atomic_path(os.path.join(out_dir, "index.html")) as tmp, open(tmp, "w", encoding="utf-8") as fh:
         fh.write(page)
-    return {"index": index, "failures": failures}
+    return failures

@@ -28,7 +28,7 @@ def describe(src, token: str) -> dict:
 
 def check_source(path) -> None:
     """Raise (one line) unless PATH is a sample cache or a nuScenes dataroot (a version folder
-    with scene.json); cheap: no table is read."""
+    with scene.json, all 13 table files present); cheap: no table is read."""
     from .encode import is_cache
 
     path = os.fspath(path)
@@ -38,6 +38,15 @@ def check_source(path) -> None:
     if not (is_cache(path) or is_root):
         raise CRPlaceError(f"{path}: not a sample cache (split.json + samples.h5) or nuScenes dataroot "
                            "(a version folder with scene.json)")
+    if is_root and not is_cache(path):
+        from .nuscenes.tables import TABLES
+
+        for v in sorted(os.listdir(path)):
+            table_dir = os.path.join(path, v)
+            if os.path.isfile(os.path.join(table_dir, "scene.json")):
+                missing = [t for t in TABLES if not os.path.isfile(os.path.join(table_dir, f"{t}.json"))]
+                if missing:
+                    raise CRPlaceError(f"{table_dir}: missing table(s) {', '.join(m + '.json' for m in missing)}")
 
 
 def open_samples(path, image_size=None, image_fit: str = "crop"):

@@ -177,6 +177,19 @@ def test_a_sample_missing_a_dataset_is_a_one_line_cache_error(cache_dir, name):
     assert c.batch(["tok000"]).batch_size == 1          # the other samples still read
 
 
+def test_a_sample_with_radar_of_the_wrong_width_is_a_one_line_cache_error(cache_dir):
+    path, _ = cache_dir
+    with h5py.File(os.path.join(path, "samples.h5"), "a") as f:
+        g = f["samples"]["tok001"]
+        r = g["radar"][()]
+        del g["radar"]
+        g.create_dataset("radar", data=r.reshape(-1)[: 5 * (r.size // 5)].reshape(-1, 5))
+    c = SampleCache(path)
+    with pytest.raises(CRPlaceError, match=r"samples.h5: sample tok001: radar is \[\d+, 5\], not points x \d+ fields"):
+        c.batch(["tok000", "tok001"])
+    assert c.batch(["tok000"]).batch_size == 1
+
+
 def test_empty_set_and_training_check(tmp_path):
     rng = np.random.default_rng(1)
     recs = [make_record(i, rng) for i in range(2)]

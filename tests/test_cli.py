@@ -122,6 +122,11 @@ def test_check_writable_makes_the_folder_and_refuses_a_file_in_the_way(tmp_path)
     (tmp_path / "afile").write_text("")
     with pytest.raises(CRPlaceError, match=r"afile/x/out.h5: cannot write the cache there"):
         check_writable(tmp_path / "afile" / "x" / "out.h5", "cache")
+    # a file output named like a folder: refused before any work, naming the user's path
+    for p in (f"{tmp_path}/rdir/", tmp_path / "new"):
+        with pytest.raises(CRPlaceError, match=r"(rdir/|new): is a folder; give the results a file name"):
+            check_writable(p, "results")
+    check_writable(tmp_path / "new", "dataset", folder=True)   # a folder output (synth) may be one
 
 
 def test_ci_runs_the_readme_test_command():

@@ -65,6 +65,26 @@ def test_checkpoint_and_cache_are_inputs_too(encoded, tmp_path):
     assert (tmp_path / "run" / "best.pt").read_bytes() == b"weights"
 
 
+def test_show_refuses_to_draw_over_its_inputs(encoded):
+    """`crplace show -o` on the cache file, a dataroot table or the checkpoint would replace it by
+    a PNG (it did, exit 0)."""
+    from crplace_cli.cache import SampleCache
+
+    root, cache, ckpt = encoded
+    with SampleCache(cache) as c:
+        tok = c.tokens("database")[0]
+    victims = [cache / "samples.h5", cache / "split.json", root / "v1.0-mini" / "scene.json", ckpt]
+    before = {p: _bytes(p) for p in victims}
+    for args in ((cache, tok, "-o", cache / "samples.h5"), (cache, tok, "-o", cache / "split.json"),
+                 (root, tok, "-o", root / "v1.0-mini" / "scene.json"),
+                 (cache, tok, "-o", ckpt, "--checkpoint", ckpt)):
+        r = run("show", *args)
+        assert r.exit_code == 1, (args, r.output)
+        assert ("also an input" in r.stderr or "replace a file of the input" in r.stderr) and \
+            len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert {p: _bytes(p) for p in victims} == before
+
+
 def test_preprocess_refuses_to_write_over_its_dataset(tmp_path):
     root = tmp_path / "root"
     (root / "v1.0-mini").mkdir(parents=True)

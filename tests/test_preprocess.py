@@ -351,3 +351,21 @@ def test_info_on_a_descriptor_file(tmp_path):
     r = CliRunner().invoke(cli, ["info", str(tmp_path / "e.h5")])
     assert r.exit_code == 1 and "e.h5.partial holds an interrupted build" in r.stderr
     assert r.stderr.strip().splitlines() == [r.stderr.strip()]
+
+
+def test_a_cache_of_other_data_is_refused_and_left_complete(dataset, cache, tmp_path):
+    """Preprocessing another dataset into an existing cache would mix two datasets into one file
+    (or, on a bad file, demote a good cache to partial): refused before anything changes. The same
+    data at another path (a moved or copied dataroot) is still recognised and reused."""
+    src, _ = cache
+    out = tmp_path / "c"
+    shutil.copytree(src, out)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    other = make_dataset(tmp_path / "other", version="v1.0-trainval")  # other tokens
+    with pytest.raises(CRPlaceError, match="shares no sample"):
+        preprocess(other.root, ["v1.0-trainval"], out, CFG)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before   # still complete, unchanged
+    moved = tmp_path / "moved"
+    shutil.copytree(dataset.root, moved)
+    res = preprocess(moved, ["v1.0-mini"], out, CFG)
+    assert res["processed"] == 0 and res["reused"] == 12

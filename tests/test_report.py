@@ -147,3 +147,57 @@ def test_report_gallery_pictures_from_cache_and_dataroot(encoded, tmp_path, sour
     assert all(f["heading_deg"] is not None for f in out["failures"])
     ref = brute_force_top1(tmp_path / "database.h5", tmp_path / "test.h5")
     assert [f["query"] for f in out["failures"]] == sorted((t for t, v in ref.items() if not v[3]), key=lambda t: ref[t][1])
+
+
+def _files(folder) -> dict:
+    return {os.path.relpath(os.path.join(d, n), folder): open(os.path.join(d, n), "rb").read()
+            for d, _, names in os.walk(folder) for n in names}
+
+
+def test_a_failed_report_leaves_the_earlier_one_whole(encoded, tmp_path, monkeypatch):
+    """A second `--report DIR` that fails midway (here: drawing the trajectory) or has a damaged
+    --images dataroot (found before any work) leaves DIR's earlier report as it was, with no
+    staging folder, instead of new curves beside an old index.html."""
+    import shutil
+
+    from crplace_cli import viz
+    from crplace_cli.errors import CRPlaceError
+
+    root, cache, ckpt = encoded
+    for s in ("database", "test"):
+        assert run("build-db", cache, "--set", s, "--checkpoint", ckpt, "-o", tmp_path / f"{s}.h5", "-q").exit_code == 0
+    rep = tmp_path / "rep"
+    args = ("eval", tmp_path / "database.h5", tmp_path / "test.h5", "--report", rep, "-q")
+    assert run(*args, "--images", cache).exit_code == 0
+    before = _files(rep)
+    assert "index.html" in before and any(k.startswith("gallery") for k in before)
+
+    def broken(*a, **k):
+        raise CRPlaceError("disk trouble")
+
+    monkeypatch.setattr(viz, "plot_trajectory", broken)
+    r = run(*args, "--images", cache)
+    assert r.exit_code == 1 and "disk trouble" in r.stderr
+    assert _files(rep) == before and sorted(os.listdir(rep)) == sorted({k.split(os.sep)[0] for k in before})
+    monkeypatch.undo()
+    bad_root = tmp_path / "nus"
+    shutil.copytree(root, bad_root)
+    os.remove(bad_root / "v1.0-mini" / "calibrated_sensor.json")
+    r = run(*args, "--images", bad_root)
+    assert r.exit_code == 1 and "calibrated_sensor.json" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert _files(rep) == before
+    # a report without pictures replaces the gallery too: nothing of the old run is left
+    assert run(*args).exit_code == 0
+    assert not (rep / "gallery").exists() and _files(rep).keys() == {"pr.png", "recall.png", "trajectory.png",
+                                                                      "eval.json", "index.html"}
+
+
+def test_a_dataroot_without_the_gallery_samples_only_warns(mapq, encoded):
+    """--images with a dataroot that lacks the matched samples: rows without pictures and a
+    warning, as with a cache (it raised KeyError before)."""
+    tmp, *_ = mapq
+    root, _, _ = encoded
+    r = run("eval", tmp / "map.h5", tmp / "q.h5", "--report", tmp / "rep", "--images", root)
+    assert r.exit_code == 0, r.output
+    assert "gallery samples not found" in r.stderr and "Traceback" not in r.output
+    assert "gallery-note" in parse(tmp / "rep" / "index.html").ids
