@@ -39,14 +39,11 @@ def check_source(path) -> None:
         raise CRPlaceError(f"{path}: not a sample cache (split.json + samples.h5) or nuScenes dataroot "
                            "(a version folder with scene.json)")
     if is_root and not is_cache(path):
-        from .nuscenes.tables import TABLES
+        from .nuscenes.tables import check_tables
 
         for v in sorted(os.listdir(path)):
-            table_dir = os.path.join(path, v)
-            if os.path.isfile(os.path.join(table_dir, "scene.json")):
-                missing = [t for t in TABLES if not os.path.isfile(os.path.join(table_dir, f"{t}.json"))]
-                if missing:
-                    raise CRPlaceError(f"{table_dir}: missing table(s) {', '.join(m + '.json' for m in missing)}")
+            if os.path.isfile(os.path.join(path, v, "scene.json")):
+                check_tables(os.path.join(path, v))
 
 
 def open_samples(path, image_size=None, image_fit: str = "crop"):

@@ -267,6 +267,14 @@ def load_table(path: Path) -> list[dict]:
     return recs
 
 
+def check_tables(table_dir) -> None:
+    """Raise (one line) unless `table_dir` holds every one of the 13 table files (none is read)."""
+    table_dir = Path(table_dir)
+    missing = [t for t in TABLES if not (table_dir / f"{t}.json").is_file()]
+    if missing:
+        raise CRPlaceError(f"{table_dir}: missing table(s) {', '.join(m + '.json' for m in missing)}")
+
+
 def open_dataset(dataroot, version: str) -> Dataset:
     """Load DATAROOT/<version>/ (the 13 tables), index and check it; see the module docstring."""
     dataroot = Path(dataroot)
@@ -277,7 +285,5 @@ def open_dataset(dataroot, version: str) -> Dataset:
         found = sorted(p.name for p in dataroot.iterdir() if p.is_dir() and (p / "scene.json").exists())
         raise CRPlaceError(f"{table_dir}: version folder not found"
                            + (f" (versions here: {', '.join(found)})" if found else ""))
-    missing = [t for t in TABLES if not (table_dir / f"{t}.json").is_file()]
-    if missing:
-        raise CRPlaceError(f"{table_dir}: missing table(s) {', '.join(m + '.json' for m in missing)}")
+    check_tables(table_dir)
     return Dataset(dataroot, version, {t: load_table(table_dir / f"{t}.json") for t in TABLES})
