@@ -275,6 +275,8 @@ Examples:
         check_counts(threads=threads)
         check_outputs([pr_png, pr_csv, report and os.path.join(report, "index.html")],
                       [map_path, queries_path, checkpoint or map_checkpoint(map_path)])
+        if report and os.path.isdir(os.path.join(report, "index.html")):
+            raise CRPlaceError(f"{os.path.join(report, 'index.html')}: is a folder; remove it or choose another --report")
         if images and not report:
             raise CRPlaceError("--images is for the gallery of --report DIR; give --report too")
         if images:

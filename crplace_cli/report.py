@@ -14,9 +14,11 @@ or a dataroot); without it the gallery says so and the rest is written.
 """
 from __future__ import annotations
 
+import contextlib
 import html
 import json
 import os
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -155,7 +157,66 @@ def gallery_table(shown: list[dict], kinds: list[str], pics: list) -> str:
     return "\n".join(out)
 
 
-REPORT_FILES = ("pr.png", "recall.png", "trajectory.png", "gallery", "eval.json", "index.html")  # index.html last
+REPORT_FILES = ("pr.png", "recall.png", "trajectory.png", "eval.json", "index.html")  # index.html last
+GALLERY = re.compile(r"^gallery/\d\d\.png$")
+
+
+def _report_entries(folder: str) -> list[str]:
+    """The report's own files in `folder` (relative paths): the fixed names and gallery/NN.png;
+    anything else a user keeps there is not touched."""
+    names = [n for n in REPORT_FILES[:-1] if os.path.lexists(os.path.join(folder, n))]
+    gal = os.path.join(folder, "gallery")
+    if os.path.isdir(gal):
+        names += sorted(f"gallery/{n}" for n in os.listdir(gal) if GALLERY.match(f"gallery/{n}"))
+    return names + (["index.html"] if os.path.lexists(os.path.join(folder, "index.html")) else [])
+
+
+def _publish(stage: str, out_dir: str) -> None:
+    """Move the staged report into `out_dir`: first every file of the earlier report aside (into
+    the stage), then the new ones in, index.html last. If any move fails, what was moved is put
+    back, so `out_dir` holds the earlier report whole, and the error names the file."""
+    old_dir = os.path.join(stage, ".old")
+    moved_old, moved_new = [], []
+    try:
+        for rel in _report_entries(out_dir):
+            dst = os.path.join(old_dir, rel)
+            os.makedirs(os.path.dirname(dst), exist_ok=True)
+            os.replace(os.path.join(out_dir, rel), dst)
+            moved_old.append(rel)
+        for rel in _report_entries(stage):
+            dst = os.path.join(out_dir, rel)
+            os.makedirs(os.path.dirname(dst), exist_ok=True)
+            os.replace(os.path.join(stage, rel), dst)
+            moved_new.append(rel)
+    except OSError as e:
+        for rel in reversed(moved_new):
+            with contextlib.suppress(OSError):
+                os.replace(os.path.join(out_dir, rel), os.path.join(stage, rel))
+        for rel in reversed(moved_old):
+            with contextlib.suppress(OSError):
+                os.replace(os.path.join(old_dir, rel), os.path.join(out_dir, rel))
+        where = os.path.join(out_dir, os.path.relpath(e.filename, stage)) if e.filename and \
+            os.path.abspath(e.filename).startswith(os.path.abspath(stage)) else (e.filename or out_dir)
+        raise CRPlaceError(f"{where}: cannot replace the report's file there ({e.strerror or e}); "
+                           "the earlier report is kept") from None
+    gal = os.path.join(out_dir, "gallery")
+    if os.path.isdir(gal) and not os.path.islink(gal) and not os.listdir(gal):
+        os.rmdir(gal)            # the new report has no pictures: no empty folder left behind
+
+
+def _remove_stale_stages(out_dir: str) -> None:
+    """Staging folders of runs that were killed (their process is gone)."""
+    import shutil
+
+    for n in os.listdir(out_dir):
+        m = re.match(r"^\.partial-(\d+)$", n)
+        if m and int(m.group(1)) != os.getpid():
+            try:
+                os.kill(int(m.group(1)), 0)
+            except ProcessLookupError:
+                shutil.rmtree(os.path.join(out_dir, n), ignore_errors=True)
+            except OSError:       # alive under another user, or no way to tell: leave it
+                pass
 
 
 def write_report(out_dir: str, res: dict, curve: dict, matches, q, m, radius: float, ns, has_pos, *,
@@ -164,24 +225,20 @@ def write_report(out_dir: str, res: dict, curve: dict, matches, q, m, radius: fl
 
     `res`: the `crplace eval --json` dict; `matches`: db.retrieval.Matches with k >= 1 columns
     (the Recall@N curve uses up to `cfg.recall_curve_n` of them). Every file is first written to a
-    staging folder inside DIR and moved in only once all are done, index.html last: a run that
-    fails midway leaves an earlier report in DIR as it was, not a mix of two runs."""
+    staging folder inside DIR and moved in only once all are done, index.html last (`_publish`): a
+    run that fails midway leaves an earlier report in DIR as it was, not a mix of two runs. Only
+    the report's own files are replaced (other files in DIR and DIR/gallery are kept)."""
     import shutil
 
     os.makedirs(out_dir, exist_ok=True)
+    _remove_stale_stages(out_dir)
     stage = os.path.join(out_dir, f".partial-{os.getpid()}")
     shutil.rmtree(stage, ignore_errors=True)
     os.makedirs(stage)
     try:
         failures = _write_report_files(stage, res, curve, matches, q, m, radius, ns, has_pos, title=title,
                                        sources=sources, images=images, cfg=cfg)
-        for name in REPORT_FILES:
-            src, dst = os.path.join(stage, name), os.path.join(out_dir, name)
-            if os.path.isdir(dst) and not os.path.islink(dst):   # the old gallery: replaced whole
-                old = os.path.join(stage, f".old-{name}")
-                os.replace(dst, old)
-            if os.path.exists(src):
-                os.replace(src, dst)
+        _publish(stage, out_dir)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
     return {"index": os.path.join(out_dir, "index.html"), "failures": failures}

@@ -180,16 +180,47 @@ def test_a_failed_report_leaves_the_earlier_one_whole(encoded, tmp_path, monkeyp
     assert r.exit_code == 1 and "disk trouble" in r.stderr
     assert _files(rep) == before and sorted(os.listdir(rep)) == sorted({k.split(os.sep)[0] for k in before})
     monkeypatch.undo()
+    # a damaged --images dataroot is found before any work
     bad_root = tmp_path / "nus"
     shutil.copytree(root, bad_root)
     os.remove(bad_root / "v1.0-mini" / "calibrated_sensor.json")
+    import crplace_cli.cmd_db as cmd_db
+
+    def no_work(*a, **k):
+        raise AssertionError("evaluated before checking --images")
+
+    monkeypatch.setattr(cmd_db, "evaluate_files", no_work)
     r = run(*args, "--images", bad_root)
-    assert r.exit_code == 1 and "calibrated_sensor.json" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert r.exit_code == 1 and "calibrated_sensor.json" in r.stderr and "evaluated before" not in r.output
     assert _files(rep) == before
-    # a report without pictures replaces the gallery too: nothing of the old run is left
+    monkeypatch.undo()
+    # a move that fails while the files are swapped (a plain file named gallery where the new
+    # pictures go): everything put back, the error names it
+    gallery = {k: v for k, v in before.items() if k.startswith("gallery")}
+    shutil.rmtree(rep / "gallery")
+    (rep / "gallery").write_text("not a folder")
+    r = run(*args, "--images", cache)
+    assert r.exit_code == 1 and "gallery: cannot replace the report's file" in r.stderr, r.output
+    assert _files(rep) == dict({k: v for k, v in before.items() if k not in gallery}, gallery=b"not a folder")
+    os.remove(rep / "gallery")
+    # a report without pictures replaces the old pictures; a user's own files and a killed run's
+    # staging folder: the first kept, the second removed
+    (rep / "gallery").mkdir()
+    (rep / "gallery" / "00.png").write_bytes(b"old picture")
+    (rep / "gallery" / "my-notes.txt").write_text("mine")
+    (rep / "notes.txt").write_text("mine too")
+    dead = rep / ".partial-999999999"
+    dead.mkdir()
     assert run(*args).exit_code == 0
-    assert not (rep / "gallery").exists() and _files(rep).keys() == {"pr.png", "recall.png", "trajectory.png",
-                                                                      "eval.json", "index.html"}
+    assert _files(rep).keys() == {"pr.png", "recall.png", "trajectory.png", "eval.json", "index.html",
+                                  os.path.join("gallery", "my-notes.txt"), "notes.txt"}
+    assert not dead.exists()
+    shutil.rmtree(rep / "gallery")
+    assert run(*args).exit_code == 0 and not (rep / "gallery").exists()   # no empty gallery folder
+    os.remove(rep / "index.html")
+    (rep / "index.html").mkdir()
+    r = run(*args)
+    assert r.exit_code == 1 and "index.html: is a folder; remove it or choose another --report" in r.stderr
 
 
 def test_a_dataroot_without_the_gallery_samples_only_warns(mapq, encoded):
