@@ -34,6 +34,9 @@ from dataclasses import asdict, dataclass, fields
 from .errors import CRPlaceError
 
 
+BOOL_WORDS = {"1": True, "true": True, "yes": True, "on": True, "0": False, "false": False, "no": False, "off": False}
+
+
 @dataclass
 class Augment:
     yaw: bool = False
@@ -61,18 +64,26 @@ class Augment:
         else:
             items = {}
             for part in [p.strip() for p in str(spec or "").split(",") if p.strip() and p.strip() != "none"]:
-                k, _, v = part.partition("=")
-                items[k.strip().replace("-", "_")] = v.strip() if v else "1"
+                k, sep, v = part.partition("=")
+                if sep and not v.strip():
+                    raise CRPlaceError(f"augmentation {part!r}: give a value after '=' (or the bare key for true / 1.0)")
+                items[k.strip().replace("-", "_")] = v.strip() if sep else "1"
         known = {f.name: f for f in fields(cls)}
         out = {}
         for k, v in items.items():
             if k not in known:
                 raise CRPlaceError(f"unknown augmentation {k!r}; choose from {', '.join(known)}")
+            if known[k].type in (bool, "bool"):
+                word = str(int(v)) if isinstance(v, (bool, int, float)) and v in (0, 1) else str(v).strip().lower()
+                if word not in BOOL_WORDS:
+                    raise CRPlaceError(f"augmentation {k}={v!r}: not true or false (1/0, yes/no, on/off)")
+                out[k] = BOOL_WORDS[word]
+                continue
             try:
-                val = (str(v).lower() in ("1", "true", "yes", "on")) if known[k].type in (bool, "bool") else float(v)
+                val = float(v)
             except ValueError:
                 raise CRPlaceError(f"augmentation {k}={v!r}: not a number") from None
-            if not isinstance(val, bool) and not (0.0 <= val <= (10.0 if k == "radar_jitter" else 1.0)):
+            if not (0.0 <= val <= (10.0 if k == "radar_jitter" else 1.0)):     # (nan fails too)
                 raise CRPlaceError(f"augmentation {k}={v}: out of range")
             out[k] = val
         return cls(**out)

@@ -28,6 +28,10 @@ def _parse_size(ctx, param, value):
         raise click.BadParameter(f"{value!r}: expected WxH, e.g. 800x450") from None
     if w < 32 or h < 18:
         raise click.BadParameter(f"{value!r}: at least 32x18")
+    from .synth.generate import MAX_IMAGE_SIZE
+
+    if w > MAX_IMAGE_SIZE[0] or h > MAX_IMAGE_SIZE[1]:
+        raise click.BadParameter(f"{value!r}: at most {MAX_IMAGE_SIZE[0]}x{MAX_IMAGE_SIZE[1]}")
     return (w, h)
 
 

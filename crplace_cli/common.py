@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import json
+import math
 import os
 import re
 import sys
@@ -113,8 +114,28 @@ def debug(msg: str) -> None:
 
 def emit_json(obj) -> None:
     """Write one JSON document (or one JSON line) to stdout."""
-    sys.stdout.write(json.dumps(obj, default=_json_default) + "\n")
+    sys.stdout.write(json.dumps(_finite(obj), default=_json_default, allow_nan=False) + "\n")
     sys.stdout.flush()
+
+
+def _finite(o):
+    """`o` with every NaN / infinity (floats, numpy scalars and arrays) as None: JSON has no NaN,
+    and jq or a strict parser refuses Python's `NaN` token (a diverged loss, an undefined metric)."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    try:
+        import numpy as np
+    except ImportError:  # pragma: no cover
+        return o
+    if isinstance(o, np.ndarray):
+        return _finite(o.tolist())
+    if isinstance(o, np.floating):
+        return _finite(float(o))
+    return o
 
 
 def _json_default(o):

@@ -521,6 +521,43 @@ def _encode_sharded(model, cache, tokens, device, cfg, ws, rank, workers: int = 
     return _gather_rows(encode_tokens(model, cache, tokens[lo:hi], device, cfg.eval_batch_size, cfg.amp, workers), ws)
 
 
+RUN_FILES = ("last.pt", "best.pt", "metrics.csv")   # a folder holding any of them holds a run
+# what a --resume may change: how long, how often to validate or save, how samples are loaded,
+# where it runs; every other field shapes the optimisation and must be the run's own
+RESUME_MAY_CHANGE = ("epochs", "val_every", "val_initial", "val_database", "save_every", "eval_batch_size", "device", "amp",
+                     "loader_workers", "in_memory", "in_memory_gb", "chunk", "checkpointing")
+
+
+def check_resume_config(saved: TrainConfig, cfg: TrainConfig, last) -> None:
+    """Refuse a resume whose options differ from the run's own (they would be ignored by the saved
+    optimiser or scheduler, or would change the recipe halfway, while config.json recorded them)."""
+    a, b = dataclasses.asdict(saved), dataclasses.asdict(cfg)
+    diff = [k for k in a if k not in RESUME_MAY_CHANGE and json.dumps(a[k], sort_keys=True, default=str)
+            != json.dumps(b.get(k), sort_keys=True, default=str)]
+    if diff:
+        shown = ", ".join(f"{k}={a[k]!r} (not {b.get(k)!r})" for k in diff)
+        raise CRPlaceError(f"{last}: run was trained with {shown}; pass the same options to resume it (only "
+                           "--epochs, validation, saving and loading options may change)")
+
+
+def check_numbers(cfg: TrainConfig) -> None:
+    """One-line errors for option values that would train on NaN or fail deep inside torch
+    (click's FloatRange lets nan and inf through)."""
+    def finite(name, v, low, strict=True):
+        if v is None:
+            return
+        if not (math.isfinite(v) and (v > low if strict else v >= low)):
+            raise CRPlaceError(f"--{name.replace('_', '-')} must be a finite number {'>' if strict else '>='} {low:g}, got {v}")
+
+    for name in ("temperature", "margin", "lr", "lr_gamma", "pos_radius", "neg_radius"):
+        finite(name, getattr(cfg, name), 0)
+    for name in ("backbone_lr_scale", "momentum", "weight_decay"):
+        finite(name, getattr(cfg, name), 0, strict=False)
+    ph = cfg.positive_heading
+    if ph is not None and not (math.isfinite(ph) and 0 <= ph <= 180):
+        raise CRPlaceError(f"--positive-heading must lie in [0, 180] degrees, got {ph}")
+
+
 def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=None, log=print) -> dict:
     """Train a model on a preprocess cache; returns a summary dict (best epoch, metrics, paths).
 
@@ -554,9 +591,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         raise CRPlaceError(f"unknown mining mode {cfg.mining!r}; choose cached, inbatch or grouped")
     if cfg.loss not in ("triplet", "infonce"):
         raise CRPlaceError(f"unknown loss {cfg.loss!r}; choose triplet or infonce")
-    for name, v in (("temperature", cfg.temperature), ("margin", cfg.margin)):
-        if not (math.isfinite(v) and v > 0):      # (click's FloatRange lets nan and inf through)
-            raise CRPlaceError(f"--{name} must be a finite number > 0, got {v}")
+    check_numbers(cfg)
     run = Path(run_dir)
     ws, rank, device = _init_distributed(cfg.device)
     workers = default_workers(device) if cfg.loader_workers is None else cfg.loader_workers
@@ -573,15 +608,14 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         saved_cfg = TrainConfig(**extra["train_config"])
         if saved_cfg.model != cfg.model or saved_cfg.preset != cfg.preset:
             raise CRPlaceError(f"{last}: run was trained as {saved_cfg.model}/{saved_cfg.preset}, not {cfg.model}/{cfg.preset}")
-        loss_of = lambda c: c.loss + (f" --temperature {c.temperature}" if c.loss == "infonce" else "")
-        if loss_of(saved_cfg) != loss_of(cfg):      # a resume must not switch the loss silently
-            raise CRPlaceError(f"{last}: run was trained with --loss {loss_of(saved_cfg)}, not {loss_of(cfg)}; "
-                               "pass the same to resume it")
+        check_resume_config(saved_cfg, cfg, last)
         start_epoch, best, history = extra["epoch"] + 1, extra["best"], extra["history"]
     elif resume:
         raise CRPlaceError(f"{last}: nothing to resume (no last.pt in {run})")
-    elif last.exists():
-        raise CRPlaceError(f"{run}: already holds a run (last.pt); pass --resume to continue it, or choose another -o")
+    elif any((run / n).exists() for n in RUN_FILES):
+        held = ", ".join(n for n in RUN_FILES if (run / n).exists())
+        raise CRPlaceError(f"{run}: already holds a run ({held}); pass --resume to continue it (needs last.pt), "
+                           "or choose another -o")
     else:
         torch.manual_seed(cfg.seed)
         model = models.build_model(cfg.model, preset=cfg.preset, **overrides)
@@ -718,6 +752,9 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
                     bar.update(description=f"epoch {epoch + 1}/{cfg.epochs} loss {np.mean(losses):.4f}")
         sched.step()
         loss_mean = float(np.mean(_gather_rows(np.array(losses, np.float64), ws))) if losses else float("nan")
+        if losses and not math.isfinite(loss_mean):   # nothing of this epoch is saved: the files keep the last good one
+            raise CRPlaceError(f"{run}: the training loss became {loss_mean} in epoch {epoch + 1} (non-finite weights, "
+                               "learning rate or inputs); last.pt and best.pt keep the epochs before it")
         val, t_val = None, time.time()
         validating = cfg.val_every > 0 and ((epoch + 1) % cfg.val_every == 0 or epoch + 1 == cfg.epochs)
         if validating:
@@ -729,7 +766,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         if cfg.val_every == 0:  # nothing to choose by: the latest epoch is the one kept
             improved, best = True, {"epoch": epoch + 1}
         else:
-            improved = val is not None and val["val_r1"] > best["val_r1"]
+            improved = val is not None and val["val_r1"] > best.get("val_r1", -1.0)  # a resumed --val-every 0 run has none
             if improved:
                 best = {"epoch": epoch + 1, **val}
         if is_main:

@@ -13,7 +13,9 @@ architecture loads as is (its classification head is ignored): `load_backbone_we
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 
 import torch
 import torchvision
@@ -141,8 +143,9 @@ def imagenet_weights_file(name: str) -> str:
     (`Weights.get_state_dict`, into the TORCH_HOME cache) when missing."""
     path, url = imagenet_weights_path(name)
     if not os.path.exists(path):
-        try:
-            torchvision.models.get_weight(IMAGENET_WEIGHTS[name]).get_state_dict(progress=False)
+        try:   # torch.hub prints "Downloading: ..." on stdout, which carries only data (--json)
+            with contextlib.redirect_stdout(sys.stderr):
+                torchvision.models.get_weight(IMAGENET_WEIGHTS[name]).get_state_dict(progress=False)
         except Exception as e:  # offline, proxy, HTTP error, disk full
             reason = str(e).splitlines()[0] if str(e) else type(e).__name__
             raise ModelError(f"{path}: ImageNet weights for {name} are not cached and could not be downloaded "

@@ -45,6 +45,9 @@ def save_checkpoint(path, model, **extra) -> pathlib.Path:
              "state_dict": model.state_dict(), "extra": _plain(extra)}
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".partial", dir=path.parent)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)   # mkstemp makes 0600: a checkpoint is as readable as the run's other files
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(state, f)

@@ -105,3 +105,16 @@ def test_radar_blank_drops_whole_samples_never_with_their_cameras_and_keeps_othe
     assert torch.equal(r_only.radar_points, ref.radar_points)
     everything = augment_batch(_batch(seed=3, b=16), Augment.parse("radar_blank=1"), torch.Generator().manual_seed(1))
     assert len(everything.radar_points) == 0
+
+
+def test_parse_refuses_values_it_would_misread():
+    """`yaw=maybe` and `yaw=0.5` read as false (augmentation silently off), `photometric=` as 1.0."""
+    from crplace_cli.errors import CRPlaceError
+
+    assert Augment.parse("yaw").yaw and Augment.parse("yaw=on").yaw and not Augment.parse("yaw=0").yaw
+    assert Augment.parse({"yaw": True}).yaw and Augment.parse({"yaw": 1.0}).yaw and not Augment.parse({"yaw": False}).yaw
+    assert Augment.parse("photometric").photometric == 1.0 and Augment.parse("photometric=0.25").photometric == 0.25
+    for bad, msg in (("yaw=maybe", "not true or false"), ("yaw=0.5", "not true or false"),
+                     ("photometric=", "give a value"), ("photometric=nan", "out of range"), ("photometric=x", "not a number")):
+        with pytest.raises(CRPlaceError, match=msg):
+            Augment.parse(bad)

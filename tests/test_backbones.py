@@ -38,6 +38,14 @@ def test_offline_without_cached_file_is_one_line_naming_file_and_url(offline, tm
     assert offline == [url]  # it went through torchvision's download, which failed
 
 
+def test_the_download_message_goes_to_stderr_not_stdout(offline, capsys):
+    """torch.hub writes 'Downloading: URL' with sys.stdout.write; stdout carries data only (--json)."""
+    with pytest.raises(ModelError):
+        build_backbone("resnet18", "imagenet")
+    out, err = capsys.readouterr()
+    assert out == "" and "Downloading" in err
+
+
 def test_cached_state_dict_is_loaded(offline):
     path, _ = imagenet_weights_path("resnet18")
     os.makedirs(os.path.dirname(path))

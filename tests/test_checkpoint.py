@@ -25,6 +25,9 @@ def test_round_trip_crplace(tmp_path):
         net.bamg.radius.fill_(1.7)
     path = models.save_checkpoint(tmp_path / "sub" / "best.pt", net, epoch=3, where=pathlib.Path("/x/y"), hist=[{"r1": 0.5}])
     assert [p.name for p in path.parent.iterdir()] == ["best.pt"]  # no temp file left behind
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert (path.stat().st_mode & 0o777) == 0o666 & ~umask       # as the run's other files (mkstemp makes 0600)
     loaded = models.load_checkpoint(path)
     assert loaded.config == net.config and loaded.config.bsf_blocks == 2
     assert loaded.bamg.radius.item() == pytest.approx(1.7)

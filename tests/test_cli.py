@@ -111,6 +111,18 @@ def test_os_errors_are_one_line_user_errors_naming_the_file(tmp_path):
         assert lines == [want]
 
 
+def test_json_output_has_null_for_nan_and_infinity(capsys):
+    """A diverged loss or an undefined metric: `NaN` is not JSON (jq refuses it); null is."""
+    import json
+
+    import numpy as np
+
+    from crplace_cli.common import emit_json
+
+    emit_json({"loss": float("nan"), "r": [1.0, float("inf")], "a": np.array([np.nan, 2.0]), "s": np.float32("nan"), "k": 3})
+    assert json.loads(capsys.readouterr().out) == {"loss": None, "r": [1.0, None], "a": [None, 2.0], "s": None, "k": 3}
+
+
 def test_check_writable_makes_the_folder_and_refuses_a_file_in_the_way(tmp_path):
     import pytest
 

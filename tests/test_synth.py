@@ -298,6 +298,13 @@ def test_cli_refuses_non_empty_out_and_prints_json(tmp_path, micro):
     assert res["conditions"]["rain_scenes"] > 0 and res["image_size"] == [48, 27]
     r = CliRunner().invoke(cli, ["synth", str(tmp_path / "x"), "--image-size", "big"])
     assert r.exit_code == 2
+    r = CliRunner().invoke(cli, ["synth", str(tmp_path / "x"), "--image-size", "100000x100000"])   # MemoryError before
+    assert r.exit_code == 2 and "at most" in r.output
+    # --version names the table folder inside OUT: "../escaped" wrote the tables outside it, exit 0
+    for v in ("../escaped", "", "a/b", ".."):
+        r = CliRunner().invoke(cli, ["synth", str(tmp_path / "y"), "--preset", "tiny", "--version", v])
+        assert r.exit_code == 1 and "plain folder name" in r.output and "Traceback" not in r.output, (v, r.output)
+        assert not (tmp_path / "y").exists() and not (tmp_path / "escaped").exists()
 
 
 def test_interrupted_run_leaves_nothing_that_looks_complete(tmp_path, monkeypatch, micro):

@@ -227,7 +227,7 @@ def test_loss_settings_are_checked_and_kept_on_resume(cache, tmp_path):
     assert r.exit_code == 0, r.output
     more = [a if a != "1" else "2" for a in base] + ["-o", str(tmp_path / "r"), "--resume"]
     r = CliRunner().invoke(cli, more)                       # the default (triplet) would switch the loss
-    assert r.exit_code == 1 and "trained with --loss infonce --temperature 0.2, not triplet" in r.output, r.output
+    assert r.exit_code == 1 and "loss='infonce' (not 'triplet')" in r.output and "temperature=0.2" in r.output, r.output
     r = CliRunner().invoke(cli, more + ["--loss", "infonce", "--temperature", "0.2"])
     assert r.exit_code == 0, r.output
 
@@ -487,6 +487,61 @@ def test_existing_run_is_not_overwritten_without_resume(cache, tmp_path):
     with pytest.raises(CRPlaceError, match="already holds a run"):
         train(cache, run, _cfg(epochs=1))
     assert (run / "last.pt").read_bytes() == b"x"
+    # a run whose last.pt was deleted to save space (it is twice best.pt) is a run too
+    kept = tmp_path / "k"
+    kept.mkdir()
+    (kept / "best.pt").write_bytes(b"best")
+    (kept / "metrics.csv").write_text("epoch\n1\n")
+    with pytest.raises(CRPlaceError, match=r"already holds a run \(best.pt, metrics.csv\)"):
+        train(cache, kept, _cfg(epochs=1))
+    assert (kept / "best.pt").read_bytes() == b"best"
+
+
+def test_a_resume_refuses_other_recipe_options_and_may_change_validation(cache, tmp_path):
+    """Options the saved optimiser / scheduler / model would ignore, or that change the recipe
+    halfway, are refused on --resume (they were ignored while config.json recorded them, or
+    crashed: another optimizer, another backbone lr scale); --epochs and validation may change
+    (a --val-every 0 run resumed with validation crashed on its best record)."""
+    base = ["train", str(cache), "-o", str(tmp_path / "r"), "--preset", "tiny", "--mining", "inbatch", "--batch-size", "2",
+            "--max-queries", "2", "--no-depth-loss"]
+    r = CliRunner().invoke(cli, base + ["--epochs", "1", "--val-every", "0"])
+    assert r.exit_code == 0, r.output
+    saved = (tmp_path / "r" / "config.json").read_text()
+    for opt, shown in ((["--lr", "0.05"], "lr=0.001 (not 0.05)"), (["--optimizer", "adamw"], "optimizer='sgd'"),
+                       (["--backbone-lr-scale", "0.1"], "backbone_lr_scale=1.0"), (["--lr-step", "1"], "lr_step=5"),
+                       (["--set", "bsf_blocks=2"], "overrides={}"), (["--aggregator", "gem"], "overrides={}")):
+        r = CliRunner().invoke(cli, base + ["--epochs", "2", "--resume"] + opt)
+        assert r.exit_code == 1 and shown in r.output and "pass the same options" in r.output, (opt, r.output)
+        assert len(r.output.strip().splitlines()) == 1 and "Traceback" not in r.output
+        assert (tmp_path / "r" / "config.json").read_text() == saved     # nothing recorded that was not applied
+    r = CliRunner().invoke(cli, base + ["--epochs", "2", "--resume", "--val-every", "1", "--json"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert out["best"]["epoch"] == 2 and 0 <= out["best"]["val_r1"] <= 1 and len(out["history"]) == 2
+
+
+@pytest.mark.parametrize("opt", [["--lr", "nan"], ["--lr", "-1"], ["--lr-gamma", "nan"], ["--backbone-lr-scale", "nan"],
+                                 ["--backbone-lr-scale", "-0.5"], ["--positive-heading", "nan"]])
+def test_non_finite_or_negative_numbers_are_one_line_errors(cache, tmp_path, opt):
+    r = CliRunner().invoke(cli, ["train", str(cache), "-o", str(tmp_path / "r"), "--preset", "tiny", "--epochs", "1"] + opt)
+    assert r.exit_code in (1, 2) and opt[0] in r.output and "Traceback" not in r.output, r.output
+    assert not (tmp_path / "r" / "best.pt").exists()
+
+
+def test_a_loss_that_becomes_nan_stops_the_run_and_keeps_the_good_epochs(cache, tmp_path, monkeypatch):
+    """NaN weights (a user's backbone file) or a NaN step: the run stops with one line naming the
+    epoch, and neither best.pt nor last.pt takes the NaN model (it exited 0 with a NaN best.pt)."""
+    import crplace_cli.train as T
+
+    run = tmp_path / "r"
+    train(cache, run, _cfg(mining="inbatch", epochs=1, val_every=0, depth_loss=False))
+    good = (run / "last.pt").read_bytes(), (run / "best.pt").read_bytes()
+    real = T.inbatch_triplet_loss
+    monkeypatch.setattr(T, "inbatch_triplet_loss", lambda *a, **k: real(*a, **k) * float("nan"))
+    with pytest.raises(CRPlaceError, match="training loss became nan in epoch 2"):
+        train(cache, run, _cfg(mining="inbatch", epochs=2, val_every=0, depth_loss=False), resume=True)
+    assert ((run / "last.pt").read_bytes(), (run / "best.pt").read_bytes()) == good
+    assert len(open(run / "metrics.csv").read().splitlines()) == 2          # header + epoch 1
 
 
 def test_database_anchors_and_cross_scene_positives(cache):

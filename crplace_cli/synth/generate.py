@@ -56,6 +56,8 @@ class Preset:
     annotate_radius: float = 50.0
 
 
+MAX_IMAGE_SIZE = (3200, 1800)   # twice nuScenes' 1600x900: beyond it one frame's buffers take GBs
+
 PRESETS = {
     "tiny": Preset("tiny", RT.RunSpec(early_logs=2, late_logs=2, scenes_per_log=1, n_samples=10, rain_logs=(1, 3),
                                       night_logs=(2,), templates=1, p_template=1.0, singapore_scenes=1, first_wait=3.0,
@@ -327,6 +329,13 @@ def generate(out, options: SynthOptions, progress=None) -> dict:
     width, height = options.image_size or preset.image_size
     if width < 32 or height < 18:
         raise CRPlaceError(f"--image-size {width}x{height}: too small (at least 32x18)")
+    if width > MAX_IMAGE_SIZE[0] or height > MAX_IMAGE_SIZE[1]:
+        raise CRPlaceError(f"--image-size {width}x{height}: too large (at most {MAX_IMAGE_SIZE[0]}x{MAX_IMAGE_SIZE[1]}; "
+                           "nuScenes cameras are 1600x900)")
+    v = options.version
+    if not v or v.strip() != v or v in (".", "..") or "/" in v or "\\" in v or os.sep in v:
+        raise CRPlaceError(f"--version {v!r}: must be a plain folder name such as v1.0-mini (it names the table "
+                           "folder inside OUT)")
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not options.overwrite:
         raise CRPlaceError(f"{out}: exists and is not empty (pass --overwrite to replace it)")
