@@ -118,6 +118,7 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
     from .evaluate import evaluate_files, query_files
     from .preprocess import PreprocessConfig, preprocess
     from .synth.generate import SynthOptions, generate
+    from .errors import CRPlaceError
     from .train import TrainConfig, train
 
     p = paths(cfg.workdir)
@@ -137,6 +138,10 @@ def run_demo(cfg: DemoConfig, progress=None, log=print) -> dict:
         times[name] = round(time.time() - t0, 1)
         peak_mb[name] = peak_rss_mb()
 
+    city = p["city"]
+    if city.exists() and not (city / version / "scene.json").exists() and (not city.is_dir() or any(city.iterdir())):
+        # synth writes a city whole or not at all, so this is not an interrupted demo's: keep it
+        raise CRPlaceError(f"{city}: exists but holds no {version} city of the demo; move it away or choose another --workdir")
     step("synth", lambda: (p["city"] / version / "scene.json").exists(),
          lambda: generate(p["city"], SynthOptions(preset=cfg.synth_preset, seed=cfg.seed, version=version,
                                                   workers=cfg.workers, overwrite=True), progress=progress))

@@ -134,3 +134,19 @@ def test_demo_command_passes_its_options_to_the_demo(monkeypatch):
     assert json.loads(r.output.strip().splitlines()[-1]) == {"stub": True}
     c = seen["cfg"]
     assert (c.workdir, c.epochs, c.model, c.seed, c.device) == ("w", 2, "bevfusion-r", 3, "cpu")
+
+
+def test_demo_keeps_a_city_folder_that_is_not_its_own(tmp_path):
+    """WORKDIR/city without the demo's v1.0-mini tables is not an interrupted demo's (synth writes
+    a city whole or not at all): it was replaced (generate(overwrite=True)); now kept, one line."""
+    import pytest
+
+    from crplace_cli.errors import CRPlaceError
+
+    city = tmp_path / "w" / "city"
+    (city / "v1.0-trainval").mkdir(parents=True)
+    (city / "v1.0-trainval" / "scene.json").write_text("[]")
+    cfg = DemoConfig(workdir=str(tmp_path / "w"), synth_preset="tiny", preset="tiny", epochs=1, max_queries=8)
+    with pytest.raises(CRPlaceError, match="holds no v1.0-mini city of the demo"):
+        run_demo(cfg, log=lambda m: None)
+    assert (city / "v1.0-trainval" / "scene.json").read_text() == "[]"
