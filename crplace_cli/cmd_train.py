@@ -14,7 +14,7 @@ Examples:
   crplace train cache -o run --model bevfusion-cr --epochs 20
   crplace train cache -o run --preset paper --device cuda     # the paper's network on a GPU
   crplace train cache -o run --mining inbatch --epochs 3      # cheap CPU budget
-  crplace train cache -o run --resume                         # continue where it stopped
+  crplace train cache -o run --resume                         # continue where it stopped (same options)
   torchrun --nproc_per_node 4 -m crplace_cli.cli train cache -o run --preset paper
   crplace train cache -o run --preset paper --set backbone_weights=imagenet --chunk 12 --checkpointing all
   crplace train cache -o run --val-every 2 --val-database 500 --loader-workers 2 --in-memory
@@ -122,7 +122,7 @@ def register_train(group) -> None:
     @click.option("--save-every", default=0, show_default=True, type=click.IntRange(0),
                   help="Also keep the model of every N-th epoch as RUN/epochN.pt, to evaluate intermediate epochs (encode, query, eval, benchmarks) after the run; 0: only last.pt and best.pt.")
     @click.option("--seed", default=0, show_default=True, type=int)
-    @click.option("--resume", is_flag=True, help="Continue from RUN/last.pt.")
+    @click.option("--resume", is_flag=True, help="Continue from RUN/last.pt, with the run's own options: only --epochs, the validation, saving and loading options and --device / --no-amp may differ (any other difference is refused).")
     @click.option("--json", "as_json", is_flag=True, help="Print the training summary as JSON.")
     def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, lr_step, lr_gamma, mining, negatives, loss, temperature, margin, anchors, cross_scene_positives, positive_heading, extra_anchors, main_share, max_queries, no_depth_loss, optimizer, warmup_steps, backbone_lr_scale, augment, device, no_amp, workers,
                   loader_workers, in_memory, in_memory_gb, chunk, checkpointing, val_every, val_database, val_initial, save_every, seed, resume, as_json):
