@@ -273,12 +273,13 @@ def check_run_matches(run: Path, cfg) -> None:
     path = run / "config.json"
     if not path.exists():
         return
-    saved = json.loads(path.read_text())["train"]
-    want, default = dataclasses.asdict(cfg), dataclasses.asdict(type(cfg)())
-    diff = [k for k in want if k not in ("epochs", "device")
-            and json.dumps(saved.get(k, default[k]), default=str) != json.dumps(want[k], default=str)]
+    from crplace_cli.train import config_differences
+
+    want = dataclasses.asdict(cfg)
+    saved = {**dataclasses.asdict(type(cfg)()), **json.loads(path.read_text())["train"]}
+    diff = config_differences(saved, want, ("epochs", "device"))
     if diff:
-        raise SystemExit(f"{path}: run was trained with other settings ({', '.join(f'{k}={saved.get(k, default[k])!r} (asked {want[k]!r})' for k in diff)}); "
+        raise SystemExit(f"{path}: run was trained with other settings ({', '.join(f'{k}={saved[k]!r} (asked {want[k]!r})' for k in diff)}); "
                          "use another --workdir or delete the run")
 
 

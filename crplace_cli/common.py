@@ -84,7 +84,7 @@ def check_writable(path, what: str = "output", folder: bool = False) -> None:
     p = os.fspath(path)
     if not folder and (p.endswith(("/", os.sep)) or os.path.isdir(p)):
         raise CRPlaceError(f"{p}: is a folder; give the {what} a file name")
-    parent = os.path.dirname(os.path.abspath(os.fspath(path)))
+    parent = os.path.dirname(os.path.abspath(p))
     try:
         os.makedirs(parent, exist_ok=True)
     except OSError as e:

@@ -34,11 +34,12 @@ def check_source(path) -> None:
     path = os.fspath(path)
     if not os.path.exists(path):
         raise FileNotFoundError(2, "no such sample cache or dataroot", path)
+    cache = is_cache(path)
     is_root = os.path.isdir(path) and any(os.path.isfile(os.path.join(path, v, "scene.json")) for v in os.listdir(path))
-    if not (is_cache(path) or is_root):
+    if not (cache or is_root):
         raise CRPlaceError(f"{path}: not a sample cache (split.json + samples.h5) or nuScenes dataroot "
                            "(a version folder with scene.json)")
-    if is_root and not is_cache(path):
+    if is_root and not cache:
         from .nuscenes.tables import check_tables
 
         for v in sorted(os.listdir(path)):

@@ -528,14 +528,20 @@ RESUME_MAY_CHANGE = ("epochs", "val_every", "val_initial", "val_database", "save
                      "loader_workers", "in_memory", "in_memory_gb", "chunk", "checkpointing")
 
 
+def config_differences(saved: dict, wanted: dict, may_change=()) -> list[str]:
+    """The fields of `wanted` (a TrainConfig as a dict) whose value is not `saved`'s, except those
+    in `may_change`; compared as JSON (a tuple equals a list, a path its string, dict order aside)."""
+    as_json = lambda v: json.dumps(v, sort_keys=True, default=str)  # noqa: E731
+    return [k for k in wanted if k not in may_change and as_json(saved.get(k)) != as_json(wanted[k])]
+
+
 def check_resume_config(saved: TrainConfig, cfg: TrainConfig, last) -> None:
     """Refuse a resume whose options differ from the run's own (they would be ignored by the saved
     optimiser or scheduler, or would change the recipe halfway, while config.json recorded them)."""
     a, b = dataclasses.asdict(saved), dataclasses.asdict(cfg)
-    diff = [k for k in a if k not in RESUME_MAY_CHANGE and json.dumps(a[k], sort_keys=True, default=str)
-            != json.dumps(b.get(k), sort_keys=True, default=str)]
+    diff = config_differences(a, b, RESUME_MAY_CHANGE)
     if diff:
-        shown = ", ".join(f"{k}={a[k]!r} (not {b.get(k)!r})" for k in diff)
+        shown = ", ".join(f"{k}={a[k]!r} (not {b[k]!r})" for k in diff)
         raise CRPlaceError(f"{last}: run was trained with {shown}; pass the same options to resume it (only "
                            "--epochs, validation, saving and loading options may change)")
 

@@ -333,7 +333,7 @@ def generate(out, options: SynthOptions, progress=None) -> dict:
         raise CRPlaceError(f"--image-size {width}x{height}: too large (at most {MAX_IMAGE_SIZE[0]}x{MAX_IMAGE_SIZE[1]}; "
                            "nuScenes cameras are 1600x900)")
     v = options.version
-    if not v or v.strip() != v or v in (".", "..") or "/" in v or "\\" in v or os.sep in v:
+    if not v or v.strip() != v or v in (".", "..") or "/" in v or "\\" in v:
         raise CRPlaceError(f"--version {v!r}: must be a plain folder name such as v1.0-mini (it names the table "
                            "folder inside OUT)")
     out = Path(out)
