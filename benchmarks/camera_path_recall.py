@@ -12,6 +12,15 @@ with four descriptors read at successive points of the camera stream:
   radar_bev  the same of the radar stream's BEV (models that read radar);
   fused_bev  the same of the BEV the head reads (after fusion and the BEV encoder);
   model      the model's own descriptor (the fused BEV through its head).
+With --oracle-depth (a cache with LiDAR depth), two more, both the lifted camera map before the
+downsampling convs (average-pooled to 16x16, flattened, centred, unit-normalised), splatted with
+the model's own `camera_pool`:
+  lift        with the depth net's distribution, as the model lifts;
+  lift_oracle with the LiDAR depth instead: per feature cell the one-hot bin of its nearest LiDAR
+              depth (the depth loss's target, models/depth.py), a uniform distribution where the
+              cell has none. The gap between the two is what the depth estimate loses (issue 9,
+              finding 101: untrained, `camera_pool=mean` with the LiDAR depth held val R@1 .648,
+              above random-cnn's .606, where the depth net's lift held .423).
 A figure that falls from one stage to the next says where the information goes (issue 9, finding
 58: on 64x192 crops the backbone stage already holds half of what it holds on whole frames, and a
 trained crplace's radar BEV alone held as much as its descriptor). Compare with
@@ -29,6 +38,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 STAGES = ("backbone", "fpn", "camera_bev", "radar_bev", "fused_bev", "model")
+ORACLE_STAGES = ("lift", "lift_oracle")    # with --oracle-depth
 GRID = (3, 8)
 
 
@@ -71,9 +81,28 @@ def bev_maps(seen, whole) -> dict:
     return out
 
 
+def lifted_maps(net, batch) -> dict:
+    """{"lift", "lift_oracle"}: [B, C, G, G] camera maps before the downsampling convs, splatted
+    with the depth net's distribution and with the batch's LiDAR depth (one-hot per feature cell,
+    `models.depth.depth_targets`; uniform where a cell has no depth)."""
+    import torch
+
+    from models.depth import depth_targets
+
+    cam = net.camera
+    with torch.no_grad():
+        x = cam.neck(cam.backbone_features(batch.images))
+        logits, context, index = cam.view_transform(x, batch)
+        target = depth_targets(batch.depth, cam.cfg).permute(0, 3, 1, 2)                 # [L, D, h, w]
+        oracle = target * 30.0                       # softmax ~ one-hot; all-zero cells -> uniform
+        B = batch.images.shape[0]
+        return {"lift": cam.pool(logits, context, index, B).float(),
+                "lift_oracle": cam.pool(oracle.to(logits.dtype), context, index, B).float()}
+
+
 def stage_descriptors(net, batch) -> dict:
     """{stage: [B, d] float32 array} for one batch (see the module doc), from one forward pass;
-    radar_bev only for a model that reads radar."""
+    radar_bev only for a model that reads radar; lift and lift_oracle when the batch has depth."""
     import torch
     import torch.nn.functional as F
 
@@ -86,6 +115,8 @@ def stage_descriptors(net, batch) -> dict:
 
     out = {"backbone": per_camera(seen["camera"]["image_features"]), "fpn": per_camera(seen["fpn"]),
            "model": whole["descriptor"].float(), **{k: _unit(v) for k, v in bev_maps(seen, whole).items()}}
+    if batch.depth is not None:
+        out.update({k: _unit(F.adaptive_avg_pool2d(v, 16)) for k, v in lifted_maps(net, batch).items()})
     return {k: v.detach().numpy() for k, v in out.items()}
 
 
@@ -100,6 +131,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--oracle-depth", action="store_true",
+                    help="also the lifted camera map with the depth net's and with the LiDAR depth (stages lift, lift_oracle)")
 
 
 def open_inputs(a):
@@ -125,11 +158,12 @@ def open_inputs(a):
     return net.eval(), cache
 
 
-def describe(net, cache, tokens, fn, batch: int = 16) -> dict:
-    """{key: rows of every token} of `fn(net, batch) -> {key: [B, ...] array}` over `tokens` in batches."""
+def describe(net, cache, tokens, fn, batch: int = 16, depth: bool = False) -> dict:
+    """{key: rows of every token} of `fn(net, batch) -> {key: [B, ...] array}` over `tokens` in
+    batches (with the LiDAR depth maps when `depth`)."""
     from crplace_cli.cache import Needs
 
-    needs = Needs.of(net)
+    needs = Needs.of(net, depth=depth)
     parts = [fn(net, cache.batch(tokens[i:i + batch], needs=needs)) for i in range(0, len(tokens), batch)]
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
@@ -142,9 +176,12 @@ def main(argv=None) -> int:
 
     net, cache = open_inputs(a)
     db_tok, q_tok = cache.tokens("database"), cache.tokens(a.query_set)
-    db, q = describe(net, cache, db_tok, stage_descriptors, a.batch), describe(net, cache, q_tok, stage_descriptors, a.batch)
+    depth = getattr(a, "oracle_depth", False)
+    if depth and not cache.has_depth:
+        sys.exit(f"{a.cache}: the cache has no LiDAR depth maps (--oracle-depth needs them)")
+    db, q = (describe(net, cache, t, stage_descriptors, a.batch, depth) for t in (db_tok, q_tok))
     db_xy, q_xy = cache.meta(db_tok)["xy"], cache.meta(q_tok)["xy"]
-    r1 = {k: float(top1_hits(q[k], q_xy, db[k], db_xy).mean()) for k in STAGES if k in q}
+    r1 = {k: float(top1_hits(q[k], q_xy, db[k], db_xy).mean()) for k in STAGES + ORACLE_STAGES if k in q}
     if a.json:
         print(json.dumps({"checkpoint": a.checkpoint, "set": a.query_set, "queries": len(q_tok), "r1": r1}))
         return 0

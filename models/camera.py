@@ -146,6 +146,21 @@ class BEVDownsample(nn.Module):
         return self.block(x)
 
 
+class BEVPoolDownsample(nn.Module):
+    """Average pool -> 1x1 conv: camera grid -> fused grid without spatial filters (model option
+    `camera_downsample="pool"`, not BEVFusion's). Each fused cell is the mean of the camera cells
+    it covers, projected: what the lift put where stays there (issue 9, finding 102: trained with
+    the depth loss, the lifted map held val R@1 .59 and the conv downsample's output .45)."""
+
+    def __init__(self, cin: int, cout: int, stride: int):
+        super().__init__()
+        self.pool = nn.AvgPool2d(stride)
+        self.proj = conv_bn_relu(cin, cout, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.pool(x))
+
+
 class CameraStream(nn.Module):
     """Images of a `Batch` -> camera BEV feature F_C on `cfg.grid`, plus depth logits.
 
@@ -161,7 +176,8 @@ class CameraStream(nn.Module):
         self.D, self.C = cfg.depth_bins, cfg.context_channels
         self.depth_net = nn.Conv2d(cfg.fpn_channels, self.D + self.C, 1)
         self.Z = cfg.camera_z_bins
-        self.bev_down = BEVDownsample(self.C * self.Z, cfg.bev_channels, cfg.bev_downsample)
+        down = BEVPoolDownsample if cfg.camera_downsample == "pool" else BEVDownsample
+        self.bev_down = down(self.C * self.Z, cfg.bev_channels, cfg.bev_downsample)
         self.image_norm = ImageNorm(cfg.image_norm)
         self.register_buffer("depths", depth_values(cfg.dbound), persistent=False)
         self._pixels: dict = {}

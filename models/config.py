@@ -39,6 +39,7 @@ class ModelConfig:
     camera_z_bins: int = 1                  # height slices of the splat, stacked as channels (1: z collapsed, the paper's)
     camera_bev_cell: float = 0.4            # LSS pooling grid (256x256), then downsampled
     bev_downsample: int = 2                 # camera grid -> fused grid (0.4 m -> 0.8 m)
+    camera_downsample: str = "conv"         # conv (BEVFusion's conv / strided conv / conv) | pool (average pool + 1x1 conv)
     half_range: float = 51.2                # BEV covers +-51.2 m in x and y
     bev_channels: int = 80                  # C of F_C, F_R and the fused map
     depth_loss_weight: float = 3.0
@@ -111,6 +112,8 @@ class ModelConfig:
             raise ModelError(f"unknown image_norm {self.image_norm!r}; choose imagenet or instance")
         if self.camera_pool not in ("sum", "mean"):
             raise ModelError(f"unknown camera_pool {self.camera_pool!r}; choose sum or mean")
+        if self.camera_downsample not in ("conv", "pool"):
+            raise ModelError(f"unknown camera_downsample {self.camera_downsample!r}; choose conv or pool")
         if self.camera_global not in ("none", "ordered", "cyclic"):
             raise ModelError(f"unknown camera_global {self.camera_global!r}; choose none, ordered or cyclic")
         if self.camera_global != "none" and self.camera_global_weight <= 0:   # (the dim's sign: _check_types)

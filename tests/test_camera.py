@@ -306,3 +306,20 @@ def test_camera_z_bins_splat_each_height_slice_into_its_own_channels():
     assert out["bev"].shape == (2, cfg.bev_channels, cfg.grid.size, cfg.grid.size)
     with pytest.raises(ModelError, match="camera_z_bins"):
         preset("tiny", camera_z_bins=0)
+
+
+def test_pool_downsample_keeps_each_fused_cell_to_the_camera_cells_it_covers():
+    cfg = preset("tiny")
+    n, k = cfg.camera_grid.size, cfg.bev_downsample
+    x = torch.randn(1, cfg.context_channels, n, n)
+    y = x.clone()
+    y[0, :, 5, 6] += 10.0                                  # one camera cell, inside fused cell (5 // k, 6 // k)
+    pooled = CameraStream(cfg.replace(camera_downsample="pool")).eval()
+    changed = (pooled.downsample(x) - pooled.downsample(y)).abs().amax(1)[0] > 1e-6
+    assert changed.shape == (n // k, n // k)
+    assert changed.nonzero().tolist() == [[5 // k, 6 // k]]
+    # BEVFusion's conv downsample spreads the same change over the neighbouring cells
+    conv = CameraStream(cfg).eval()
+    assert ((conv.downsample(x) - conv.downsample(y)).abs().amax(1)[0] > 1e-6).sum() > 1
+    with pytest.raises(ModelError, match="camera_downsample"):
+        preset("tiny", camera_downsample="max").validate()

@@ -9,7 +9,7 @@ import models
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-from camera_path_recall import STAGES, stage_descriptors  # noqa: E402
+from camera_path_recall import ORACLE_STAGES, STAGES, lifted_maps, stage_descriptors  # noqa: E402
 
 
 def test_each_camera_has_its_own_block_and_every_stage_one_row_per_sample():
@@ -18,7 +18,8 @@ def test_each_camera_has_its_own_block_and_every_stage_one_row_per_sample():
     net = models.build_model("crplace", preset="tiny").eval()
     batch = models.example_batch(cfg, batch_size=2, seed=1)
     a = stage_descriptors(net, batch)
-    assert set(a) == set(STAGES) and all(v.shape[0] == 2 for v in a.values())
+    assert batch.depth is not None  # example batches carry LiDAR depth, so the oracle stages come too
+    assert set(a) == set(STAGES + ORACLE_STAGES) and all(v.shape[0] == 2 for v in a.values())
     n = batch.images.shape[1]
     for k in ("backbone", "fpn", "camera_bev", "radar_bev", "fused_bev"):
         assert np.allclose(np.linalg.norm(a[k], axis=1), np.sqrt(n) if k in ("backbone", "fpn") else 1.0, atol=1e-4), k
@@ -44,3 +45,28 @@ def test_a_camera_only_model_has_no_radar_stage():
     net = models.build_model("bevfusion-c", preset="tiny").eval()
     a = stage_descriptors(net, models.example_batch(models.config_for("bevfusion-c", "tiny"), batch_size=2, seed=1))
     assert "radar_bev" not in a and {"camera_bev", "fused_bev", "model"} <= set(a)
+
+
+def test_the_oracle_lift_reads_the_lidar_depth_and_the_plain_lift_does_not():
+    cfg = models.config_for("crplace", "tiny")
+    torch.manual_seed(0)
+    net = models.build_model("crplace", preset="tiny").eval()
+    batch = models.example_batch(cfg, batch_size=2, seed=1)
+    a = lifted_maps(net, batch)
+    assert a["lift"].shape == a["lift_oracle"].shape and a["lift"].shape[0] == 2
+    assert not torch.allclose(a["lift"], a["lift_oracle"])
+    # halving sample 0's depths moves its oracle map only; the depth net never sees depth maps
+    batch.depth[0] = batch.depth[0] / 2
+    b = lifted_maps(net, batch)
+    assert not torch.allclose(a["lift_oracle"][0], b["lift_oracle"][0])
+    assert torch.allclose(a["lift_oracle"][1], b["lift_oracle"][1], atol=1e-6)
+    assert torch.allclose(a["lift"], b["lift"], atol=1e-6)
+    # without any depth every cell's distribution is uniform: the lift of all-zero depth logits
+    batch.depth.zero_()
+    c = lifted_maps(net, batch)
+    cam = net.camera
+    with torch.no_grad():
+        x = cam.neck(cam.backbone_features(batch.images))
+        logits, context, index = cam.view_transform(x, batch)
+        uniform = cam.pool(torch.zeros_like(logits), context, index, 2).float()
+    assert torch.allclose(c["lift_oracle"], uniform, atol=1e-5)
