@@ -149,8 +149,10 @@ class BEVDownsample(nn.Module):
 class BEVPoolDownsample(nn.Module):
     """Average pool -> 1x1 conv: camera grid -> fused grid without spatial filters (model option
     `camera_downsample="pool"`, not BEVFusion's). Each fused cell is the mean of the camera cells
-    it covers, projected: what the lift put where stays there (issue 9, finding 102: trained with
-    the depth loss, the lifted map held val R@1 .59 and the conv downsample's output .45)."""
+    it covers, projected: what the lift put where stays there. Issue 9, findings 103-104 (demo
+    city, the tables' budget with the depth loss and `camera_pool=mean`, seed 0, val R@1 of the
+    maps flattened): the lifted map held .59 and the conv downsample's output .45; with the pool
+    the camera BEV held .55, but the fused map .45 and the descriptor .39 (conv: .44)."""
 
     def __init__(self, cin: int, cout: int, stride: int):
         super().__init__()
