@@ -590,7 +590,8 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     store = DecodedStore(int(cfg.in_memory_gb * 2**30)) if cfg.in_memory else None  # one cap for every cache
     trim_heap = freed_memory_trimmer()  # after each step: freed activations go back to the OS (issue 14)
     cache = SampleCache(cache_path, keep_decoded=store)
-    check_training_cache(cache)
+    # the val set only where this run validates (a --val-every 0 run keeps its last epoch)
+    check_training_cache(cache, ("database", "train", "val") if cfg.val_every > 0 or cfg.val_initial else ("database", "train"))
     if cfg.extra_anchors:  # more places to train on; validation stays on cache_path
         cache = CacheUnion(cache, [SampleCache(p, keep_decoded=store) for p in cfg.extra_anchors])
     if cfg.mining not in ("cached", "inbatch", "grouped"):

@@ -194,6 +194,22 @@ def test_val_every_0_never_validates_and_keeps_the_last_epoch(cache, tmp_path, m
     assert "last epoch 1 (not validated)" in r.output
 
 
+def test_a_cache_without_val_queries_trains_when_the_run_never_validates(cache, tmp_path):
+    import shutil
+
+    c = tmp_path / "noval"
+    shutil.copytree(cache, c)
+    doc = json.loads((c / "split.json").read_text())
+    doc["sets"]["test"] += doc["sets"]["val"]
+    doc["sets"]["val"] = []
+    (c / "split.json").write_text(json.dumps(doc))
+    res = train(c, tmp_path / "r", _cfg(epochs=1, mining="inbatch", val_every=0, depth_loss=False))
+    assert res["best"] == {"epoch": 1}
+    for kw in (dict(val_every=1), dict(val_every=0, val_initial=True)):
+        with pytest.raises(CRPlaceError, match="'val' is empty"):
+            train(c, tmp_path / f"v{len(kw)}", _cfg(epochs=1, mining="inbatch", depth_loss=False, **kw))
+
+
 @pytest.mark.parametrize("mining", ["inbatch", "cached"])
 def test_cli_loss_infonce_trains_with_infonce_only(cache, tmp_path, monkeypatch, mining):
     import crplace_cli.train as T
