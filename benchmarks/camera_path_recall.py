@@ -11,6 +11,9 @@ with four descriptors read at successive points of the camera stream:
   camera_bev the camera BEV after lift-splat and downsampling, flattened, centred, unit-normalised;
   radar_bev  the same of the radar stream's BEV (models that read radar);
   fused_bev  the same of the BEV the head reads (after fusion and the BEV encoder);
+  polar_maps the DFT head's polar maps (after its conv, before the |FFT|), flattened, centred,
+             unit-normalised: not rotation invariant; the gap to `model` is what the magnitude
+             discards (issue 9, finding 105: .577 against .465 for a trained bevfusion-c);
   model      the model's own descriptor (the fused BEV through its head).
 With --oracle-depth (a cache with LiDAR depth), two more, both the lifted camera map before the
 downsampling convs (average-pooled to 16x16, flattened, centred, unit-normalised), splatted with
@@ -37,7 +40,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-STAGES = ("backbone", "fpn", "camera_bev", "radar_bev", "fused_bev", "model")
+STAGES = ("backbone", "fpn", "camera_bev", "radar_bev", "fused_bev", "polar_maps", "model")
 ORACLE_STAGES = ("lift", "lift_oracle")    # with --oracle-depth
 GRID = (3, 8)
 
@@ -115,6 +118,9 @@ def stage_descriptors(net, batch) -> dict:
 
     out = {"backbone": per_camera(seen["camera"]["image_features"]), "fpn": per_camera(seen["fpn"]),
            "model": whole["descriptor"].float(), **{k: _unit(v) for k, v in bev_maps(seen, whole).items()}}
+    if hasattr(net.head, "polar_map"):  # the DFT head: its polar maps before the |FFT|
+        with torch.no_grad():
+            out["polar_maps"] = _unit(net.head.polar_map(whole["bev"].float()).float())
     if batch.depth is not None:
         out.update({k: _unit(F.adaptive_avg_pool2d(v, 16)) for k, v in lifted_maps(net, batch).items()})
     return {k: v.detach().numpy() for k, v in out.items()}

@@ -44,7 +44,22 @@ def test_a_camera_only_model_has_no_radar_stage():
     torch.manual_seed(0)
     net = models.build_model("bevfusion-c", preset="tiny").eval()
     a = stage_descriptors(net, models.example_batch(models.config_for("bevfusion-c", "tiny"), batch_size=2, seed=1))
-    assert "radar_bev" not in a and {"camera_bev", "fused_bev", "model"} <= set(a)
+    assert "radar_bev" not in a and {"camera_bev", "fused_bev", "polar_maps", "model"} <= set(a)
+
+
+def test_polar_maps_are_the_dft_heads_own_and_absent_for_other_heads():
+    cfg = models.config_for("crplace", "tiny")
+    torch.manual_seed(0)
+    net = models.build_model("crplace", preset="tiny").eval()
+    batch = models.example_batch(cfg, batch_size=2, seed=1)
+    a = stage_descriptors(net, batch)
+    with torch.no_grad():
+        pm = net.head.polar_map(net(batch)["bev"].float()).float().reshape(2, -1)
+    pm = pm - pm.mean(1, keepdim=True)
+    assert np.allclose(a["polar_maps"], (pm / pm.norm(dim=1, keepdim=True)).numpy(), atol=1e-5)
+    torch.manual_seed(0)
+    gem = models.build_model("crplace", preset="tiny", aggregator="gem").eval()
+    assert "polar_maps" not in stage_descriptors(gem, batch)
 
 
 def test_the_oracle_lift_reads_the_lidar_depth_and_the_plain_lift_does_not():
