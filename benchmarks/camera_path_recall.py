@@ -13,7 +13,7 @@ with four descriptors read at successive points of the camera stream:
   fused_bev  the same of the BEV the head reads (after fusion and the BEV encoder);
   polar_maps the DFT head's polar maps (after its conv, before the |FFT|), flattened, centred,
              unit-normalised: not rotation invariant; the gap to `model` is what the magnitude
-             discards (issue 9, finding 105: .577 against .465 for a trained bevfusion-c);
+             discards (issue 9, finding 105: .563 against .465 for a bevfusion-c trained with the depth loss);
   model      the model's own descriptor (the fused BEV through its head).
 With --oracle-depth (a cache with LiDAR depth), two more, both the lifted camera map before the
 downsampling convs (average-pooled to 16x16, flattened, centred, unit-normalised), splatted with
