@@ -84,18 +84,18 @@ def bev_maps(seen, whole) -> dict:
     return out
 
 
-def lifted_maps(net, batch) -> dict:
+def lifted_maps(net, batch, fpn) -> dict:
     """{"lift", "lift_oracle"}: [B, C, G, G] camera maps before the downsampling convs, splatted
     with the depth net's distribution and with the batch's LiDAR depth (one-hot per feature cell,
-    `models.depth.depth_targets`; uniform where a cell has no depth)."""
+    `models.depth.depth_targets`; uniform where a cell has no depth), from the FPN output `fpn`
+    that `forward_stages` read (so the backbone does not run twice)."""
     import torch
 
     from models.depth import depth_targets
 
     cam = net.camera
     with torch.no_grad():
-        x = cam.neck(cam.backbone_features(batch.images))
-        logits, context, index = cam.view_transform(x, batch)
+        logits, context, index = cam.view_transform(fpn, batch)
         target = depth_targets(batch.depth, cam.cfg).permute(0, 3, 1, 2)                 # [L, D, h, w]
         oracle = target * 30.0                       # softmax ~ one-hot; all-zero cells -> uniform
         B = batch.images.shape[0]
@@ -122,7 +122,7 @@ def stage_descriptors(net, batch) -> dict:
         with torch.no_grad():
             out["polar_maps"] = _unit(net.head.polar_map(whole["bev"].float()).float())
     if batch.depth is not None:
-        out.update({k: _unit(F.adaptive_avg_pool2d(v, 16)) for k, v in lifted_maps(net, batch).items()})
+        out.update({k: _unit(F.adaptive_avg_pool2d(v, 16)) for k, v in lifted_maps(net, batch, seen["fpn"]).items()})
     return {k: v.detach().numpy() for k, v in out.items()}
 
 
@@ -182,10 +182,9 @@ def main(argv=None) -> int:
 
     net, cache = open_inputs(a)
     db_tok, q_tok = cache.tokens("database"), cache.tokens(a.query_set)
-    depth = getattr(a, "oracle_depth", False)
-    if depth and not cache.has_depth:
+    if a.oracle_depth and not cache.has_depth:
         sys.exit(f"{a.cache}: the cache has no LiDAR depth maps (--oracle-depth needs them)")
-    db, q = (describe(net, cache, t, stage_descriptors, a.batch, depth) for t in (db_tok, q_tok))
+    db, q = (describe(net, cache, t, stage_descriptors, a.batch, a.oracle_depth) for t in (db_tok, q_tok))
     db_xy, q_xy = cache.meta(db_tok)["xy"], cache.meta(q_tok)["xy"]
     r1 = {k: float(top1_hits(q[k], q_xy, db[k], db_xy).mean()) for k in STAGES + ORACLE_STAGES if k in q}
     if a.json:

@@ -9,14 +9,18 @@ import models
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-from camera_path_recall import ORACLE_STAGES, STAGES, lifted_maps, stage_descriptors  # noqa: E402
+from camera_path_recall import ORACLE_STAGES, STAGES, forward_stages, lifted_maps, stage_descriptors  # noqa: E402
+
+
+def tiny_net_and_batch(**overrides):
+    """An untrained tiny crplace (seed 0, eval mode) and an example batch of 2 (with depth)."""
+    torch.manual_seed(0)
+    net = models.build_model("crplace", preset="tiny", **overrides).eval()
+    return net, models.example_batch(models.config_for("crplace", "tiny"), batch_size=2, seed=1)
 
 
 def test_each_camera_has_its_own_block_and_every_stage_one_row_per_sample():
-    cfg = models.config_for("crplace", "tiny")
-    torch.manual_seed(0)
-    net = models.build_model("crplace", preset="tiny").eval()
-    batch = models.example_batch(cfg, batch_size=2, seed=1)
+    net, batch = tiny_net_and_batch()
     a = stage_descriptors(net, batch)
     assert batch.depth is not None  # example batches carry LiDAR depth, so the oracle stages come too
     assert set(a) == set(STAGES + ORACLE_STAGES) and all(v.shape[0] == 2 for v in a.values())
@@ -48,40 +52,33 @@ def test_a_camera_only_model_has_no_radar_stage():
 
 
 def test_polar_maps_are_the_dft_heads_own_and_absent_for_other_heads():
-    cfg = models.config_for("crplace", "tiny")
-    torch.manual_seed(0)
-    net = models.build_model("crplace", preset="tiny").eval()
-    batch = models.example_batch(cfg, batch_size=2, seed=1)
+    net, batch = tiny_net_and_batch()
     a = stage_descriptors(net, batch)
     with torch.no_grad():
         pm = net.head.polar_map(net(batch)["bev"].float()).float().reshape(2, -1)
     pm = pm - pm.mean(1, keepdim=True)
     assert np.allclose(a["polar_maps"], (pm / pm.norm(dim=1, keepdim=True)).numpy(), atol=1e-5)
-    torch.manual_seed(0)
-    gem = models.build_model("crplace", preset="tiny", aggregator="gem").eval()
+    gem, _ = tiny_net_and_batch(aggregator="gem")
     assert "polar_maps" not in stage_descriptors(gem, batch)
 
 
 def test_the_oracle_lift_reads_the_lidar_depth_and_the_plain_lift_does_not():
-    cfg = models.config_for("crplace", "tiny")
-    torch.manual_seed(0)
-    net = models.build_model("crplace", preset="tiny").eval()
-    batch = models.example_batch(cfg, batch_size=2, seed=1)
-    a = lifted_maps(net, batch)
+    net, batch = tiny_net_and_batch()
+    fpn = forward_stages(net, batch)[0]["fpn"]          # the images do not change below
+    a = lifted_maps(net, batch, fpn)
     assert a["lift"].shape == a["lift_oracle"].shape and a["lift"].shape[0] == 2
     assert not torch.allclose(a["lift"], a["lift_oracle"])
     # halving sample 0's depths moves its oracle map only; the depth net never sees depth maps
     batch.depth[0] = batch.depth[0] / 2
-    b = lifted_maps(net, batch)
+    b = lifted_maps(net, batch, fpn)
     assert not torch.allclose(a["lift_oracle"][0], b["lift_oracle"][0])
     assert torch.allclose(a["lift_oracle"][1], b["lift_oracle"][1], atol=1e-6)
     assert torch.allclose(a["lift"], b["lift"], atol=1e-6)
     # without any depth every cell's distribution is uniform: the lift of all-zero depth logits
     batch.depth.zero_()
-    c = lifted_maps(net, batch)
+    c = lifted_maps(net, batch, fpn)
     cam = net.camera
     with torch.no_grad():
-        x = cam.neck(cam.backbone_features(batch.images))
-        logits, context, index = cam.view_transform(x, batch)
+        logits, context, index = cam.view_transform(fpn, batch)
         uniform = cam.pool(torch.zeros_like(logits), context, index, 2).float()
     assert torch.allclose(c["lift_oracle"], uniform, atol=1e-5)
