@@ -91,6 +91,8 @@ def register_train(group) -> None:
                   help="With --extra-anchors: draw this fraction of each epoch's anchors from CACHE, the rest from the extra caches (each without replacement, cycling where a cache has fewer). Default: one draw over all anchors, so CACHE's share is its share of the anchors (not in the paper).")
     @click.option("--max-queries", default=None, type=click.IntRange(1), help="Use at most this many training queries per epoch.")
     @click.option("--no-depth-loss", is_flag=True, help="Ignore LiDAR depth supervision.")
+    @click.option("--stream-loss", default=0.0, show_default=True, type=click.FloatRange(0), metavar="W",
+                  help="Fusion models: add W x the same tuple loss on the descriptors of the camera BEV and of the radar BEV alone, so each stream stays a place descriptor by itself (not in the paper). The per-stream descriptors come from the main head (`--set stream_heads=shared`, the default with W > 0) or a head per stream (`--set stream_heads=separate`, unused at inference).")
     @click.option("--optimizer", default="sgd", show_default=True, type=click.Choice(["sgd", "adamw"]),
                   help="sgd = the paper's (momentum 0.9); adamw suits short CPU budgets (not the paper's). BAMG's r is never weight-decayed.")
     @click.option("--warmup", "warmup_steps", default=0, show_default=True, type=click.IntRange(0), help="Linear lr warm-up over this many optimiser steps.")
@@ -124,7 +126,7 @@ def register_train(group) -> None:
     @click.option("--seed", default=0, show_default=True, type=int)
     @click.option("--resume", is_flag=True, help="Continue from RUN/last.pt, with the run's own options: only --epochs, the validation, saving and loading options and --device / --no-amp may differ (any other difference is refused).")
     @click.option("--json", "as_json", is_flag=True, help="Print the training summary as JSON.")
-    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, lr_step, lr_gamma, mining, negatives, loss, temperature, margin, anchors, cross_scene_positives, positive_heading, extra_anchors, main_share, max_queries, no_depth_loss, optimizer, warmup_steps, backbone_lr_scale, augment, device, no_amp, workers,
+    def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, lr_step, lr_gamma, mining, negatives, loss, temperature, margin, anchors, cross_scene_positives, positive_heading, extra_anchors, main_share, max_queries, no_depth_loss, stream_loss, optimizer, warmup_steps, backbone_lr_scale, augment, device, no_amp, workers,
                   loader_workers, in_memory, in_memory_gb, chunk, checkpointing, val_every, val_database, val_initial, save_every, seed, resume, as_json):
         from . import train as T
         from .augment import Augment
@@ -145,7 +147,7 @@ def register_train(group) -> None:
         check_outputs([os.path.join(run_dir, n) for n in ("config.json", "last.pt", "best.pt", "metrics.csv")],
                       [cache, *extra_anchors, overrides.get("backbone_weights")])
         cfg = T.TrainConfig(model=model, preset=preset, overrides=overrides, epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step, lr_gamma=lr_gamma,
-                            mining=mining, negatives=negatives, loss=loss, temperature=temperature, margin=margin, anchors=anchors, cross_scene_positives=cross_scene_positives, positive_heading=positive_heading, extra_anchors=list(extra_anchors), main_share=main_share, max_queries=max_queries, depth_loss=not no_depth_loss,
+                            mining=mining, negatives=negatives, loss=loss, temperature=temperature, margin=margin, anchors=anchors, cross_scene_positives=cross_scene_positives, positive_heading=positive_heading, extra_anchors=list(extra_anchors), main_share=main_share, max_queries=max_queries, depth_loss=not no_depth_loss, stream_loss=stream_loss,
                             seed=seed, device=device, amp=not no_amp, optimizer=optimizer, warmup_steps=warmup_steps, backbone_lr_scale=backbone_lr_scale, augment=augment,
                             loader_workers=loader_workers, in_memory=in_memory, in_memory_gb=T.TrainConfig.in_memory_gb if in_memory_gb is None else in_memory_gb,
                             chunk=chunk, checkpointing=checkpointing, val_every=val_every, val_database=val_database, val_initial=val_initial, save_every=save_every)

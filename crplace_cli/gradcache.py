@@ -83,8 +83,21 @@ def _set_rng_state(state, device) -> None:
         torch.cuda.set_rng_state(state[1], torch.device(device))
 
 
+def _descriptors(out) -> list:
+    """The descriptors a step's loss reads: the model's, then any per-stream ones."""
+    return [out["descriptor"].float()] + [d.float() for d in out.get("stream_descriptors", ())]
+
+
+def _coupled_loss(loss_fn, descs: list, stream_weight: float):
+    """loss_fn on the model's descriptors plus `stream_weight` x loss_fn on each stream's."""
+    loss = loss_fn(descs[0])
+    for d in descs[1:]:
+        loss = loss + stream_weight * loss_fn(d)
+    return loss
+
+
 def grad_cache_step(net, batch, loss_fn, chunk: int, device, sample_loss=None, autocast=contextlib.nullcontext,
-                    no_sync=None) -> float:
+                    no_sync=None, stream_weight: float = 0.0) -> float:
     """One step's backward with memory bounded by `chunk` samples; returns the loss value.
 
     `batch` holds every sample of the step (on any device; chunks are moved to `device`).
@@ -93,13 +106,15 @@ def grad_cache_step(net, batch, loss_fn, chunk: int, device, sample_loss=None, a
     weights (the depth loss: its mean over the chunk's pixels with depth, and their count); the
     step's value is sum(mean * weight) / sum(weight), as one unchunked call would give.
     `no_sync` (DDP's `net.no_sync`) defers the gradient all-reduce to the last chunk.
+    When the model's output has `stream_descriptors` (models/network.py `stream_heads`), the
+    loss adds `stream_weight` x loss_fn of each of them.
     With `chunk >= N` this is one ordinary forward and backward."""
     n = batch.batch_size
     if chunk >= n:
         b = batch.to(device)
         with autocast():
             out = net(b)
-        loss = loss_fn(out["descriptor"].float())
+        loss = _coupled_loss(loss_fn, _descriptors(out), stream_weight)
         if sample_loss is not None:
             loss = loss + sample_loss(out, b)[0]
         loss.backward()
@@ -113,16 +128,17 @@ def grad_cache_step(net, batch, loss_fn, chunk: int, device, sample_loss=None, a
             rng.append(_rng_state(device))  # replayed in phase 3 (Swin-T's stochastic depth)
             with autocast():
                 out = net(sub)
-            descs.append(out["descriptor"].float())
+            descs.append(_descriptors(out))
             if sample_loss is not None:
                 m, w = sample_loss(out, sub)
                 weights.append(float(w))
                 extra += float(m) * float(w)
     _restore(saved)  # only phase 3 moves the BatchNorm running statistics
-    d = torch.cat(descs).requires_grad_(True)  # phase 2: loss and d loss / d descriptors
-    loss = loss_fn(d)
+    # phase 2: loss and d loss / d descriptors (the model's, then each stream's)
+    ds = [torch.cat(parts).requires_grad_(True) for parts in zip(*descs)]
+    loss = _coupled_loss(loss_fn, ds, stream_weight)
     loss.backward()
-    grad = d.grad
+    grads = [d.grad for d in ds]
     total_w = max(sum(weights), 1e-12) if weights else 1.0
     for i, (lo, hi) in enumerate(bounds):  # phase 3: re-encode with a graph, push the cached gradients
         ctx = no_sync() if (no_sync is not None and i < len(bounds) - 1) else contextlib.nullcontext()
@@ -131,7 +147,7 @@ def grad_cache_step(net, batch, loss_fn, chunk: int, device, sample_loss=None, a
             _set_rng_state(rng[i], device)
             with autocast():
                 out = net(sub)
-            surrogate = (out["descriptor"].float() * grad[lo:hi]).sum()
+            surrogate = sum((d * g[lo:hi]).sum() for d, g in zip(_descriptors(out), grads))
             if sample_loss is not None:
                 m, w = sample_loss(out, sub)
                 surrogate = surrogate + m * (float(w) / total_w)

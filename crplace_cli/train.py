@@ -70,6 +70,7 @@ class TrainConfig:
     cross_scene_positives: bool = False  # positives only from other scenes (runs) than the anchor
     positive_heading: float | None = None  # positives only within this heading difference (degrees); None: any (paper)
     depth_loss: bool = True        # use LiDAR depth supervision when the cache has it
+    stream_loss: float = 0.0       # weight of the same tuple loss on F_C's and F_R's own descriptors (0: the paper's; fusion models)
     seed: int = 0
     device: str = "auto"
     amp: bool = True               # bf16 mixed precision on CUDA and on CPUs with native bf16 (_autocast)
@@ -557,7 +558,7 @@ def check_numbers(cfg: TrainConfig) -> None:
 
     for name in ("temperature", "margin", "lr", "lr_gamma", "pos_radius", "neg_radius"):
         finite(name, getattr(cfg, name), 0)
-    for name in ("backbone_lr_scale", "momentum", "weight_decay"):
+    for name in ("backbone_lr_scale", "momentum", "weight_decay", "stream_loss"):
         finite(name, getattr(cfg, name), 0, strict=False)
     ph = cfg.positive_heading
     if ph is not None and not (math.isfinite(ph) and 0 <= ph <= 180):
@@ -607,6 +608,13 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     overrides = dict(cfg.overrides)
     overrides.setdefault("image_size", tuple(cache.image_size))
     overrides.setdefault("image_fit", cache.image_fit)
+    if cfg.stream_loss > 0:  # the per-stream descriptors the loss reads (models/network.py)
+        from models.network import USES_CAMERA, USES_RADAR
+
+        if cfg.model not in USES_CAMERA & USES_RADAR:
+            raise CRPlaceError(f"--stream-loss needs a model with a camera and a radar BEV stream "
+                               f"({', '.join(sorted(USES_CAMERA & USES_RADAR))}), not {cfg.model}")
+        overrides.setdefault("stream_heads", "shared")
     last = run / "last.pt"
     start_epoch, best, history = 0, {"epoch": -1, "val_r1": -1.0}, []
     if resume and last.exists():
@@ -747,7 +755,8 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
 
                 opt.zero_grad(set_to_none=True)
                 loss = grad_cache_step(net, batch, tuple_loss, chunk, device, depth_term if use_depth else None,
-                                       autocast=lambda: _autocast(device, cfg.amp), no_sync=getattr(net, "no_sync", None))
+                                       autocast=lambda: _autocast(device, cfg.amp), no_sync=getattr(net, "no_sync", None),
+                                       stream_weight=cfg.stream_loss)
                 with _warmup(opt, step_count, cfg.warmup_steps):
                     opt.step()
                 models.constrain_parameters(model)

@@ -54,6 +54,9 @@ class ModelConfig:
     attn_heads: int = 8
     attn_points: int = 4
     bev_encoder_blocks: int = 0             # residual 3x3 blocks after fusion (0: the paper's CRPlace)
+    # per-stream descriptors of F_C and F_R for an auxiliary training loss (not in the paper;
+    # models/network.py): none (paper) | shared (the main head) | separate (a head per stream)
+    stream_heads: str = "none"
     # --- descriptor head (vDiSCO) ---
     polar_rings: int = 40
     polar_sectors: int = 120
@@ -114,6 +117,8 @@ class ModelConfig:
             raise ModelError(f"unknown camera_pool {self.camera_pool!r}; choose sum or mean")
         if self.camera_downsample not in ("conv", "pool"):
             raise ModelError(f"unknown camera_downsample {self.camera_downsample!r}; choose conv or pool")
+        if self.stream_heads not in ("none", "shared", "separate"):
+            raise ModelError(f"unknown stream_heads {self.stream_heads!r}; choose none, shared or separate")
         if self.camera_global not in ("none", "ordered", "cyclic"):
             raise ModelError(f"unknown camera_global {self.camera_global!r}; choose none, ordered or cyclic")
         if self.camera_global != "none" and self.camera_global_weight <= 0:   # (the dim's sign: _check_types)

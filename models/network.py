@@ -16,7 +16,8 @@
 [B, rings, S] (None for netvlad-front and autoplace, which have no BEV of the grid), `depth`
 (depth logits [B*N, D, h, w], None without an LSS camera stream), `mask` ([B, 1, G, G]
 background mask, None without BAMG) and `bev` (the fused BEV [B, C, G, G], None for
-netvlad-front and autoplace).
+netvlad-front and autoplace), `radar_bev` (F_R before fusion, None without radar) and
+`stream_descriptors` (the per-stream descriptors of `stream_heads` in training mode, else ()).
 """
 from __future__ import annotations
 
@@ -115,6 +116,11 @@ class CRPlaceNet(nn.Module):
             raise ModelError(f"camera_global needs the LSS camera stream, which {v} does not have")
         if cfg.backbone_frozen and v not in HAS_IMAGE_BACKBONE:
             raise ModelError(f"backbone_frozen needs an image backbone, which {v} does not have")
+        if cfg.stream_heads != "none" and not (self.camera is not None and self.radar is not None):
+            raise ModelError(f"stream_heads needs a camera and a radar BEV stream, which {v} does not have")
+        # auxiliary training-only heads on F_C and F_R (`stream_descriptors`; crplace_cli/train.py)
+        self.stream_head_modules = (nn.ModuleList([build_head(cfg), build_head(cfg)])
+                                    if cfg.stream_heads == "separate" else None)
         self.camera_global = (CameraGlobalHead(cfg, self.camera.backbone.out_channels[-1])
                               if cfg.camera_global != "none" else None)
 
@@ -177,4 +183,15 @@ class CRPlaceNet(nn.Module):
                                               self.config.camera_global_weight)
         # radar_bev: F_R before BAMG / BSF (the bev-align re-ranking of db/rerank.py reads it)
         return {"descriptor": descriptor, "yaw_signature": signature, "depth": depth, "mask": mask, "bev": bev,
-                "radar_bev": radar}
+                "radar_bev": radar, "stream_descriptors": self.stream_descriptors(cam, radar)}
+
+    def stream_descriptors(self, cam: torch.Tensor | None, radar: torch.Tensor | None) -> tuple:
+        """Descriptors of F_C and F_R on their own, in training mode with `stream_heads` (else ()):
+        an auxiliary loss on them keeps each stream a place descriptor by itself, so the fusion
+        has two good inputs to combine (not in the paper). "shared" runs the main head on each
+        stream, "separate" a head of its own (unused at inference)."""
+        if self.config.stream_heads == "none" or not self.training:
+            return ()
+        heads = self.stream_head_modules if self.stream_head_modules is not None else (self.head, self.head)
+        with full_precision(cam):
+            return tuple(h(x.float())[0] for h, x in zip(heads, (cam, radar)))

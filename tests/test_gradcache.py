@@ -166,3 +166,40 @@ def test_default_chunk():
     assert default_chunk("paper", "cpu", 48) == 12
     assert default_chunk("paper", "cpu", 8) == 8
     assert default_chunk("small", "cpu", 48) == 48
+
+
+def _stream_net(heads):
+    torch.manual_seed(0)
+    return models.build_model("crplace", preset="tiny", stream_heads=heads)
+
+
+@pytest.mark.parametrize("heads", ["shared", "separate"])
+def test_stream_loss_adds_the_weighted_loss_of_each_stream(batch, heads):
+    """The step's loss is loss(model) + w x (loss(F_C's descriptor) + loss(F_R's)), and a chunked
+    step gives the unchunked step's gradients with the stream terms too."""
+    ref = _stream_net(heads).train()
+    _freeze_bn(ref)
+    net, plain = copy.deepcopy(ref), copy.deepcopy(ref)
+    with torch.no_grad():
+        out = ref(batch)
+    assert len(out["stream_descriptors"]) == 2
+    want = float(_loss(out["descriptor"]) + 0.5 * sum(_loss(d) for d in out["stream_descriptors"]))
+    loss_ref = grad_cache_step(ref, batch, _loss, batch.batch_size, "cpu", stream_weight=0.5)
+    loss = grad_cache_step(net, batch, _loss, 1, "cpu", stream_weight=0.5)
+    assert loss_ref == pytest.approx(want, rel=1e-5)
+    assert loss == pytest.approx(want, rel=1e-5)
+    assert_grads_close(_grads(net), _grads(ref), rel=1e-4)  # a head conv sums over every polar cell
+    grad_cache_step(plain, batch, _loss, batch.batch_size, "cpu", stream_weight=0.0)
+    g0, g = _grads(plain), _grads(ref)
+    moved = [n for n in g if n not in g0 or float((g[n] - g0[n]).abs().max()) > 1e-7]
+    assert any(n.startswith("radar.") for n in moved) and any(n.startswith("camera.") for n in moved)
+    if heads == "separate":
+        assert any(n.startswith("stream_head_modules.") for n in moved)
+
+
+def test_stream_descriptors_only_in_training_mode(batch):
+    net = _stream_net("shared").eval()
+    with torch.no_grad():
+        assert net(batch)["stream_descriptors"] == ()
+    with torch.no_grad():
+        assert _net().train()(batch)["stream_descriptors"] == ()

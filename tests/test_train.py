@@ -210,6 +210,24 @@ def test_a_cache_without_val_queries_trains_when_the_run_never_validates(cache, 
             train(c, tmp_path / f"v{len(kw)}", _cfg(epochs=1, mining="inbatch", depth_loss=False, **kw))
 
 
+def test_cli_stream_loss_passes_its_weight_and_builds_the_stream_heads(cache, tmp_path, monkeypatch):
+    import crplace_cli.gradcache as G
+
+    weights, real = [], G.grad_cache_step
+    monkeypatch.setattr(G, "grad_cache_step", lambda *a, **k: weights.append(k["stream_weight"]) or real(*a, **k))
+    r = CliRunner().invoke(cli, ["train", str(cache), "-o", str(tmp_path / "s"), "--preset", "tiny", "--mining", "inbatch",
+                                 "--epochs", "1", "--batch-size", "2", "--max-queries", "2", "--no-depth-loss",
+                                 "--val-every", "0", "--stream-loss", "0.5"])
+    assert r.exit_code == 0, r.output
+    assert weights and set(weights) == {0.5}
+    saved = json.load(open(tmp_path / "s" / "config.json"))
+    assert saved["train"]["stream_loss"] == 0.5 and saved["model"]["stream_heads"] == "shared"
+    r = CliRunner().invoke(cli, ["train", str(cache), "-o", str(tmp_path / "c"), "--preset", "tiny", "--model", "bevfusion-c",
+                                 "--epochs", "1", "--stream-loss", "0.5"])
+    assert r.exit_code == 1 and "--stream-loss needs a model with a camera and a radar" in r.output, r.output
+    assert not (tmp_path / "c").exists()
+
+
 @pytest.mark.parametrize("mining", ["inbatch", "cached"])
 def test_cli_loss_infonce_trains_with_infonce_only(cache, tmp_path, monkeypatch, mining):
     import crplace_cli.train as T
@@ -537,7 +555,8 @@ def test_a_resume_refuses_other_recipe_options_and_may_change_validation(cache, 
 
 
 @pytest.mark.parametrize("opt", [["--lr", "nan"], ["--lr", "-1"], ["--lr-gamma", "nan"], ["--backbone-lr-scale", "nan"],
-                                 ["--backbone-lr-scale", "-0.5"], ["--positive-heading", "nan"]])
+                                 ["--backbone-lr-scale", "-0.5"], ["--positive-heading", "nan"],
+                                 ["--stream-loss", "nan"]])
 def test_non_finite_or_negative_numbers_are_one_line_errors(cache, tmp_path, opt):
     r = CliRunner().invoke(cli, ["train", str(cache), "-o", str(tmp_path / "r"), "--preset", "tiny", "--epochs", "1"] + opt)
     assert r.exit_code in (1, 2) and opt[0] in r.output and "Traceback" not in r.output, r.output
