@@ -46,6 +46,7 @@ class ModelConfig:
     # --- radar stream (PointPillars) ---
     radar_features: int = 8
     pillar_channels: int = 64
+    radar_blocks: int = 0                   # residual 3x3 blocks on F_R (0: the paper's; models/radar.py)
     # --- BAMG ---
     bamg_radius_init: float = 0.5           # grid cells
     bamg_temperature: float = 0.25          # soft-mask width (cells), training only

@@ -26,6 +26,7 @@ from torch import nn
 
 from .bamg import BAMG
 from .batch import Batch
+from .blocks import residual_blocks
 from .bsf import BSF
 from .config import ModelConfig
 from .descriptor import CameraGlobalHead, NetVLADHead, build_head, full_precision, join_descriptors
@@ -43,22 +44,9 @@ HAS_IMAGE_BACKBONE = USES_CAMERA | {"netvlad-front", "vdisco"}   # what `backbon
 
 
 def bev_encoder(cfg: ModelConfig) -> nn.Module:
-    """Optional BEV encoder between fusion and head (`cfg.bev_encoder_blocks` residual blocks of
-    two 3x3 conv-BN-ReLU, like the BEV decoder BEVFusion runs after its fuser; 0 in the paper's
-    CRPlace, which feeds the fused map to the head directly). It lets sparse maps (radar) spread
-    to neighbouring cells before the polar resampling, and learn translation-tolerant features."""
-    c = cfg.bev_channels
-
-    class Residual(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.body = nn.Sequential(nn.Conv2d(c, c, 3, padding=1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True),
-                                      nn.Conv2d(c, c, 3, padding=1, bias=False), nn.BatchNorm2d(c))
-
-        def forward(self, x):
-            return torch.relu(x + self.body(x))
-
-    return nn.Sequential(*[Residual() for _ in range(cfg.bev_encoder_blocks)])
+    """Optional BEV encoder between fusion and head: `cfg.bev_encoder_blocks` residual blocks
+    (models/blocks.py; 0 in the paper's CRPlace, which feeds the fused map to the head directly)."""
+    return residual_blocks(cfg.bev_channels, cfg.bev_encoder_blocks)
 
 
 class FrontCameraNetVLAD(nn.Module):

@@ -6,6 +6,8 @@ linear-BN-ReLU, and the pillar keeps the per-channel maximum over its points. Pi
 cells of `cfg.grid` (0.8 m x 0.8 m, z collapsed in the paper), so the scattered pseudo-image is
 already on the fused grid; a 1x1 conv ("linear transformation") maps it to `cfg.bev_channels`,
 giving F_R the shape of F_C. Dynamic points never enter here (they feed BAMG only).
+Not in the paper: `radar_blocks` residual 3x3 blocks on that map (models/blocks.py), the 2-D
+backbone PointPillars runs on its pseudo-image, so each cell sees its neighbours' pillars.
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .bev_pool import flat_cell_index
+from .blocks import residual_blocks
 from .grid import BEVGrid
 
 POINT_FEATURES_EXTRA = 4  # (dx, dy) to the pillar centre, (dx, dy) to the pillar's point mean
@@ -40,6 +43,7 @@ class RadarStream(nn.Module):
         self.linear = nn.Linear(cfg.radar_features + POINT_FEATURES_EXTRA, cfg.pillar_channels, bias=False)
         self.norm = nn.BatchNorm1d(cfg.pillar_channels)
         self.project = nn.Conv2d(cfg.pillar_channels, cfg.bev_channels, kernel_size=1)
+        self.blocks = residual_blocks(cfg.bev_channels, cfg.radar_blocks)
 
     def forward(self, points: torch.Tensor, batch_idx: torch.Tensor, batch_size: int) -> torch.Tensor:
         g = self.grid.size
@@ -58,4 +62,4 @@ class RadarStream(nn.Module):
         # pillars (including empty ones) are correct with include_self.
         pillars = x.new_zeros(n_pillars, c).scatter_reduce(0, flat[:, None].expand(-1, c), x, reduce="amax")
         bev = pillars.view(batch_size, g, g, c).permute(0, 3, 1, 2).contiguous()
-        return self.project(bev)
+        return self.blocks(self.project(bev))

@@ -172,3 +172,21 @@ def test_pillar_features_equal_naive_per_pillar_max():
             pillars[b, :, x, y] = h.max(0).values
         want = rs.project(pillars)
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_radar_blocks_spread_a_pillar_to_its_neighbours_and_none_keep_it_in_its_cell():
+    """F_R without radar_blocks (the paper's 1x1 projection) is a constant map except in the one
+    occupied cell; two residual 3x3 blocks make the 5x5 cells around it differ too."""
+    pts = torch.tensor([[0.5, 0.5, 0, 1.0, 0, 0, 0, 0]])
+    changed = {}
+    for n in (0, 2):
+        torch.manual_seed(0)
+        rs = RadarStream(_cfg(radar_blocks=n)).eval()
+        with torch.no_grad():
+            bev = rs(pts, torch.tensor([0]), 1)[0]
+            empty = rs(pts[:0], torch.tensor([], dtype=torch.long), 1)[0]
+        changed[n] = ((bev - empty).abs().amax(0) > 1e-6).nonzero()
+    assert len(changed[0]) == 1
+    x, y = changed[0][0].tolist()
+    near = changed[2]
+    assert len(near) > 9 and int((near - torch.tensor([x, y])).abs().max()) <= 4
