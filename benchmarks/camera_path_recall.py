@@ -14,7 +14,11 @@ with four descriptors read at successive points of the camera stream:
   polar_maps the DFT head's polar maps (after its conv, before the |FFT|), flattened, centred,
              unit-normalised: not rotation invariant; the gap to `model` is what the magnitude
              discards (issue 9, finding 105: .563 against .465 for a bevfusion-c trained with the depth loss);
-  model      the model's own descriptor (the fused BEV through its head).
+  model      the model's own descriptor (the fused BEV through its head);
+  camera_head, radar_head (fusion models) F_C and F_R on their own through the model's head (or
+             through the stream heads of a model trained with `train --stream-loss` and
+             `stream_heads=separate`): how good a descriptor each stream makes by itself, against
+             what the fusion makes of both.
 With --oracle-depth (a cache with LiDAR depth), two more, both the lifted camera map before the
 downsampling convs (average-pooled to 16x16, flattened, centred, unit-normalised), splatted with
 the model's own `camera_pool`:
@@ -40,7 +44,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-STAGES = ("backbone", "fpn", "camera_bev", "radar_bev", "fused_bev", "polar_maps", "model")
+STAGES = ("backbone", "fpn", "camera_bev", "radar_bev", "fused_bev", "polar_maps", "model", "camera_head", "radar_head")
 ORACLE_STAGES = ("lift", "lift_oracle")    # with --oracle-depth
 GRID = (3, 8)
 
@@ -121,6 +125,11 @@ def stage_descriptors(net, batch) -> dict:
     if hasattr(net.head, "polar_map"):  # the DFT head: its polar maps before the |FFT|
         with torch.no_grad():
             out["polar_maps"] = _unit(net.head.polar_map(whole["bev"].float()).float())
+    if "radar_bev" in seen and net.head is not None:  # each stream through the head (or its stream head)
+        heads = net.stream_head_modules if net.stream_head_modules is not None else (net.head, net.head)
+        with torch.no_grad():
+            for name, head, x in zip(("camera_head", "radar_head"), heads, (seen["camera"]["bev"], seen["radar_bev"])):
+                out[name] = head(x.float())[0].float()
     if batch.depth is not None:
         out.update({k: _unit(F.adaptive_avg_pool2d(v, 16)) for k, v in lifted_maps(net, batch, seen["fpn"]).items()})
     return {k: v.detach().numpy() for k, v in out.items()}

@@ -3,6 +3,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 import models
@@ -49,6 +50,21 @@ def test_a_camera_only_model_has_no_radar_stage():
     net = models.build_model("bevfusion-c", preset="tiny").eval()
     a = stage_descriptors(net, models.example_batch(models.config_for("bevfusion-c", "tiny"), batch_size=2, seed=1))
     assert "radar_bev" not in a and {"camera_bev", "fused_bev", "polar_maps", "model"} <= set(a)
+    assert "camera_head" not in a and "radar_head" not in a
+
+
+@pytest.mark.parametrize("heads", ["none", "separate"])
+def test_the_stream_head_stages_are_each_bev_through_the_head_it_was_trained_with(heads):
+    torch.manual_seed(0)
+    net = models.build_model("crplace", preset="tiny", stream_heads=heads).eval()
+    batch = models.example_batch(models.config_for("crplace", "tiny"), batch_size=2, seed=1)
+    a = stage_descriptors(net, batch)
+    with torch.no_grad():
+        cam, radar = net.camera(batch)["bev"], net.radar_bev(batch)
+        used = net.stream_head_modules if heads == "separate" else (net.head, net.head)
+        for name, head, x in (("camera_head", used[0], cam), ("radar_head", used[1], radar)):
+            assert np.allclose(a[name], head(x.float())[0].numpy(), atol=1e-5), name
+    assert not np.allclose(a["camera_head"], a["radar_head"], atol=1e-3)
 
 
 def test_polar_maps_are_the_dft_heads_own_and_absent_for_other_heads():
