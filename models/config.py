@@ -55,6 +55,7 @@ class ModelConfig:
     attn_heads: int = 8
     attn_points: int = 4
     bev_encoder_blocks: int = 0             # residual 3x3 blocks after fusion (0: the paper's CRPlace)
+    fusion_residual: bool = False           # fused = F_C + a * fusion(F_C, F_R), a per channel from 0 (not in the paper)
     # per-stream descriptors of F_C and F_R for an auxiliary training loss (not in the paper;
     # models/network.py): none (paper) | shared (the main head) | separate (a head per stream)
     stream_heads: str = "none"

@@ -98,6 +98,13 @@ class CRPlaceNet(nn.Module):
         self.bamg = BAMG(cfg) if v in USES_BAMG else None
         self.bsf = BSF(cfg) if v in USES_BSF else None
         self.fuser = ConvFuser(2 * cfg.bev_channels, cfg.bev_channels) if v in USES_CONVFUSER else None
+        # fusion_residual: the camera BEV passes through and the fusion adds to it, from nothing
+        # at initialisation (ReZero's zero-initialised scale), so training starts from the camera
+        # model and fusion cannot lose the camera map (issue 9, finding 108; not in the paper)
+        two_streams = self.camera is not None and self.radar is not None
+        if cfg.fusion_residual and not two_streams:
+            raise ModelError(f"fusion_residual needs a camera and a radar BEV stream, which {v} does not have")
+        self.fusion_scale = nn.Parameter(torch.zeros(1, cfg.bev_channels, 1, 1)) if cfg.fusion_residual else None
         self.bev_encoder = bev_encoder(cfg) if self.front is None and self.autoplace is None and cfg.bev_encoder_blocks else None
         self.head = build_head(cfg) if self.front is None and self.autoplace is None else None
         if cfg.camera_global != "none" and self.camera is None:
@@ -137,12 +144,12 @@ class CRPlaceNet(nn.Module):
 
     def fuse(self, cam: torch.Tensor | None, radar: torch.Tensor | None, mask: torch.Tensor | None) -> torch.Tensor:
         if self.bsf is not None:
-            return self.bsf(cam, radar, mask)
-        if self.fuser is not None:
-            if mask is not None:
-                cam, radar = cam * mask, radar * mask
-            return self.fuser(cam, radar)
-        return cam if cam is not None else radar
+            fused = self.bsf(cam, radar, mask)
+        elif self.fuser is not None:
+            fused = self.fuser(cam * mask, radar * mask) if mask is not None else self.fuser(cam, radar)
+        else:
+            return cam if cam is not None else radar
+        return fused if self.fusion_scale is None else cam + self.fusion_scale * fused
 
     def forward(self, batch: Batch) -> dict:
         if self.front is not None:

@@ -216,3 +216,27 @@ def test_numpy_scalars_in_overrides_are_taken_as_python_numbers():
     c = preset("tiny", image_size=np.array([64, 128]), extra={"k": np.int64(3)})
     assert c.image_size == (64, 128) == preset("tiny", image_size=size(64, 128)).image_size
     assert json.loads(c.to_json())["extra"] == {"k": 3}
+
+
+@pytest.mark.parametrize("variant", ["crplace", "bevfusion-cr"])
+def test_fusion_residual_starts_as_the_camera_bev_and_learns_to_add_the_fusion(variant, batch):
+    """fused = F_C + a * fusion(F_C, F_R) with a = 0 at initialisation: the head first reads the
+    camera BEV, radar points change nothing, and the loss's gradient reaches a (then the fusion)."""
+    torch.manual_seed(0)
+    net = models.build_model(variant, TINY, fusion_residual=True, bev_encoder_blocks=0).train()
+    out = net(batch)
+    cam = net.camera(batch)["bev"]
+    assert torch.allclose(out["bev"], cam, atol=1e-6)
+    out["descriptor"].sum().backward()
+    assert float(net.fusion_scale.grad.abs().sum()) > 0
+    with torch.no_grad():
+        net.fusion_scale.fill_(0.5)
+    net.eval()
+    with torch.no_grad():
+        a = net(batch)["bev"]
+        batch.radar_points[:, :2] += 3.0
+        b = net(batch)["bev"]
+        batch.radar_points[:, :2] -= 3.0
+    assert not torch.allclose(a, b, atol=1e-4)
+    with pytest.raises(models.ModelError, match="fusion_residual needs a camera and a radar"):
+        models.build_model("bevfusion-c", TINY, fusion_residual=True)
