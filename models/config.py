@@ -59,6 +59,7 @@ class ModelConfig:
     # per-stream descriptors of F_C and F_R for an auxiliary training loss (not in the paper;
     # models/network.py): none (paper) | shared (the main head) | separate (a head per stream)
     stream_heads: str = "none"
+    stream_join: float = 0.0                # > 0: late fusion, descriptor = [d(F_C), w d(F_R)] / sqrt(1 + w^2) of the separate stream heads
     # --- descriptor head (vDiSCO) ---
     polar_rings: int = 40
     polar_sectors: int = 120
@@ -121,6 +122,8 @@ class ModelConfig:
             raise ModelError(f"unknown camera_downsample {self.camera_downsample!r}; choose conv or pool")
         if self.stream_heads not in ("none", "shared", "separate"):
             raise ModelError(f"unknown stream_heads {self.stream_heads!r}; choose none, shared or separate")
+        if not self.stream_join >= 0:
+            raise ModelError(f"stream_join must be >= 0, not {self.stream_join}")
         if self.camera_global not in ("none", "ordered", "cyclic"):
             raise ModelError(f"unknown camera_global {self.camera_global!r}; choose none, ordered or cyclic")
         if self.camera_global != "none" and self.camera_global_weight <= 0:   # (the dim's sign: _check_types)

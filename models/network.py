@@ -116,6 +116,8 @@ class CRPlaceNet(nn.Module):
         # auxiliary training-only heads on F_C and F_R (`stream_descriptors`; crplace_cli/train.py)
         self.stream_head_modules = (nn.ModuleList([build_head(cfg), build_head(cfg)])
                                     if cfg.stream_heads == "separate" else None)
+        if cfg.stream_join and cfg.stream_heads != "separate":
+            raise ModelError("stream_join (late fusion) needs stream_heads=separate: the descriptor joins the two stream heads'")
         self.camera_global = (CameraGlobalHead(cfg, self.camera.backbone.out_channels[-1])
                               if cfg.camera_global != "none" else None)
 
@@ -125,6 +127,8 @@ class CRPlaceNet(nn.Module):
             return self.autoplace.dim
         if self.front is not None:
             return self.front.head.dim
+        if self.config.stream_join:
+            return 2 * self.head.dim
         return self.head.dim + (self.camera_global.dim if self.camera_global is not None else 0)
 
     @property
@@ -166,6 +170,8 @@ class CRPlaceNet(nn.Module):
             cam, depth, image_feats = out["bev"], out["depth"], out["image_features"]
         if self.radar is not None:
             radar = self.radar_bev(batch)
+        if self.config.stream_join:
+            return self.late_fusion(cam, radar, depth)
         if self.bamg is not None:
             mask = self.background_mask(batch)
         bev = self.fuse(cam, radar, mask)
@@ -179,6 +185,19 @@ class CRPlaceNet(nn.Module):
         # radar_bev: F_R before BAMG / BSF (the bev-align re-ranking of db/rerank.py reads it)
         return {"descriptor": descriptor, "yaw_signature": signature, "depth": depth, "mask": mask, "bev": bev,
                 "radar_bev": radar, "stream_descriptors": self.stream_descriptors(cam, radar)}
+
+    def late_fusion(self, cam: torch.Tensor, radar: torch.Tensor, depth) -> dict:
+        """`stream_join` w > 0: no BEV fusion; each stream's BEV through its own head, the two
+        descriptors joined as [d_C, w d_R] / sqrt(1 + w^2) (not in the paper: issue 9, finding 115,
+        where joining separately trained camera and radar models' descriptors beat both). The yaw
+        signature is the camera head's; `bev` is F_C."""
+        heads = self.stream_head_modules
+        with full_precision(cam):
+            d_cam, signature = heads[0](cam.float())
+            d_radar = heads[1](radar.float())[0]
+            descriptor = join_descriptors(d_cam, d_radar, self.config.stream_join)
+        return {"descriptor": descriptor, "yaw_signature": signature, "depth": depth, "mask": None, "bev": cam,
+                "radar_bev": radar, "stream_descriptors": (d_cam, d_radar) if self.training else ()}
 
     def stream_descriptors(self, cam: torch.Tensor | None, radar: torch.Tensor | None) -> tuple:
         """Descriptors of F_C and F_R on their own, in training mode with `stream_heads` (else ()):

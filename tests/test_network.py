@@ -240,3 +240,23 @@ def test_fusion_residual_starts_as_the_camera_bev_and_learns_to_add_the_fusion(v
     assert not torch.allclose(a, b, atol=1e-4)
     with pytest.raises(models.ModelError, match="fusion_residual needs a camera and a radar"):
         models.build_model("bevfusion-c", TINY, fusion_residual=True)
+
+
+def test_stream_join_is_the_late_fusion_of_the_two_stream_heads(batch):
+    torch.manual_seed(0)
+    net = models.build_model("crplace", TINY, stream_heads="separate", stream_join=2.0).eval()
+    assert net.descriptor_dim == 2 * net.head.dim
+    with torch.no_grad():
+        out = net(batch)
+        cam, radar = net.camera(batch)["bev"], net.radar_bev(batch)
+        d_cam, d_radar = (h(x)[0] for h, x in zip(net.stream_head_modules, (cam, radar)))
+    want = torch.cat([d_cam, 2.0 * d_radar], 1) / 5 ** 0.5
+    torch.testing.assert_close(out["descriptor"], want)
+    torch.testing.assert_close(out["descriptor"].norm(dim=1), torch.ones(2))
+    assert out["stream_descriptors"] == ()
+    net.train()
+    assert len(net(batch)["stream_descriptors"]) == 2
+    with pytest.raises(models.ModelError, match="stream_join .* needs stream_heads=separate"):
+        models.build_model("crplace", TINY, stream_join=1.0)
+    with pytest.raises(models.ModelError, match="stream_join must be >= 0"):
+        models.build_model("crplace", TINY, stream_heads="separate", stream_join=-1.0)
