@@ -2,6 +2,7 @@
 
     python benchmarks/multi_city_val.py CKPT [CKPT ...] --cache MAIN --cache EXTRA1 [--cache ...]
                                         [--queries val] [--thumbnail] [--threads 1] [--json]
+                                        [--join CKPT_B --join-weight W [--join-weight W2 ...]]
 
 One city's val set holds ~71 queries (the demo city), so two runs' val R@1 differ by 8 points
 within the binomial noise (issue 9, finding 113: the same checkpoints ranked differently on the
@@ -12,6 +13,10 @@ cities of `reproduce_tables.py --extra-cities` (their train and database samples
 anchors, their val queries never are) are the caches to pass. `--thumbnail` adds the non-learned
 camera thumbnail read from each cache's own frames (`baselines.cache_camera_descriptor`; the
 tables' thumbnail reads the dataset's full-size JPEGs, so the two differ a little).
+`--join CKPT_B` scores each checkpoint's descriptor joined with CKPT_B's, [d_A, w d_B] /
+sqrt(1 + w^2) for each `--join-weight` w (late fusion of two separately trained models, e.g. a
+camera-only and a radar-only one; issue 9, finding 115); the model option `stream_join` is the
+same join trained as one network.
 """
 from __future__ import annotations
 
@@ -33,8 +38,14 @@ def pooled(per_cache: list[tuple[int, int]]) -> dict:
     return {"r1": r, "queries": n, "stderr": math.sqrt(r * (1 - r) / n) if n else float("nan")}
 
 
-def checkpoint_hits(model, cache, queries: str, radius: float = 9.0) -> tuple[int, int]:
-    """(top-1 hits, queries) of `model` on one cache, as training's validation ranks."""
+def join(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
+    """[a, w b] / sqrt(1 + w^2) (models.descriptor.join_descriptors on arrays)."""
+    return np.concatenate([a, w * b], 1) / math.sqrt(1.0 + w * w)
+
+
+def checkpoint_hits(model, cache, queries: str, radius: float = 9.0, other=None, weights=(1.0,)) -> list[tuple[int, int]]:
+    """[(top-1 hits, queries)] of `model` on one cache, as training's validation ranks; with
+    `other` (a second model) one entry per weight w, of the joined descriptors."""
     import torch
 
     from crplace_cli.train import TrainConfig, encode_tokens, ranked_hits
@@ -42,9 +53,18 @@ def checkpoint_hits(model, cache, queries: str, radius: float = 9.0) -> tuple[in
     cfg = TrainConfig()
     db_tok, q_tok = cache.tokens("database"), cache.tokens(queries)
     dev = torch.device("cpu")
-    db = encode_tokens(model, cache, db_tok, dev, cfg.eval_batch_size, cfg.amp)
-    q = encode_tokens(model, cache, q_tok, dev, cfg.eval_batch_size, cfg.amp)
-    return int(ranked_hits(q, db, cache.meta(q_tok)["xy"], cache.meta(db_tok)["xy"], radius, k=1)[:, 0].sum()), len(q_tok)
+
+    def encode(m):
+        return (encode_tokens(m, cache, db_tok, dev, cfg.eval_batch_size, cfg.amp),
+                encode_tokens(m, cache, q_tok, dev, cfg.eval_batch_size, cfg.amp))
+
+    db, q = encode(model)
+    pairs = [(db, q)]
+    if other is not None:
+        db_b, q_b = encode(other)
+        pairs = [(join(db, db_b, w), join(q, q_b, w)) for w in weights]
+    xy_q, xy_db = cache.meta(q_tok)["xy"], cache.meta(db_tok)["xy"]
+    return [(int(ranked_hits(qq, dd, xy_q, xy_db, radius, k=1)[:, 0].sum()), len(q_tok)) for dd, qq in pairs]
 
 
 def thumbnail_hits(cache, queries: str, radius: float = 9.0) -> tuple[int, int]:
@@ -62,6 +82,9 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", action="append", required=True, help="a preprocess cache (repeat for each city)")
     ap.add_argument("--queries", default="val", choices=["val", "train", "database"])
     ap.add_argument("--thumbnail", action="store_true", help="also the non-learned camera thumbnail")
+    ap.add_argument("--join", metavar="CKPT_B", help="join each checkpoint's descriptor with this model's")
+    ap.add_argument("--join-weight", type=float, action="append", metavar="W",
+                    help="weight of CKPT_B's part (repeat for several; default 1)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
@@ -75,18 +98,25 @@ def main(argv=None) -> int:
     rows = []
     runs = [("thumbnail", None)] if a.thumbnail else []
     runs += [(ck, ck) for ck in a.checkpoints]
+    if a.join_weight and not a.join:
+        ap.error("--join-weight needs --join")
+    weights = a.join_weight or [1.0]
+    other = models.load_checkpoint(a.join, map_location="cpu").eval() if a.join else None
     for name, ck in runs:
         if ck is None:
-            per = [thumbnail_hits(c, a.queries) for c in caches]
+            results = [(name, [thumbnail_hits(c, a.queries) for c in caches])]
         else:
             model = models.load_checkpoint(ck, map_location="cpu").eval()
-            per = [checkpoint_hits(model, c, a.queries) for c in caches]
-        rows.append({"name": name, "per_cache": [{"cache": p, "hits": h, "queries": n} for p, (h, n) in zip(a.cache, per)],
-                     **pooled(per)})
-        if not a.json:
-            cells = "  ".join(f"{h / n:.3f}" for h, n in per)
-            r = rows[-1]
-            print(f"{name}: {cells}  pooled {r['r1']:.3f} +- {r['stderr']:.3f} ({r['queries']} queries)", flush=True)
+            per_cache = [checkpoint_hits(model, c, a.queries, other=other, weights=weights) for c in caches]
+            names = [f"{name} + {w:g} x {a.join}" for w in weights] if other is not None else [name]
+            results = [(nm, [pc[i] for pc in per_cache]) for i, nm in enumerate(names)]
+        for nm, per in results:
+            rows.append({"name": nm, "per_cache": [{"cache": p, "hits": h, "queries": n} for p, (h, n) in zip(a.cache, per)],
+                         **pooled(per)})
+            if not a.json:
+                cells = "  ".join(f"{h / n:.3f}" for h, n in per)
+                r = rows[-1]
+                print(f"{nm}: {cells}  pooled {r['r1']:.3f} +- {r['stderr']:.3f} ({r['queries']} queries)", flush=True)
     if a.json:
         print(json.dumps(rows, indent=2))
     return 0
