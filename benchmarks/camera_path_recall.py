@@ -126,9 +126,8 @@ def stage_descriptors(net, batch) -> dict:
         with torch.no_grad():
             out["polar_maps"] = _unit(net.head.polar_map(whole["bev"].float()).float())
     if "radar_bev" in seen and net.head is not None:  # each stream through the head (or its stream head)
-        heads = net.stream_head_modules if net.stream_head_modules is not None else (net.head, net.head)
         with torch.no_grad():
-            for name, head, x in zip(("camera_head", "radar_head"), heads, (seen["camera"]["bev"], seen["radar_bev"])):
+            for name, head, x in zip(("camera_head", "radar_head"), net.stream_heads(), (seen["camera"]["bev"], seen["radar_bev"])):
                 out[name] = head(x.float())[0].float()
     if batch.depth is not None:
         out.update({k: _unit(F.adaptive_avg_pool2d(v, 16)) for k, v in lifted_maps(net, batch, seen["fpn"]).items()})

@@ -39,8 +39,12 @@ def pooled(per_cache: list[tuple[int, int]]) -> dict:
 
 
 def join(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
-    """[a, w b] / sqrt(1 + w^2) (models.descriptor.join_descriptors on arrays)."""
-    return np.concatenate([a, w * b], 1) / math.sqrt(1.0 + w * w)
+    """[a, w b] / sqrt(1 + w^2): models.descriptor.join_descriptors on arrays."""
+    import torch
+
+    from models.descriptor import join_descriptors
+
+    return join_descriptors(torch.from_numpy(a), torch.from_numpy(b), w).numpy()
 
 
 def checkpoint_hits(model, cache, queries: str, radius: float = 9.0, other=None, weights=(1.0,)) -> list[tuple[int, int]]:
@@ -88,6 +92,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
+    if a.join_weight and not a.join:
+        ap.error("--join-weight needs --join")
     import torch
 
     import models
@@ -98,8 +104,6 @@ def main(argv=None) -> int:
     rows = []
     runs = [("thumbnail", None)] if a.thumbnail else []
     runs += [(ck, ck) for ck in a.checkpoints]
-    if a.join_weight and not a.join:
-        ap.error("--join-weight needs --join")
     weights = a.join_weight or [1.0]
     other = models.load_checkpoint(a.join, map_location="cpu").eval() if a.join else None
     for name, ck in runs:

@@ -111,7 +111,7 @@ class CRPlaceNet(nn.Module):
             raise ModelError(f"camera_global needs the LSS camera stream, which {v} does not have")
         if cfg.backbone_frozen and v not in HAS_IMAGE_BACKBONE:
             raise ModelError(f"backbone_frozen needs an image backbone, which {v} does not have")
-        if cfg.stream_heads != "none" and not (self.camera is not None and self.radar is not None):
+        if cfg.stream_heads != "none" and not two_streams:
             raise ModelError(f"stream_heads needs a camera and a radar BEV stream, which {v} does not have")
         # auxiliary training-only heads on F_C and F_R (`stream_descriptors`; crplace_cli/train.py)
         self.stream_head_modules = (nn.ModuleList([build_head(cfg), build_head(cfg)])
@@ -191,7 +191,7 @@ class CRPlaceNet(nn.Module):
         descriptors joined as [d_C, w d_R] / sqrt(1 + w^2) (not in the paper: issue 9, finding 115,
         where joining separately trained camera and radar models' descriptors beat both). The yaw
         signature is the camera head's; `bev` is F_C."""
-        heads = self.stream_head_modules
+        heads = self.stream_heads()
         with full_precision(cam):
             d_cam, signature = heads[0](cam.float())
             d_radar = heads[1](radar.float())[0]
@@ -206,6 +206,10 @@ class CRPlaceNet(nn.Module):
         stream, "separate" a head of its own (unused at inference)."""
         if self.config.stream_heads == "none" or not self.training:
             return ()
-        heads = self.stream_head_modules if self.stream_head_modules is not None else (self.head, self.head)
         with full_precision(cam):
-            return tuple(h(x.float())[0] for h, x in zip(heads, (cam, radar)))
+            return tuple(h(x.float())[0] for h, x in zip(self.stream_heads(), (cam, radar)))
+
+    def stream_heads(self) -> tuple:
+        """(camera head, radar head) that make the per-stream descriptors: the stream heads of
+        `stream_heads=separate`, else the main head for both."""
+        return tuple(self.stream_head_modules) if self.stream_head_modules is not None else (self.head, self.head)
