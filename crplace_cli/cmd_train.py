@@ -26,6 +26,19 @@ Examples:
 """
 
 
+def parse_init_options(items) -> dict:
+    """`--init part=checkpoint` pairs -> {part: checkpoint}; one checkpoint per part."""
+    out = {}
+    for it in items:
+        part, sep, path = it.partition("=")
+        if not (sep and part and path):
+            raise click.BadParameter(f"{it!r}: expected PART=CHECKPOINT, e.g. camera=run/best.pt", param_hint="--init")
+        if part in out and out[part] != path:
+            raise click.BadParameter(f"{part} given twice ({out[part]}, {path})", param_hint="--init")
+        out[part] = path
+    return out
+
+
 def parse_set_options(items) -> dict:
     """`--set key=value` pairs -> dict; values parsed as JSON when they parse, `HxW` as a pair."""
     import json
@@ -123,11 +136,15 @@ def register_train(group) -> None:
                   help="Also validate the untrained network first (epoch 0 in metrics.csv and curves.png), to see whether training improves on its random features; best.pt is chosen among trained epochs only.")
     @click.option("--save-every", default=0, show_default=True, type=click.IntRange(0),
                   help="Also keep the model of every N-th epoch as RUN/epochN.pt, to evaluate intermediate epochs (encode, query, eval, benchmarks) after the run; 0: only last.pt and best.pt.")
+    @click.option("--init", "inits", multiple=True, metavar="PART=CKPT",
+                  help="Start this part of the network (camera, radar, bamg, bsf, bev_encoder, head, ...) from the part of the same name in another run's checkpoint, e.g. --init camera=cam-run/best.pt --init radar=radar-run/best.pt for a fusion model on separately trained streams (staged training; not in the paper, which trains end to end). The rest starts from --seed's initialisation. Repeatable; model options that differ between the runs are logged as a warning.")
+    @click.option("--freeze", "freezes", multiple=True, metavar="PART",
+                  help="Keep this part's weights and BatchNorm statistics as initialised or loaded by --init (no gradient, eval mode; a frozen camera drops the depth loss). Repeatable. Not in the paper.")
     @click.option("--seed", default=0, show_default=True, type=int)
     @click.option("--resume", is_flag=True, help="Continue from RUN/last.pt, with the run's own options: only --epochs, the validation, saving and loading options and --device / --no-amp may differ (any other difference is refused).")
     @click.option("--json", "as_json", is_flag=True, help="Print the training summary as JSON.")
     def train_cmd(cache, run_dir, model, preset, aggregator, sets, epochs, batch_size, lr, lr_step, lr_gamma, mining, negatives, loss, temperature, margin, anchors, cross_scene_positives, positive_heading, extra_anchors, main_share, max_queries, no_depth_loss, stream_loss, optimizer, warmup_steps, backbone_lr_scale, augment, device, no_amp, workers,
-                  loader_workers, in_memory, in_memory_gb, chunk, checkpointing, val_every, val_database, val_initial, save_every, seed, resume, as_json):
+                  loader_workers, in_memory, in_memory_gb, chunk, checkpointing, val_every, val_database, val_initial, save_every, inits, freezes, seed, resume, as_json):
         from . import train as T
         from .augment import Augment
 
@@ -141,16 +158,18 @@ def register_train(group) -> None:
         if main_share is not None and not extra_anchors:
             raise click.UsageError("--main-share needs --extra-anchors")
         overrides = parse_set_options(sets)
+        init = parse_init_options(inits)
         if aggregator:
             overrides["aggregator"] = aggregator
         check_output_folder(run_dir, [cache, *extra_anchors], "run")
         check_outputs([os.path.join(run_dir, n) for n in ("config.json", "last.pt", "best.pt", "metrics.csv")],
-                      [cache, *extra_anchors, overrides.get("backbone_weights")])
+                      [cache, *extra_anchors, overrides.get("backbone_weights"), *init.values()])
         cfg = T.TrainConfig(model=model, preset=preset, overrides=overrides, epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step, lr_gamma=lr_gamma,
                             mining=mining, negatives=negatives, loss=loss, temperature=temperature, margin=margin, anchors=anchors, cross_scene_positives=cross_scene_positives, positive_heading=positive_heading, extra_anchors=list(extra_anchors), main_share=main_share, max_queries=max_queries, depth_loss=not no_depth_loss, stream_loss=stream_loss,
                             seed=seed, device=device, amp=not no_amp, optimizer=optimizer, warmup_steps=warmup_steps, backbone_lr_scale=backbone_lr_scale, augment=augment,
                             loader_workers=loader_workers, in_memory=in_memory, in_memory_gb=T.TrainConfig.in_memory_gb if in_memory_gb is None else in_memory_gb,
-                            chunk=chunk, checkpointing=checkpointing, val_every=val_every, val_database=val_database, val_initial=val_initial, save_every=save_every)
+                            chunk=chunk, checkpointing=checkpointing, val_every=val_every, val_database=val_database, val_initial=val_initial, save_every=save_every,
+                            init=init, freeze=list(dict.fromkeys(freezes)))
         summary = T.train(cache, run_dir, cfg, resume=resume, progress=progress, log=info)
         if as_json:
             emit_json(summary)

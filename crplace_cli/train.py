@@ -91,6 +91,9 @@ class TrainConfig:
     val_database: int | None = None    # validate against a fixed subset of the database (None: all)
     extra_anchors: list = field(default_factory=list)  # other caches whose train + database samples are extra anchors
     main_share: float | None = None    # with extra_anchors: fraction of each epoch's anchors from the main cache (None: as drawn)
+    # staged training (not in the paper, which trains end to end): start_from()
+    init: dict = field(default_factory=dict)   # {module: checkpoint}: these parts start from another run's weights
+    freeze: list = field(default_factory=list)  # modules that keep their weights and BatchNorm statistics
 
 
 # --------------------------------------------------------------------------- geometry of tuples
@@ -413,7 +416,7 @@ def make_optimizer(model, cfg: TrainConfig):
     import models
 
     no_decay = set(models.no_decay_parameters(model))
-    named = list(model.named_parameters())
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]  # not the frozen modules
     image = {n for n, _ in named if n.startswith(IMAGE_BACKBONES)} if cfg.backbone_lr_scale != 1.0 else set()
     groups = [{"params": [p for n, p in named if n not in no_decay and n not in image]},
               {"params": [p for n, p in named if n in image], "lr": cfg.lr * cfg.backbone_lr_scale},
@@ -547,6 +550,53 @@ def check_resume_config(saved: TrainConfig, cfg: TrainConfig, last) -> None:
                            "--epochs, validation, saving and loading options may change)")
 
 
+def network_parts(model) -> dict:
+    """The network's top-level parts by name (camera, radar, bamg, bsf, bev_encoder, head, ...):
+    what `init` and `freeze` name."""
+    return dict(model.named_children())
+
+
+def start_from(model, init: dict, freeze: list, log=print) -> None:
+    """Staged training (not in the paper; BEVFusion trains its streams first, then the fusion):
+    each part named in `init` ({part: checkpoint}) takes its weights from that checkpoint's part of
+    the same name (e.g. the camera stream of a trained bevfusion-c run, the radar stream of a
+    bevfusion-r run), and each part in `freeze` keeps its weights and BatchNorm statistics (no
+    gradient; `keep_frozen` puts it back in eval mode after every `train()`). Model options that
+    differ between the two runs are logged: same shapes with another meaning load silently."""
+    import models
+
+    parts = network_parts(model)
+    for name in [*init, *freeze]:
+        if name not in parts:
+            raise CRPlaceError(f"{model.config.variant} has no part {name!r}; its parts: {', '.join(parts)}")
+    for name, path in init.items():
+        src = models.load_checkpoint(path, map_location="cpu")
+        part = network_parts(src).get(name)
+        if part is None:
+            raise CRPlaceError(f"{path}: its {src.config.variant} model has no part {name!r} to start {name} from")
+        try:
+            parts[name].load_state_dict(part.state_dict())
+        except RuntimeError as e:  # other shapes or other parameters: another preset or other options
+            first = str(e).split("\n\t")[1] if "\n\t" in str(e) else str(e).splitlines()[0]
+            raise CRPlaceError(f"{path}: its {name} does not fit this model's ({first.strip()})") from None
+        mine, theirs = model.config.to_dict(), src.config.to_dict()
+        differ = [k for k in mine if k != "variant" and mine[k] != theirs.get(k)]
+        log(f"{name} starts from {path} ({src.config.variant})"
+            + (f"; warning: that run's model differs in {', '.join(f'{k}={theirs.get(k)!r} (here {mine[k]!r})' for k in differ)}" if differ else ""))
+    for name in freeze:
+        parts[name].requires_grad_(False)
+    if not any(p.requires_grad for p in model.parameters()):
+        raise CRPlaceError(f"--freeze {' '.join(freeze)} leaves nothing of {model.config.variant} to train")
+    keep_frozen(model, freeze)
+
+
+def keep_frozen(model, freeze: list) -> None:
+    """Frozen parts in eval mode (their BatchNorm statistics stay as loaded)."""
+    parts = network_parts(model)
+    for name in freeze:
+        parts[name].eval()
+
+
 def check_numbers(cfg: TrainConfig) -> None:
     """One-line errors for option values that would train on NaN or fail deep inside torch
     (click's FloatRange lets nan and inf through)."""
@@ -634,6 +684,8 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     else:
         torch.manual_seed(cfg.seed)
         model = models.build_model(cfg.model, preset=cfg.preset, **overrides)
+    if cfg.init or cfg.freeze:  # on --resume the weights are last.pt's: only the freezing again
+        start_from(model, {} if start_epoch else cfg.init, cfg.freeze, log=log if is_main else (lambda m: None))
     mcfg = model.config
     check_images_match(cache, mcfg.image_size, mcfg.image_fit)
     model.to(device)
@@ -659,7 +711,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     has_cam, has_radar = model.needs["cameras"] > 0, getattr(model, "radar", None) is not None
     n_epoch = min(len(idx.queries), cfg.max_queries or len(idx.queries))  # anchors per epoch
     step_count = start_epoch * math.ceil(n_epoch / cfg.batch_size / ws)
-    use_depth = cfg.depth_loss and cache.has_depth and getattr(model, "has_camera", True)
+    use_depth = cfg.depth_loss and cache.has_depth and getattr(model, "has_camera", True) and "camera" not in cfg.freeze
     train_needs = Needs.of(model, depth=use_depth)
     step_samples = cfg.batch_size * (2 + (cfg.negatives if cfg.mining == "cached" else 0))
     chunk = cfg.chunk or default_chunk(cfg.preset, device, step_samples)
@@ -722,6 +774,7 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
         my_steps = list(range(rank, steps, ws)) or [0]
         my_steps += my_steps[-1:] * (n_my - len(my_steps))
         net.train()
+        keep_frozen(model, cfg.freeze)
         losses = []
         ctx = progress(n_my, f"epoch {epoch + 1}/{cfg.epochs}") if (progress and is_main) else contextlib.nullcontext()
 
