@@ -582,7 +582,8 @@ def start_from(model, init: dict, freeze: list, log=print) -> None:
         mine, theirs = model.config.to_dict(), src.config.to_dict()
         differ = [k for k in mine if k != "variant" and mine[k] != theirs.get(k)]
         log(f"{name} starts from {path} ({src.config.variant})"
-            + (f"; warning: that run's model differs in {', '.join(f'{k}={theirs.get(k)!r} (here {mine[k]!r})' for k in differ)}" if differ else ""))
+            + (f"; warning: that run's model differs in {', '.join(f'{k}={theirs.get(k)!r} (here {mine[k]!r})' for k in differ)}"
+               f" (only the options {name} uses matter)" if differ else ""))
     for name in freeze:
         parts[name].requires_grad_(False)
     if not any(p.requires_grad for p in model.parameters()):

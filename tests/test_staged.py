@@ -110,6 +110,6 @@ def test_options_that_differ_between_the_runs_are_logged(cache, tmp_path):  # no
     logs = []
     train(cache, tmp_path / "r", _cfg(epochs=1, val_every=0, init={"camera": str(other)}), log=logs.append)
     line = next(m for m in logs if "camera starts from" in m)
-    assert "warning" in line and "camera_pool='mean'" in line, line
+    assert "warning" in line and "camera_pool='mean' (here 'sum')" in line and "only the options camera uses" in line, line
     with pytest.raises(CRPlaceError, match="no part"):
         train(cache, tmp_path / "r2", _cfg(epochs=1, freeze=["nothing"]))
