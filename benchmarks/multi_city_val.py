@@ -3,6 +3,7 @@
     python benchmarks/multi_city_val.py CKPT [CKPT ...] --cache MAIN --cache EXTRA1 [--cache ...]
                                         [--queries val] [--thumbnail] [--threads 1] [--json]
                                         [--join CKPT_B --join-weight W [--join-weight W2 ...]]
+                                        [--whiten K [--whiten-shrink A]]
 
 One city's val set holds ~71 queries (the demo city), so two runs' val R@1 differ by 8 points
 within the binomial noise (issue 9, finding 113: the same checkpoints ranked differently on the
@@ -16,7 +17,10 @@ tables' thumbnail reads the dataset's full-size JPEGs, so the two differ a littl
 `--join CKPT_B` scores each checkpoint's descriptor joined with CKPT_B's, [d_A, w d_B] /
 sqrt(1 + w^2) for each `--join-weight` w (late fusion of two separately trained models, e.g. a
 camera-only and a radar-only one; issue 9, finding 115); the model option `stream_join` is the
-same join trained as one network.
+same join trained as one network. `--whiten K` also scores each descriptor after PCA-whitening to
+K dimensions fitted on that cache's own database descriptors (map data only, as `build-db` could;
+models.descriptor.fit_whitening, shrink A): trained descriptors hold most of their variance in a few
+directions (issue 9, finding 123).
 """
 from __future__ import annotations
 
@@ -47,9 +51,21 @@ def join(a: np.ndarray, b: np.ndarray, w: float) -> np.ndarray:
     return join_descriptors(torch.from_numpy(a), torch.from_numpy(b), w).numpy()
 
 
-def checkpoint_hits(model, cache, queries: str, radius: float = 9.0, other=None, weights=(1.0,)) -> list[tuple[int, int]]:
+def whitened(db: np.ndarray, q: np.ndarray, dims: int, shrink: float) -> tuple[np.ndarray, np.ndarray]:
+    """(database, queries) after PCA-whitening fitted on the database alone."""
+    import torch
+
+    from models.descriptor import apply_whitening, fit_whitening
+
+    mean, proj = fit_whitening(torch.from_numpy(db), dims, shrink)
+    return tuple(apply_whitening(torch.from_numpy(x), mean, proj).numpy() for x in (db, q))
+
+
+def checkpoint_hits(model, cache, queries: str, radius: float = 9.0, other=None, weights=(1.0,),
+                    whiten: tuple | None = None) -> list[tuple[int, int]]:
     """[(top-1 hits, queries)] of `model` on one cache, as training's validation ranks; with
-    `other` (a second model) one entry per weight w, of the joined descriptors."""
+    `other` (a second model) one entry per weight w, of the joined descriptors; with `whiten`
+    (dims, shrink) each entry followed by the same descriptors whitened (`whitened`)."""
     import torch
 
     from crplace_cli.train import TrainConfig, encode_tokens, ranked_hits
@@ -67,6 +83,8 @@ def checkpoint_hits(model, cache, queries: str, radius: float = 9.0, other=None,
     if other is not None:
         db_b, q_b = encode(other)
         pairs = [(join(db, db_b, w), join(q, q_b, w)) for w in weights]
+    if whiten is not None:
+        pairs = [p for dd, qq in pairs for p in ((dd, qq), whitened(dd, qq, *whiten))]
     xy_q, xy_db = cache.meta(q_tok)["xy"], cache.meta(db_tok)["xy"]
     return [(int(ranked_hits(qq, dd, xy_q, xy_db, radius, k=1)[:, 0].sum()), len(q_tok)) for dd, qq in pairs]
 
@@ -89,11 +107,19 @@ def main(argv=None) -> int:
     ap.add_argument("--join", metavar="CKPT_B", help="join each checkpoint's descriptor with this model's")
     ap.add_argument("--join-weight", type=float, action="append", metavar="W",
                     help="weight of CKPT_B's part (repeat for several; default 1)")
+    ap.add_argument("--whiten", type=int, metavar="K", help="also score each descriptor PCA-whitened to K dimensions on its cache's database")
+    ap.add_argument("--whiten-shrink", type=float, default=1.0, metavar="A",
+                    help="whitening divides by sqrt(variance + A x the mean variance) (0: full whitening; default 1)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     if a.join_weight and not a.join:
         ap.error("--join-weight needs --join")
+    if a.whiten is not None and a.whiten < 1:
+        ap.error("--whiten needs K >= 1 dimensions")
+    if a.whiten_shrink < 0 or not math.isfinite(a.whiten_shrink):
+        ap.error("--whiten-shrink must be a finite number >= 0")
+    whiten = (a.whiten, a.whiten_shrink) if a.whiten is not None else None
     import torch
 
     import models
@@ -111,8 +137,10 @@ def main(argv=None) -> int:
             results = [(name, [thumbnail_hits(c, a.queries) for c in caches])]
         else:
             model = models.load_checkpoint(ck, map_location="cpu").eval()
-            per_cache = [checkpoint_hits(model, c, a.queries, other=other, weights=weights) for c in caches]
+            per_cache = [checkpoint_hits(model, c, a.queries, other=other, weights=weights, whiten=whiten) for c in caches]
             names = [f"{name} + {w:g} x {a.join}" for w in weights] if other is not None else [name]
+            if whiten is not None:
+                names = [n for nm in names for n in (nm, f"{nm} whitened to {a.whiten} (shrink {a.whiten_shrink:g})")]
             results = [(nm, [pc[i] for pc in per_cache]) for i, nm in enumerate(names)]
         for nm, per in results:
             rows.append({"name": nm, "per_cache": [{"cache": p, "hits": h, "queries": n} for p, (h, n) in zip(a.cache, per)],

@@ -309,6 +309,28 @@ def join_descriptors(bev: torch.Tensor, cam: torch.Tensor, weight: float) -> tor
     return torch.cat([bev, weight * cam], 1) / math.sqrt(1.0 + weight * weight)
 
 
+def fit_whitening(desc: torch.Tensor, dims: int, shrink: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """PCA whitening fitted on descriptors [N, D], e.g. a map's database (not in the paper; the
+    PCA-whitening of NetVLAD and of most retrieval pipelines): (mean [D], projection [D, k]) onto
+    the top k = min(dims, N - 1, D) principal directions, each scaled by 1 / sqrt(its variance +
+    shrink x the mean variance of the k), so that shrink 0 is full whitening and a larger one keeps
+    more of the spectrum's shape. Trained descriptors hold most of their variance in a few
+    directions (issue 9); whitening lets the others count in the distance too."""
+    x = desc.double()
+    mean = x.mean(0)
+    k = min(dims, x.shape[0] - 1, x.shape[1])
+    if k < 1:
+        raise ValueError(f"whitening needs at least 2 descriptors, got {x.shape[0]}")
+    _, s, vt = torch.linalg.svd(x - mean, full_matrices=False)
+    var = s[:k] ** 2 / x.shape[0]
+    return mean.float(), (vt[:k].T / torch.sqrt(var + shrink * var.mean())).float()
+
+
+def apply_whitening(desc: torch.Tensor, mean: torch.Tensor, proj: torch.Tensor) -> torch.Tensor:
+    """Descriptors [N, D] -> whitened, unit-length [N, k] (fit_whitening's mean and projection)."""
+    return F.normalize((desc.float() - mean) @ proj, dim=1)
+
+
 def build_head(cfg) -> nn.Module:
     if cfg.aggregator == "dft":
         return DFTHead(cfg)
