@@ -61,7 +61,42 @@ def parse_set_options(items) -> dict:
 
 def register(group) -> None:
     register_train(group)
+    register_whiten(group)
     register_demo(group)
+
+
+def register_whiten(group) -> None:
+    @command(group, "whiten", help="PCA-whiten a trained model's descriptor (not in the paper): fit on the train and "
+             "database samples of CACHE (the samples a model trains on; val and test never), keep the top --dims "
+             "principal directions, each divided by sqrt(its variance + --shrink x their mean variance), unit length "
+             "after. Writes OUTPUT, a checkpoint like any other (the whitening is part of the network), for build-db, "
+             "query and eval. Trained descriptors hold most of their variance in a few directions; whitening lets "
+             "the others count in the distance (issue 9: +1 to +4 val R@1 points over 253 queries for the trained "
+             "models tried, --dims 128 --shrink 1, chosen on val).",
+             epilog="\b\nExamples:\n  crplace whiten run/best.pt cache -o run/best-whitened.pt\n"
+                    "  crplace whiten run/best.pt cache ../city2/cache -o w.pt --dims 64   # fitted on two caches\n"
+                    "  crplace build-db cache --set database --checkpoint run/best-whitened.pt -o map.h5")
+    @click.argument("checkpoint", type=click.Path())
+    @click.argument("caches", nargs=-1, required=True, type=click.Path())
+    @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="The whitened checkpoint.")
+    @click.option("--dims", default=128, show_default=True, type=click.IntRange(1), help="Principal directions kept (at most the samples - 1 and the descriptor's size).")
+    @click.option("--shrink", default=1.0, show_default=True, type=click.FloatRange(0), metavar="A",
+                  help="Divide each direction by sqrt(variance + A x mean variance): 0 is full whitening, a larger A keeps more of the spectrum's shape.")
+    @click.option("--device", default="cpu", show_default=True, type=click.Choice(["cpu", "cuda"]))
+    @click.option("--batch-size", default=16, show_default=True, type=click.IntRange(1), help="Samples encoded at a time.")
+    @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+    def whiten_cmd(checkpoint, caches, output, dims, shrink, device, batch_size, as_json):
+        from .whiten import whiten_checkpoint
+
+        check_outputs([output], [checkpoint, *caches])
+        summary = whiten_checkpoint(checkpoint, list(caches), output, dims=dims, shrink=shrink, device=device,
+                                    batch_size=batch_size, log=info)
+        if as_json:
+            emit_json(summary)
+        else:
+            click.echo(f"{output}: descriptor {summary['descriptor_dim']} -> {summary['dims']} dims, fitted on "
+                       f"{sum(summary['samples'].values())} samples (the first direction held "
+                       f"{100 * summary['first_direction_variance_share']:.0f} % of the variance)")
 
 
 def register_train(group) -> None:

@@ -74,6 +74,7 @@ class ModelConfig:
     camera_global: str = "none"
     camera_global_dim: int = 64             # per camera, after a learned projection of the pooled features (0: none)
     camera_global_weight: float = 1.0       # its share: descriptor = [d_bev, w * d_cam] / sqrt(1 + w^2)
+    whiten_dims: int = 0                    # > 0: the descriptor PCA-whitened to this many dims (`crplace whiten`; not in the paper)
     gem_p: float = 3.0
     netvlad_clusters: int = 64
     # --- AutoPlace (variant autoplace, models/autoplace.py) ---

@@ -331,6 +331,20 @@ def apply_whitening(desc: torch.Tensor, mean: torch.Tensor, proj: torch.Tensor) 
     return F.normalize((desc.float() - mean) @ proj, dim=1)
 
 
+class Whitening(nn.Module):
+    """d -> unit((d - mean) @ proj): a PCA-whitening fitted after training (fit_whitening; `crplace
+    whiten`), kept as buffers so that the checkpoint carries it and every command that encodes
+    with it (build-db, query, eval) whitens the same way. Starts as the identity's first dims."""
+
+    def __init__(self, dim_in: int, dim_out: int):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim_in))
+        self.register_buffer("proj", torch.eye(dim_in, dim_out))
+
+    def forward(self, d: torch.Tensor) -> torch.Tensor:
+        return apply_whitening(d, self.mean, self.proj)
+
+
 def build_head(cfg) -> nn.Module:
     if cfg.aggregator == "dft":
         return DFTHead(cfg)

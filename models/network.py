@@ -29,7 +29,7 @@ from .batch import Batch
 from .blocks import residual_blocks
 from .bsf import BSF
 from .config import ModelConfig
-from .descriptor import CameraGlobalHead, NetVLADHead, build_head, full_precision, join_descriptors
+from .descriptor import CameraGlobalHead, NetVLADHead, Whitening, build_head, full_precision, join_descriptors
 from .errors import ModelError
 from .fusers import ConvFuser
 from .radar import RadarStream
@@ -120,9 +120,20 @@ class CRPlaceNet(nn.Module):
             raise ModelError("stream_join (late fusion) needs stream_heads=separate: the descriptor joins the two stream heads'")
         self.camera_global = (CameraGlobalHead(cfg, self.camera.backbone.out_channels[-1])
                               if cfg.camera_global != "none" else None)
+        # the descriptor PCA-whitened, fitted after training (`crplace whiten`; issue 9, finding 123)
+        self.whitening = None
+        if cfg.whiten_dims:
+            if cfg.whiten_dims > self.raw_descriptor_dim:
+                raise ModelError(f"whiten_dims {cfg.whiten_dims} exceeds the descriptor's {self.raw_descriptor_dim} dims")
+            self.whitening = Whitening(self.raw_descriptor_dim, cfg.whiten_dims)
 
     @property
     def descriptor_dim(self) -> int:
+        return self.config.whiten_dims or self.raw_descriptor_dim
+
+    @property
+    def raw_descriptor_dim(self) -> int:
+        """The descriptor's size before any whitening."""
         if self.autoplace is not None:
             return self.autoplace.dim
         if self.front is not None:
@@ -156,6 +167,14 @@ class CRPlaceNet(nn.Module):
         return fused if self.fusion_scale is None else cam + self.fusion_scale * fused
 
     def forward(self, batch: Batch) -> dict:
+        out = self.raw_forward(batch)
+        if self.whitening is not None:
+            with full_precision(out["descriptor"]):
+                out["descriptor"] = self.whitening(out["descriptor"].float())
+        return out
+
+    def raw_forward(self, batch: Batch) -> dict:
+        """forward without the whitening: what `crplace whiten` fits it on."""
         if self.front is not None:
             return {"descriptor": self.front(batch.images), "yaw_signature": None, "depth": None, "mask": None, "bev": None,
                     "radar_bev": None}
