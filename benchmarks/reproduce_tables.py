@@ -75,11 +75,17 @@ VARIANTS = {
     "autoplace-rcshr": ("autoplace", {}),
     "vdisco": ("vdisco", {}),
     "crplace-bevalign": ("crplace", {}),
+    "crplace-whiten": ("crplace", {}),
 }
 # query-time re-ranking of a row (crplace eval --rerank): AutoPlace's RCSHR, and ours (db/rerank.py,
 # not in the paper: crplace's top-K re-sorted by their radar BEV maps, K and shift chosen on val)
 RERANK = {"autoplace-rcshr": ("rcshr", 20, 0.5), "crplace-bevalign": ("bev-align", BEV_ALIGN_K, BEV_ALIGN_SHIFT)}
-SAME_RUN = {"autoplace-rcshr": "autoplace", "crplace-bevalign": "crplace"}  # rows that only re-rank another row's model
+SAME_RUN = {"autoplace-rcshr": "autoplace", "crplace-bevalign": "crplace",  # rows that only re-rank another row's model
+            "crplace-whiten": "crplace"}                                      # or whiten its descriptor
+# rows whose descriptor is the run's whitened (`crplace whiten`, ours, not in the paper): (dims, shrink),
+# chosen on the val queries of the main and extra cities (issue 9, finding 123); fitted on the
+# train + database samples of the cache and the extra cities, what the run trained on
+WHITEN = {"crplace-whiten": (128, 1.0)}
 CAMERA_ONLY = ("bevfusion-c", "netvlad-front", "vdisco")
 RADAR_ONLY = ("bevfusion-r", "autoplace")
 FUSION = ("bevfusion-cr", "crplace")
@@ -115,6 +121,7 @@ TABLE1_ROWS = [
     ("BEVFusion", "C+R", "bevfusion-cr", ""),
     ("CRPlace", "C+R", "crplace", ""),
     ("CRPlace + bev-align re-ranking (ours, not in the paper)", "C+R", "crplace-bevalign", ""),
+    ("CRPlace + PCA-whitening (ours, not in the paper)", "C+R", "crplace-whiten", ""),
 ]
 TABLE2_ROWS = [("(a)", False, False, "bevfusion-cr"), ("(b)", True, False, "bamg-convfuser"),
                ("(c)", False, True, "crplace-no-bamg"), ("(d)", True, True, "crplace")]
@@ -369,14 +376,16 @@ def subset_metrics(map_h5: str, queries_h5: str, radius: float = 9.0, ns=(1, 5, 
 RESULT_FORMAT = 2  # result.json files of another format are evaluated again (2: re-ranked rows' clear subset and curve)
 
 
-def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, device: str, out: Path | None = None) -> dict:
+def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, device: str, out: Path | None = None,
+                     fit_caches: tuple = ()) -> dict:
     """Encode the database and test queries with `run/best.pt` and score them into `out` (default
     `run`; a row that re-ranks another row's model has its own); cached in `out/result.json`, which
     is reused while the checkpoint, the file's format and the row's re-ranking setting are the same.
 
     A plain row's clear subset and PR curve come from `subset_metrics` (brute force; its R@1 checks
     `crplace eval`'s); a re-ranked row's from `crplace eval --rerank` itself, which alone sees the
-    re-ranking."""
+    re-ranking. A WHITEN row encodes with `run/best.pt` whitened (`crplace whiten`, fitted on
+    `cache` and `fit_caches`' train + database samples) into `out/best-whitened.pt`."""
     from crplace_cli.encode import encode_cache, file_sha256
     from crplace_cli.evaluate import evaluate_files
     from db.plots import read_pr_csv
@@ -389,7 +398,9 @@ def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, dev
     if result_path.exists():
         res = json.loads(result_path.read_text())
         rerank = list(RERANK[name]) if name in RERANK else None
-        if res.get("checkpoint_sha256") == sha and res.get("format") == RESULT_FORMAT and res.get("rerank") == rerank:
+        whiten = list(WHITEN[name]) if name in WHITEN else None
+        if (res.get("checkpoint_sha256") == sha and res.get("format") == RESULT_FORMAT and res.get("rerank") == rerank
+                and res.get("whiten") == whiten):
             log(f"[{name}] evaluation up to date, reusing {result_path}")
             return res
     map_h5, q_h5 = run / "map.h5", run / "queries.h5"
@@ -398,6 +409,13 @@ def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, dev
         if p.exists():
             p.unlink()  # made with an older checkpoint
     bev = RERANK.get(name, ("none",))[0] == "bev-align"  # the radar BEV maps bev-align re-ranks by
+    if name in WHITEN:
+        from crplace_cli.whiten import whiten_checkpoint
+
+        dims, shrink = WHITEN[name]
+        whitened = run / "best-whitened.pt"
+        whiten_checkpoint(ckpt, [cache, *fit_caches], whitened, dims=dims, shrink=shrink, log=lambda m: log(f"[{name}] {m}"))
+        ckpt = whitened
     encode_cache(str(cache), str(map_h5), str(ckpt), "database", device=device, threads=threads, bev_maps=bev)
     encode_cache(str(cache), str(q_h5), str(ckpt), "test", device=device, threads=threads, bev_maps=bev)
     t_enc = time.time() - t0
@@ -413,7 +431,7 @@ def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, dev
     elif abs(sub["all"]["recall"]["1"] - ev["recall"]["1"]) > 1e-9:
         log(f"[{name}] warning: brute-force R@1 {sub['all']['recall']['1']:.4f} != evaluate_files R@1 {ev['recall']['1']:.4f}")
     res = {"variant": name, "model": VARIANTS[name][0], "overrides": VARIANTS[name][1], "checkpoint_sha256": sha,
-           "format": RESULT_FORMAT, "rerank": RERANK.get(name), "dim": sub["dim"], "eval": ev, "clear": clear, "all_bruteforce": sub["all"], "curve": curve,
+           "format": RESULT_FORMAT, "rerank": RERANK.get(name), "whiten": WHITEN.get(name), "dim": sub["dim"], "eval": ev, "clear": clear, "all_bruteforce": sub["all"], "curve": curve,
            "seconds": {"encode": round(t_enc, 1), "eval": round(t_eval, 1)}}
     tmp = result_path.with_suffix(".json.partial")
     tmp.write_text(json.dumps(res, indent=1))
@@ -517,6 +535,9 @@ def check_goals(results: dict, baselines: dict | None, counts: dict) -> list[dic
     if "crplace-bevalign" in results:
         add("1r. the same for crplace-bevalign (crplace re-ranked by bev-align; not the paper's method)",
             _goal1(results, baselines, "crplace-bevalign"))
+    if "crplace-whiten" in results:
+        add("1w. the same for crplace-whiten (crplace's descriptor PCA-whitened; not the paper's method)",
+            _goal1(results, baselines, "crplace-whiten"))
 
     # 2. the paper's orderings
     singles = [n for n in CAMERA_ONLY + RADAR_ONLY if r1(results, n) is not None]
@@ -823,7 +844,7 @@ def main(argv=None) -> int:
     for name in names:
         run = tables / SAME_RUN.get(name, name)
         tr = train_variant(SAME_RUN.get(name, name), cache, run, budget)
-        res = evaluate_variant(name, cache, run, args.threads, args.device, out=tables / name)
+        res = evaluate_variant(name, cache, run, args.threads, args.device, out=tables / name, fit_caches=budget.extra_anchors)
         res["history"], res["untrained"] = tr["history"], tr.get("untrained")
         results[name] = res
 

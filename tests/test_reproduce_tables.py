@@ -276,3 +276,37 @@ def test_a_run_from_before_a_new_train_setting_is_still_reused(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps({"train": saved}))
     with pytest.raises(SystemExit, match="mining='cached' \\(asked 'inbatch'\\)"):
         rt.check_run_matches(tmp_path, cfg)
+
+
+def test_the_whiten_row_whitens_crplaces_run_and_is_reused_until_its_setting_changes(tmp_path, monkeypatch, capsys):
+    import json
+
+    import models
+    from crplace_cli.cache import SampleCache
+    from db.store import describe
+
+    city, cache = _city(tmp_path)
+    work = tmp_path / "work"
+    args = ["--workdir", str(work), "--city", str(city), "--cache", str(cache), "--preset", "tiny", "--epochs", "1",
+            "--batch-size", "2", "--max-queries", "4", "--variants", "crplace,crplace-whiten", "--threads", "1",
+            "--no-baselines", "--extra-cities", "0", "--out", str(tmp_path / "r.md"), "--curves", str(tmp_path / "c.png")]
+    assert rt.main(args) == 0
+    tables = work / "tables"
+    assert not (tables / "crplace-whiten" / "metrics.csv").exists()           # no training of its own
+    w = models.load_checkpoint(tables / "crplace-whiten" / "best-whitened.pt")
+    with SampleCache(cache) as c:
+        n_fit = len(c.tokens("train")) + len(c.tokens("database"))
+    raw_dim = models.load_checkpoint(tables / "crplace" / "best.pt").descriptor_dim
+    assert w.config.whiten_dims == min(128, n_fit - 1, raw_dim) < raw_dim
+    assert describe(tables / "crplace-whiten" / "map.h5")["dim"] == w.config.whiten_dims
+    res = json.loads((tables / "crplace-whiten" / "result.json").read_text())
+    assert res["whiten"] == [128, 1.0] and res["dim"] == w.config.whiten_dims
+    assert res["checkpoint_sha256"] == json.loads((tables / "crplace" / "result.json").read_text())["checkpoint_sha256"]
+    assert "| CRPlace + PCA-whitening (ours, not in the paper) (C+R) |  |  |  | `crplace-whiten` |" in (tmp_path / "r.md").read_text()
+    capsys.readouterr()
+    assert rt.main(args) == 0
+    assert "[crplace-whiten] evaluation up to date" in capsys.readouterr().out
+    monkeypatch.setitem(rt.WHITEN, "crplace-whiten", (4, 0.0))
+    assert rt.main(args) == 0
+    assert "[crplace-whiten] evaluation up to date" not in capsys.readouterr().out
+    assert describe(tables / "crplace-whiten" / "map.h5")["dim"] == 4
