@@ -657,6 +657,8 @@ def train(cache_path, run_dir, cfg: TrainConfig, resume: bool = False, progress=
     is_main = rank == 0
 
     overrides = dict(cfg.overrides)
+    if overrides.get("whiten_dims"):
+        raise CRPlaceError("model option whiten_dims is fitted after training by `crplace whiten`, not trained; leave it out")
     overrides.setdefault("image_size", tuple(cache.image_size))
     overrides.setdefault("image_fit", cache.image_fit)
     if cfg.stream_loss > 0:  # the per-stream descriptors the loss reads (models/network.py)

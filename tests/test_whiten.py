@@ -85,5 +85,7 @@ def test_bad_whiten_input_is_a_one_line_error_and_writes_nothing(cache, tmp_path
     again = tmp_path / "ww.pt"
     r = run.invoke(cli, ["whiten", str(out), str(cache), "-o", str(again)])
     assert r.exit_code == 1 and "already whitened" in r.output and not again.exists()
+    r = run.invoke(cli, ["train", str(cache), "-o", str(tmp_path / "run"), "--preset", "tiny", "--set", "whiten_dims=4"])
+    assert r.exit_code == 1 and "fitted after training by `crplace whiten`" in r.output and not (tmp_path / "run").exists()
     with pytest.raises(models.ModelError, match="exceeds"):
         models.build_model("crplace", preset="tiny", whiten_dims=10**6)
