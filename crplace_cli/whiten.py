@@ -26,7 +26,7 @@ def whiten_checkpoint(checkpoint, caches, output, dims: int = 128, shrink: float
     import torch
 
     import models
-    from models.descriptor import fit_whitening
+    from models.descriptor import fit_whitening, principal_directions
     from models.network import CRPlaceNet
 
     from .cache import SampleCache, check_images_match
@@ -54,9 +54,9 @@ def whiten_checkpoint(checkpoint, caches, output, dims: int = 128, shrink: float
     x = torch.cat(descs)
     if len(x) < 2:
         raise CRPlaceError(f"{', '.join(map(str, caches))}: {len(x)} sample(s); the whitening needs at least 2")
-    mean, proj = fit_whitening(x, dims, shrink)
-    centred = (x.double() - x.double().mean(0))
-    var = torch.linalg.svdvals(centred) ** 2
+    pca = principal_directions(x)   # one SVD for the fit and the summary's variance share
+    mean, proj = fit_whitening(x, dims, shrink, pca=pca)
+    var = pca[1]
     first_share = float(var[0] / var.sum()) if float(var.sum()) > 0 else 0.0
     k = proj.shape[1]
     if k < dims:

@@ -309,20 +309,28 @@ def join_descriptors(bev: torch.Tensor, cam: torch.Tensor, weight: float) -> tor
     return torch.cat([bev, weight * cam], 1) / math.sqrt(1.0 + weight * weight)
 
 
-def fit_whitening(desc: torch.Tensor, dims: int, shrink: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+def principal_directions(desc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """PCA of descriptors [N, D] in float64: (mean [D], variance along each principal direction,
+    largest first [min(N, D)], the directions as rows [min(N, D), D])."""
+    x = desc.double()
+    mean = x.mean(0)
+    _, s, vt = torch.linalg.svd(x - mean, full_matrices=False)
+    return mean, s ** 2 / x.shape[0], vt
+
+
+def fit_whitening(desc: torch.Tensor, dims: int, shrink: float = 1.0, pca=None) -> tuple[torch.Tensor, torch.Tensor]:
     """PCA whitening fitted on descriptors [N, D], e.g. a map's database (not in the paper; the
     PCA-whitening of NetVLAD and of most retrieval pipelines): (mean [D], projection [D, k]) onto
     the top k = min(dims, N - 1, D) principal directions, each scaled by 1 / sqrt(its variance +
     shrink x the mean variance of the k), so that shrink 0 is full whitening and a larger one keeps
     more of the spectrum's shape. Trained descriptors hold most of their variance in a few
-    directions (issue 9); whitening lets the others count in the distance too."""
-    x = desc.double()
-    mean = x.mean(0)
-    k = min(dims, x.shape[0] - 1, x.shape[1])
+    directions (issue 9); whitening lets the others count in the distance too. `pca`:
+    principal_directions(desc), when the caller has it already."""
+    k = min(dims, desc.shape[0] - 1, desc.shape[1])
     if k < 1:
-        raise ValueError(f"whitening needs at least 2 descriptors, got {x.shape[0]}")
-    _, s, vt = torch.linalg.svd(x - mean, full_matrices=False)
-    var = s[:k] ** 2 / x.shape[0]
+        raise ValueError(f"whitening needs at least 2 descriptors, got {desc.shape[0]}")
+    mean, var, vt = pca if pca is not None else principal_directions(desc)
+    var = var[:k]
     return mean.float(), (vt[:k].T / torch.sqrt(var + shrink * var.mean())).float()
 
 

@@ -174,7 +174,7 @@ class CRPlaceNet(nn.Module):
         return out
 
     def raw_forward(self, batch: Batch) -> dict:
-        """forward without the whitening: what `crplace whiten` fits it on."""
+        """forward without the whitening (`whiten_dims`): what the network itself computes."""
         if self.front is not None:
             return {"descriptor": self.front(batch.images), "yaw_signature": None, "depth": None, "mask": None, "bev": None,
                     "radar_bev": None}
