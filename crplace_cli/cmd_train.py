@@ -71,7 +71,7 @@ def register_whiten(group) -> None:
              "principal directions, each divided by sqrt(its variance + --shrink x their mean variance), unit length "
              "after. Writes OUTPUT, a checkpoint like any other (the whitening is part of the network), for build-db, "
              "query and eval. Trained descriptors hold most of their variance in a few directions; whitening lets "
-             "the others count in the distance (issue 9: +1 to +4 val R@1 points over 253 queries for the trained "
+             "the others count in the distance (issue 9: +1 to +8 val R@1 points over 253 queries for the 11 trained "
              "models tried, --dims 128 --shrink 1, chosen on val).",
              epilog="\b\nExamples:\n  crplace whiten run/best.pt cache -o run/best-whitened.pt\n"
                     "  crplace whiten run/best.pt cache ../city2/cache -o w.pt --dims 64   # fitted on two caches\n"
