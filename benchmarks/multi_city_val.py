@@ -1,7 +1,7 @@
 """Val R@1 of checkpoints on several cities at once: more queries than one city's val set holds.
 
     python benchmarks/multi_city_val.py CKPT [CKPT ...] --cache MAIN --cache EXTRA1 [--cache ...]
-                                        [--queries val] [--thumbnail] [--threads 1] [--json]
+                                        [--queries val] [--thumbnail] [--random-cnn] [--threads 1] [--json]
                                         [--join CKPT_B --join-weight W [--join-weight W2 ...]]
                                         [--whiten K [--whiten-shrink A]]
 
@@ -89,21 +89,25 @@ def checkpoint_hits(model, cache, queries: str, radius: float = 9.0, other=None,
     return [(int(ranked_hits(qq, dd, xy_q, xy_db, radius, k=1)[:, 0].sum()), len(q_tok)) for dd, qq in pairs]
 
 
-def thumbnail_hits(cache, queries: str, radius: float = 9.0) -> tuple[int, int]:
-    from crplace_cli.baselines import cache_camera_descriptor, top1_hits
+def baseline_hits(cache, queries: str, name: str = "thumbnail", radius: float = 9.0) -> tuple[int, int]:
+    """(top-1 hits, queries) of a non-learned baseline on the cache's own frames: "thumbnail" or
+    "random-cnn" (baselines.cache_camera_descriptor / cache_random_cnn_descriptor)."""
+    from crplace_cli import baselines
 
+    fn = {"thumbnail": baselines.cache_camera_descriptor, "random-cnn": baselines.cache_random_cnn_descriptor}[name]
     db_tok, q_tok = cache.tokens("database"), cache.tokens(queries)
-    db = np.stack([cache_camera_descriptor(cache, t) for t in db_tok])
-    q = np.stack([cache_camera_descriptor(cache, t) for t in q_tok])
-    return int(top1_hits(q, cache.meta(q_tok)["xy"], db, cache.meta(db_tok)["xy"], radius).sum()), len(q_tok)
+    db = np.stack([fn(cache, t) for t in db_tok])
+    q = np.stack([fn(cache, t) for t in q_tok])
+    return int(baselines.top1_hits(q, cache.meta(q_tok)["xy"], db, cache.meta(db_tok)["xy"], radius).sum()), len(q_tok)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("checkpoints", nargs="*", help="RUN/best.pt files (none with --thumbnail: the baseline only)")
+    ap.add_argument("checkpoints", nargs="*", help="RUN/best.pt files (none with --thumbnail / --random-cnn: the baselines only)")
     ap.add_argument("--cache", action="append", required=True, help="a preprocess cache (repeat for each city)")
     ap.add_argument("--queries", default="val", choices=["val", "train", "database"])
     ap.add_argument("--thumbnail", action="store_true", help="also the non-learned camera thumbnail")
+    ap.add_argument("--random-cnn", action="store_true", help="also the non-learned random-cnn baseline (on the cache's frames)")
     ap.add_argument("--join", metavar="CKPT_B", help="join each checkpoint's descriptor with this model's")
     ap.add_argument("--join-weight", type=float, action="append", metavar="W",
                     help="weight of CKPT_B's part (repeat for several; default 1)")
@@ -128,13 +132,13 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     caches = [SampleCache(c) for c in a.cache]
     rows = []
-    runs = [("thumbnail", None)] if a.thumbnail else []
+    runs = [(b, None) for b, on in (("thumbnail", a.thumbnail), ("random-cnn", a.random_cnn)) if on]
     runs += [(ck, ck) for ck in a.checkpoints]
     weights = a.join_weight or [1.0]
     other = models.load_checkpoint(a.join, map_location="cpu").eval() if a.join else None
     for name, ck in runs:
         if ck is None:
-            results = [(name, [thumbnail_hits(c, a.queries) for c in caches])]
+            results = [(name, [baseline_hits(c, a.queries, name) for c in caches])]
         else:
             model = models.load_checkpoint(ck, map_location="cpu").eval()
             per_cache = [checkpoint_hits(model, c, a.queries, other=other, weights=weights, whiten=whiten) for c in caches]

@@ -100,21 +100,41 @@ def random_cnn():
     return _RANDOM_CNN["net"], _RANDOM_CNN["norm"]
 
 
-def random_cnn_descriptor(ds, sample) -> np.ndarray:
-    """[6 * 512] float32: per camera the unit mean of the random ResNet-18's stride-32 features."""
+def random_cnn_frames(frames) -> np.ndarray:
+    """[6 * 512] float32 of six RGB frames (uint8 [H, W, 3], resized to RANDOM_CNN_SIZE where they
+    differ): per camera the unit mean of the random ResNet-18's stride-32 features."""
     import torch
     from PIL import Image
 
     ims = []
-    for ch in CAMERAS:
-        with Image.open(ds.path(ds.sample_data(sample, ch))) as im:
-            ims.append(np.asarray(im.convert("RGB").resize(RANDOM_CNN_SIZE, Image.BILINEAR), np.float32) / 255.0)
+    for a in frames:
+        im = Image.fromarray(np.asarray(a, np.uint8))
+        if im.size != RANDOM_CNN_SIZE:
+            im = im.resize(RANDOM_CNN_SIZE, Image.BILINEAR)
+        ims.append(np.asarray(im, np.float32) / 255.0)
     net, norm = random_cnn()
     x = torch.from_numpy(np.stack(ims)).permute(0, 3, 1, 2)
     with torch.inference_mode():
         f = net(norm(x))[-1].float().mean(dim=(-2, -1))                     # [6, 512]
-    f = torch.nn.functional.normalize(f, dim=1).reshape(-1) / len(CAMERAS) ** 0.5
+    f = torch.nn.functional.normalize(f, dim=1).reshape(-1) / len(frames) ** 0.5
     return f.numpy()
+
+
+def random_cnn_descriptor(ds, sample) -> np.ndarray:
+    """The random-cnn baseline on a sample's six JPEGs (the dataset's full frames)."""
+    from PIL import Image
+
+    frames = []
+    for ch in CAMERAS:
+        with Image.open(ds.path(ds.sample_data(sample, ch))) as im:
+            frames.append(np.asarray(im.convert("RGB").resize(RANDOM_CNN_SIZE, Image.BILINEAR)))
+    return random_cnn_frames(frames)
+
+
+def cache_random_cnn_descriptor(cache, token) -> np.ndarray:
+    """The random-cnn baseline on a sample's images as a preprocess cache holds them (the model's
+    own input), for caches whose dataset is not at hand (benchmarks/multi_city_val.py)."""
+    return random_cnn_frames(cache.sample(token, with_radar=False)["images"])
 
 
 DESCRIPTORS = {"camera": camera_descriptor, "radar": radar_descriptor, "random-cnn": random_cnn_descriptor}

@@ -49,6 +49,20 @@ def test_cache_thumbnail_reads_the_model_input(tmp_path):
         frames = baselines.camera_descriptor(ds, ds.get("sample", t))
         near = {fit: np.linalg.norm(baselines.cache_camera_descriptor(SampleCache(c), t) - frames) for fit, c in caches.items()}
         assert near["full"] < 0.5 * near["crop"], near
+    # random-cnn: on frames already at its input size, the dataset's and the cache's forms agree
+    # exactly; on the whole-frame cache (64 x 192, its input size) nearly, the crop farther
+    t = toks[0]
+    sample = ds.get("sample", t)
+    from PIL import Image
+
+    frames = []
+    for ch in baselines.CAMERAS:
+        with Image.open(ds.path(ds.sample_data(sample, ch))) as im:
+            frames.append(np.asarray(im.convert("RGB").resize(baselines.RANDOM_CNN_SIZE, Image.BILINEAR)))
+    want = baselines.random_cnn_descriptor(ds, sample)
+    assert want.shape == (6 * 512,) and np.allclose(baselines.random_cnn_frames(frames), want, atol=1e-6)
+    near = {fit: np.linalg.norm(baselines.cache_random_cnn_descriptor(SampleCache(c), t) - want) for fit, c in caches.items()}
+    assert near["full"] < 0.5 * near["crop"], near
     import subprocess
     import sys
     from pathlib import Path

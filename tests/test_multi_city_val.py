@@ -63,6 +63,8 @@ def test_a_checkpoint_scores_as_training_validates_and_the_thumbnail_finds_the_d
     assert multi_city_val.main([*two, "--queries", "database", "--thumbnail", "--json"]) == 0
     (thumb,) = json.loads(capsys.readouterr().out)
     assert thumb["name"] == "thumbnail" and thumb["r1"] == 1.0 and thumb["stderr"] == 0.0   # the database against itself
+    assert multi_city_val.main([*two, "--queries", "database", "--thumbnail", "--random-cnn", "--json"]) == 0
+    assert [(r["name"], r["r1"]) for r in json.loads(capsys.readouterr().out)] == [("thumbnail", 1.0), ("random-cnn", 1.0)]
 
 
 def test_whitening_decorrelates_its_fit_data_and_keeps_unit_length():
