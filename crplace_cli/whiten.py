@@ -12,6 +12,7 @@ whitening is a buffer of the network (`models.descriptor.Whitening`, model optio
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from .errors import CRPlaceError
 
@@ -34,7 +35,7 @@ def whiten_checkpoint(checkpoint, caches, output, dims: int = 128, shrink: float
 
     if dims < 1:
         raise CRPlaceError(f"--dims must be >= 1, not {dims}")
-    if not (shrink >= 0 and shrink != float("inf")):
+    if not (math.isfinite(shrink) and shrink >= 0):
         raise CRPlaceError(f"--shrink must be a finite number >= 0, not {shrink}")
     model = models.load_checkpoint(checkpoint, map_location="cpu")
     if model.config.whiten_dims:
