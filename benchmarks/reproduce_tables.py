@@ -26,6 +26,12 @@ evaluates N variants at a time in child processes of this script (each with core
 threads; their logs in WORKDIR/jobs/), then writes the tables from their finished runs: on 2 cores
 `--jobs 2 --threads 1` is how the budget's wall time is meant to be measured.
 
+`--seeds N` trains crplace's run (and the rows that read it, `--seed-variants`) again with training
+seeds SEED+1 ... SEED+N-1, the same city and budget, as rows `crplace@s1` ... (runs in
+WORKDIR/tables/crplace@s1 ...), and results.md gains a table of every seed's test R@1 with their
+mean and standard deviation, and goal 1 on the mean: one run of a recipe moves val R@1 by ~5
+points with its seed alone (issue 9's note, finding 129), more than the test queries' binomial noise.
+
 Budget: the demo's recipe (`Budget`, crplace_cli/demo.py) on a longer schedule with more anchors,
 `TABLES_SCHEDULE`: 16 epochs validated every 4, and the train + database samples of 3 more demo
 cities as extra anchors. Chosen on the demo city's validation set (issue 9's note, finding 48c):
@@ -129,6 +135,32 @@ TABLE3_ROWS = [("NetVLAD", "crplace-netvlad"), ("GeM", "crplace-gem"), ("DFT", "
 
 
 TABLES_SCHEDULE = {"epochs": 16, "val_every": 4, "extra_cities": 3}   # see the module docstring
+
+# `--seeds N` trains these rows again with training seeds SEED+1 ... SEED+N-1 (the run's seed only:
+# initialisation, sampling, augmentation; the same city, data and budget): rows named "crplace@s1"
+SEED_TAG = "@s"
+SEED_VARIANTS = ("crplace", "crplace-bevalign", "crplace-whiten")
+
+
+def split_row(name: str) -> tuple[str, int | None]:
+    """'crplace@s2' -> ('crplace', 2): row crplace trained with training seed 2; 'crplace' ->
+    ('crplace', None): the budget's seed. ValueError for an unknown row or a bad seed."""
+    base, tag, seed = name.partition(SEED_TAG)
+    if base not in VARIANTS or (tag and not seed.isdigit()):
+        raise ValueError(name)
+    return base, (int(seed) if tag else None)
+
+
+def unit_of(name: str) -> str:
+    """The run a row reads: its own, or the run of the row it re-ranks or whitens, same seed."""
+    base, seed = split_row(name)
+    return SAME_RUN.get(base, base) + ("" if seed is None else f"{SEED_TAG}{seed}")
+
+
+def seed_rows(results: dict, base: str) -> list[str]:
+    """`base` and its `--seeds` rows present in `results`, the budget's seed first, then by seed."""
+    more = sorted((n for n in results if split_row(n)[0] == base and split_row(n)[1] is not None), key=lambda n: split_row(n)[1])
+    return ([base] if base in results else []) + more
 
 
 @dataclass
@@ -291,11 +323,15 @@ def check_run_matches(run: Path, cfg) -> None:
 
 
 def train_variant(name: str, cache: Path, run: Path, budget: Budget) -> dict:
-    """Train (or resume, or reuse) one variant; returns {"trained_now", "history"}."""
+    """Train (or resume, or reuse) one variant (a "@sK" name: with training seed K); returns
+    {"trained_now", "history"}."""
     from crplace_cli.common import progress
     from crplace_cli.train import train
 
-    cfg = train_config(name, budget)
+    base, seed = split_row(name)
+    if seed is not None:
+        budget = dataclasses.replace(budget, seed=seed)
+    cfg = train_config(base, budget)
     check_run_matches(run, cfg)
     untrained, rows = read_metrics(run)
     if len(rows) > budget.epochs:
@@ -317,7 +353,7 @@ def run_units(names: list[str], args, workdir: Path) -> None:
     Each child writes only its runs and result.json files; the caller then renders everything."""
     units: dict[str, list[str]] = {}
     for n in names:
-        units.setdefault(SAME_RUN.get(n, n), []).append(n)
+        units.setdefault(unit_of(n), []).append(n)
     logs = workdir / "jobs"
     logs.mkdir(parents=True, exist_ok=True)
     threads = args.threads or max(1, (os.cpu_count() or 1) // args.jobs)
@@ -390,6 +426,7 @@ def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, dev
     from crplace_cli.evaluate import evaluate_files
     from db.plots import read_pr_csv
 
+    label, name = name, split_row(name)[0]   # "crplace-whiten@s1" is row crplace-whiten of another seed's run
     ckpt = run / "best.pt"
     sha = file_sha256(str(ckpt))
     run = out or run
@@ -401,7 +438,7 @@ def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, dev
         whiten = list(WHITEN[name]) if name in WHITEN else None
         if (res.get("checkpoint_sha256") == sha and res.get("format") == RESULT_FORMAT and res.get("rerank") == rerank
                 and res.get("whiten") == whiten):
-            log(f"[{name}] evaluation up to date, reusing {result_path}")
+            log(f"[{label}] evaluation up to date, reusing {result_path}")
             return res
     map_h5, q_h5 = run / "map.h5", run / "queries.h5"
     t0 = time.time()
@@ -414,7 +451,7 @@ def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, dev
 
         dims, shrink = WHITEN[name]
         whitened = run / "best-whitened.pt"
-        whiten_checkpoint(ckpt, [cache, *fit_caches], whitened, dims=dims, shrink=shrink, log=lambda m: log(f"[{name}] {m}"))
+        whiten_checkpoint(ckpt, [cache, *fit_caches], whitened, dims=dims, shrink=shrink, log=lambda m: log(f"[{label}] {m}"))
         ckpt = whitened
     encode_cache(str(cache), str(map_h5), str(ckpt), "database", device=device, threads=threads, bev_maps=bev)
     encode_cache(str(cache), str(q_h5), str(ckpt), "test", device=device, threads=threads, bev_maps=bev)
@@ -429,15 +466,15 @@ def evaluate_variant(name: str, cache: Path, run: Path, threads: int | None, dev
     if name in RERANK:  # the brute-force metrics are the plain descriptor's
         curve, clear = read_pr_csv(run / "pr.csv"), ev["conditions"].get("clear")
     elif abs(sub["all"]["recall"]["1"] - ev["recall"]["1"]) > 1e-9:
-        log(f"[{name}] warning: brute-force R@1 {sub['all']['recall']['1']:.4f} != evaluate_files R@1 {ev['recall']['1']:.4f}")
-    res = {"variant": name, "model": VARIANTS[name][0], "overrides": VARIANTS[name][1], "checkpoint_sha256": sha,
+        log(f"[{label}] warning: brute-force R@1 {sub['all']['recall']['1']:.4f} != evaluate_files R@1 {ev['recall']['1']:.4f}")
+    res = {"variant": label, "model": VARIANTS[name][0], "overrides": VARIANTS[name][1], "checkpoint_sha256": sha,
            "format": RESULT_FORMAT, "rerank": RERANK.get(name), "whiten": WHITEN.get(name), "dim": sub["dim"], "eval": ev, "clear": clear, "all_bruteforce": sub["all"], "curve": curve,
            "seconds": {"encode": round(t_enc, 1), "eval": round(t_eval, 1)}}
     tmp = result_path.with_suffix(".json.partial")
     tmp.write_text(json.dumps(res, indent=1))
     os.replace(tmp, result_path)
     r = ev["recall"]
-    log(f"[{name}] test R@1/5/10 {100 * r['1']:.1f}/{100 * r['5']:.1f}/{100 * r['10']:.1f}  "
+    log(f"[{label}] test R@1/5/10 {100 * r['1']:.1f}/{100 * r['5']:.1f}/{100 * r['10']:.1f}  "
         f"rain R@1 {_pct(ev['conditions'].get('rain', {}).get('recall', {}).get('1'))}  "
         f"clear R@1 {_pct((sub['clear'] or {}).get('recall', {}).get('1'))}")
     return res
@@ -479,6 +516,22 @@ def r1(results: dict, name: str, subset: str = "all"):
     return res["eval"]["conditions"].get(subset, {}).get("recall", {}).get("1")
 
 
+def mean_r1(results: dict, name: str, subset: str = "all"):
+    """Mean R@1 of row `name` over its training seeds (`seed_rows`); None when one is missing."""
+    vals = [r1(results, n, subset) for n in seed_rows(results, name)]
+    return None if not vals or any(v is None for v in vals) else float(np.mean(vals))
+
+
+def seed_spread(results: dict, name: str, subset: str = "all") -> tuple[float, float, int] | None:
+    """(mean, sample standard deviation, number of seeds) of row `name`'s R@1 in points; None
+    with fewer than two seeds or a missing value."""
+    vals = [r1(results, n, subset) for n in seed_rows(results, name)]
+    if len(vals) < 2 or any(v is None for v in vals):
+        return None
+    v = 100 * np.asarray(vals)
+    return float(v.mean()), float(v.std(ddof=1)), len(v)
+
+
 def baseline_r1(baselines: dict | None, which: str, subset: str):
     return None if baselines is None else (baselines.get(which) or {}).get(subset)
 
@@ -499,12 +552,13 @@ def _greater(results, counts, hi: str, lo: str, subset: str = "all"):
     return a > b, f"{hi} {_pct(a)} vs {lo} {_pct(b)} ({d:+.1f} points{'' if abs(d) >= z else f', inside the noise of ±{z:.1f}'})"
 
 
-def _goal1(results: dict, baselines: dict | None, name: str) -> list:
+def _goal1(results: dict, baselines: dict | None, name: str, get=r1, label: str | None = None) -> list:
     """Goal 1's parts for row `name`: R@1 >= the best non-learned baseline + 10 points on all /
-    clear / rain queries, and >= 30 on night."""
+    clear / rain queries, and >= 30 on night; `get` reads the row's R@1 (`mean_r1`: over seeds)."""
     parts = []
+    label = label or name
     for subset in ("all", "clear", "rain"):
-        c = r1(results, name, subset)
+        c = get(results, name, subset)
         bl = {w: baseline_r1(baselines, w, subset) for w in BASELINES}
         bl = {w: v for w, v in bl.items() if v is not None}
         if c is None or not bl:
@@ -512,9 +566,9 @@ def _goal1(results: dict, baselines: dict | None, name: str) -> list:
             continue
         w = max(bl, key=bl.get)
         margin = 100 * (c - bl[w])
-        parts.append((margin >= 10, f"{subset}: {name} {_pct(c)} vs {w} baseline {_pct(bl[w])} = {margin:+.1f} points"))
-    night = r1(results, name, "night")
-    parts.append((None if night is None else night >= 0.30, f"night: {name} {_pct(night)} (goal >= 30)"))
+        parts.append((margin >= 10, f"{subset}: {label} {_pct(c)} vs {w} baseline {_pct(bl[w])} = {margin:+.1f} points"))
+    night = get(results, name, "night")
+    parts.append((None if night is None else night >= 0.30, f"night: {label} {_pct(night)} (goal >= 30)"))
     return parts
 
 
@@ -538,6 +592,11 @@ def check_goals(results: dict, baselines: dict | None, counts: dict) -> list[dic
     if "crplace-whiten" in results:
         add("1w. the same for crplace-whiten (crplace's descriptor PCA-whitened; not the paper's method)",
             _goal1(results, baselines, "crplace-whiten"))
+    for base in SEED_VARIANTS:   # --seeds: the same on the mean over the training seeds
+        k = len(seed_rows(results, base))
+        if k > 1:
+            add(f"1m. the same for {base}'s mean over {k} training seeds (`--seeds`)",
+                _goal1(results, baselines, base, get=mean_r1, label=f"mean of {base}"))
 
     # 2. the paper's orderings
     singles = [n for n in CAMERA_ONLY + RADAR_ONLY if r1(results, n) is not None]
@@ -601,6 +660,35 @@ def _sota_table(results, baselines, paper, subset) -> str:
         rows.append([f"— ({'R' if w == 'radar' else 'C'})", "", "", "", label,
                      f"{_pct(baseline_r1(baselines, w, subset))} (R@1 only)", "", ""])
     return _table(["Paper method", "Paper R@1/5/10", "maxF1", "AP", "Ours", "R@1/5/10", "maxF1", "AP"], rows)
+
+
+def _seed_section(results: dict, seeded: list[str], seed: int, counts: dict) -> str:
+    """The `--seeds` table: each seeded row's test R@1 per training seed, their mean and spread."""
+    subsets = ("all", "clear", "rain", "night")
+    rows = []
+    for base in seeded:
+        for n in seed_rows(results, base):
+            s = split_row(n)[1]
+            hist = results[n].get("history") or []
+            best = best_row(hist) if any(h.get("val_r1") not in ("", None) for h in hist) else None
+            rows.append([f"`{base}`", seed if s is None else s, *(_pct(r1(results, n, k)) for k in subsets),
+                         f"{best['epoch']} ({_pct(float(best['val_r1']))})" if best else "–"])
+        sp = {k: seed_spread(results, base, k) for k in subsets}
+        rows.append([f"`{base}` mean ± sd", f"{sp['all'][2]} seeds",
+                     *(f"{v[0]:.1f} ± {v[1]:.1f}" if v else "–" for v in sp.values()), ""])
+    L = ["## Training-seed spread (`--seeds`)\n",
+         "Rows trained again with other training seeds: the same city, data, budget and evaluation; only the run's seed "
+         "(initialisation, batch sampling, augmentation) differs. Test R@1 per seed; the mean and the sample standard "
+         "deviation (sd) over the seeds, in points. The tables above show the first seed's run.\n",
+         _table(["row", "training seed", f"all ({counts['test']['n']})", f"clear ({counts['test']['clear']})",
+                 f"rain ({counts['test']['rain']})", f"night ({counts['test']['night']})", "best epoch (val R@1)"], rows) + "\n"]
+    for base in seeded:
+        m, sd, k = seed_spread(results, base, "all")
+        L.append(f"`{base}`: {k} seeds, R@1 {m:.1f} ± {sd:.1f} (sd) on all queries, so two runs of this recipe differ by "
+                 f"about {2 ** 0.5 * sd:.1f} points (the sd of a difference) from their seeds alone, on the same queries; a "
+                 f"difference under {2 * 2 ** 0.5 * sd:.1f} points between two single-seed rows is within two such standard "
+                 "deviations.\n")
+    return "\n".join(L)
 
 
 def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) -> str:
@@ -692,23 +780,25 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
         rows.append([label] + [_pct(baseline_r1(baselines, w, s)) for s in ("all", "clear", "rain", "night")])
     L.append(_table(["", f"all ({counts['test']['n']})", f"clear ({counts['test']['clear']})", f"rain ({counts['test']['rain']})",
                      f"night ({counts['test']['night']})"], rows) + "\n")
+    seeded = [n for n in VARIANTS if len(seed_rows(results, n)) > 1]
+    if seeded:
+        L.append(_seed_section(results, seeded, b.seed, counts))
     if baselines and (baselines.get("database"), baselines.get("test")) != (counts["database"]["n"], counts["test"]["n"]):
         L.append(f"Note: the baselines saw {baselines.get('database')} database / {baselines.get('test')} test samples, "
                  f"the cache {counts['database']['n']} / {counts['test']['n']}.\n")
 
     L.append("## Wall time\n")
-    rows, total = [], 0.0
-    for name in VARIANTS:
-        res = results.get(name)
-        if res is None:
-            continue
+    rows, total, total_seeds = [], 0.0, 0.0
+    for name in [n for n in VARIANTS if n in results] + [n for n in results if split_row(n)[1] is not None]:
+        res = results[name]
         hist = res["history"]
         u = res.get("untrained")
         # an epoch's seconds in metrics.csv include its validation pass, and the untrained
         # network's validation counts too; 0 for a row re-ranking another's run
-        t_train = 0.0 if name in SAME_RUN else sum(float(h["seconds"]) for h in hist) + (float(u["val_seconds"]) if u else 0.0)
+        t_train = 0.0 if split_row(name)[0] in SAME_RUN else sum(float(h["seconds"]) for h in hist) + (float(u["val_seconds"]) if u else 0.0)
         t = t_train + res["seconds"]["encode"] + res["seconds"]["eval"]
         total += t
+        total_seeds += t if split_row(name)[1] is not None else 0.0
         best = best_row(hist)
         rows.append([f"`{name}`", res.get("dim", "?"), len(hist), f"{t_train:.0f}", f"{t_train / max(len(hist), 1):.1f}",
                      f"{res['seconds']['encode'] + res['seconds']['eval']:.0f}", f"{t:.0f}",
@@ -721,7 +811,8 @@ def render(results: dict, baselines: dict | None, goals: list[dict], ctx: dict) 
              "features did not already hold. It is never the evaluated model.\n")
     prep = ctx["prep_seconds"]
     extra_s = f", the extra cities {prep['extra cities']} s" if "extra cities" in prep else ""
-    L.append(f"Variants together: {total:.0f} s ({total / 60:.1f} min); data (synth {prep['synth']} s, preprocess "
+    seeds_text = f", of which the `--seeds` rows {total_seeds:.0f} s ({total_seeds / 60:.1f} min)" if total_seeds else ""
+    L.append(f"Variants together: {total:.0f} s ({total / 60:.1f} min){seeds_text}; data (synth {prep['synth']} s, preprocess "
              f"{prep['preprocess']} s{extra_s}, 0 when reused), non-learned baselines {ctx['baseline_seconds']} s; this "
              f"invocation ran {ctx['invocation_seconds']:.0f} s of wall time ({ctx['invocation_seconds'] / 60:.1f} min, "
              f"{ctx.get('jobs', 1)} variant(s) at a time; reused steps cost "
@@ -772,7 +863,12 @@ def main(argv=None) -> int:
     ap.add_argument("--mining", choices=("grouped", "inbatch", "cached"), default=Budget.mining)
     ap.add_argument("--max-queries", type=int, default=Budget.max_queries, help="cap on training queries per epoch")
     ap.add_argument("--preset", default=Budget.preset)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="the city's seed and the runs' training seed (default 0)")
+    ap.add_argument("--seeds", type=int, default=1,
+                    help="train the --seed-variants rows N times, with training seeds SEED ... SEED+N-1 on the same city and budget, "
+                         "and report each seed, the mean and the spread (rows named ROW@sK; default 1: the budget's seed only)")
+    ap.add_argument("--seed-variants", default=",".join(SEED_VARIANTS),
+                    help=f"the rows --seeds repeats (default {','.join(SEED_VARIANTS)}: crplace's run and the rows that read it)")
     ap.add_argument("--val-every", type=int, default=TABLES_SCHEDULE["val_every"],
                     help=f"validate every N epochs (crplace train --val-every); best.pt is chosen among them (default {TABLES_SCHEDULE['val_every']})")
     ap.add_argument("--lr-step", type=int, default=Budget.lr_step, help="lr x0.5 every N epochs (crplace train --lr-step; paper 5)")
@@ -794,9 +890,19 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     names = [n.strip() for n in args.variants.split(",") if n.strip()]
-    unknown = [n for n in names if n not in VARIANTS]
+    seeded = [n.strip() for n in args.seed_variants.split(",") if n.strip()]
+    unknown = []
+    for n in names + seeded:
+        try:
+            split_row(n)
+        except ValueError:
+            unknown.append(n)
     if unknown:
-        ap.error(f"unknown variant(s) {', '.join(unknown)}; choose from {', '.join(VARIANTS)}")
+        ap.error(f"unknown variant(s) {', '.join(unknown)}; choose from {', '.join(VARIANTS)} (ROW{SEED_TAG}K: trained with seed K)")
+    if args.seeds < 1:
+        ap.error("--seeds must be >= 1")
+    names += [f"{n}{SEED_TAG}{args.seed + i}" for i in range(1, args.seeds) for n in seeded
+              if n in names and f"{n}{SEED_TAG}{args.seed + i}" not in names]
     if args.epochs < 1:
         ap.error("--epochs must be >= 1")
     if args.val_every < 1 or args.lr_step < 1 or args.extra_cities < 0:
@@ -842,8 +948,8 @@ def main(argv=None) -> int:
         run_units(names, args, workdir)
     results = {}
     for name in names:
-        run = tables / SAME_RUN.get(name, name)
-        tr = train_variant(SAME_RUN.get(name, name), cache, run, budget)
+        run = tables / unit_of(name)
+        tr = train_variant(unit_of(name), cache, run, budget)
         res = evaluate_variant(name, cache, run, args.threads, args.device, out=tables / name, fit_caches=budget.extra_anchors)
         res["history"], res["untrained"] = tr["history"], tr.get("untrained")
         results[name] = res
@@ -867,7 +973,7 @@ def main(argv=None) -> int:
         # each curve starts at the untrained network's validation (epoch 0), where recorded
         # a row that re-ranks another row's run has that run's curve: drawn once
         plot_learning_curves({n: ([r["untrained"]] if r.get("untrained") else []) + r["history"]
-                              for n, r in results.items() if n not in SAME_RUN}, curves_png)
+                              for n, r in results.items() if split_row(n)[0] not in SAME_RUN}, curves_png)
     ctx = {"budget": budget, "counts": counts, "smoke": " ".join(smoke), "missing": missing,
            "command": ".venv/bin/python benchmarks/reproduce_tables.py " + shlex.join(sys.argv[1:] if argv is None else argv),
            "commit": commit, "when": time.strftime("%Y-%m-%d %H:%M %Z"),

@@ -310,3 +310,68 @@ def test_the_whiten_row_whitens_crplaces_run_and_is_reused_until_its_setting_cha
     assert rt.main(args) == 0
     assert "[crplace-whiten] evaluation up to date" not in capsys.readouterr().out
     assert describe(tables / "crplace-whiten" / "map.h5")["dim"] == 4
+
+
+def test_seed_rows_are_named_by_their_training_seed_and_averaged():
+    assert rt.split_row("crplace") == ("crplace", None) and rt.split_row("crplace-whiten@s12") == ("crplace-whiten", 12)
+    assert rt.unit_of("crplace-whiten@s2") == "crplace@s2" and rt.unit_of("autoplace-rcshr") == "autoplace"
+    for bad in ("crplace@sx", "crplace@s", "nope@s1", "nope"):
+        with pytest.raises(ValueError):
+            rt.split_row(bad)
+    results = {"crplace": _res(0.50, 0.60, 0.40, 0.20), "crplace@s2": _res(0.40, 0.50, 0.30, 0.10),
+               "crplace@s1": _res(0.30, 0.40, 0.20, 0.00), "bevfusion-r": _res(0.2, 0.2, 0.2, 0.2)}
+    assert rt.seed_rows(results, "crplace") == ["crplace", "crplace@s1", "crplace@s2"]
+    assert rt.mean_r1(results, "crplace", "rain") == pytest.approx(0.30)
+    m, sd, k = rt.seed_spread(results, "crplace")
+    assert (m, sd, k) == (pytest.approx(40.0), pytest.approx(10.0), 3)
+    assert rt.seed_spread(results, "bevfusion-r") is None          # one seed: no spread
+    baselines = {"camera": {"all": 0.35, "clear": 0.45, "rain": 0.15, "night": 0.0}}
+    goals = {g["goal"][:3]: g for g in rt.check_goals(results, baselines, COUNTS)}
+    # the first seed alone meets goal 1 on all / clear / rain (+15 each) but not night; the mean
+    # (40 / 50 / 30 / 10) is +5 / +5 / +15: not met, and said so on its own line
+    assert "mean of crplace 40.0 vs camera baseline 35.0 = +5.0 points" in goals["1m."]["detail"]
+    assert goals["1m."]["met"] is False and "3 training seeds" in goals["1m."]["goal"]
+    assert "crplace 50.0 vs camera baseline 35.0 = +15.0 points" in goals["1. "]["detail"]
+    text = rt._seed_section({n: {**r, "history": []} for n, r in results.items()}, ["crplace"], 0, {"test": {"n": 200, "clear": 100, "rain": 70, "night": 30}})
+    assert "| `crplace` mean ± sd | 3 seeds | 40.0 ± 10.0 | 50.0 ± 10.0 | 30.0 ± 10.0 | 10.0 ± 10.0 |  |" in text
+    assert "| `crplace` | 1 | 30.0 | 40.0 | 20.0 | 0.0 | – |" in text and "under 28.3 points" in text
+
+
+def test_seeds_train_crplace_again_with_other_seeds_side_by_side(tmp_path, capsys):
+    """--seeds 2 --jobs 2: crplace's unit trained again with training seed 1 (its whitened row
+    reading that run), in its own child; results.md shows both seeds and their mean; the rerun
+    reuses everything."""
+    import json
+
+    city, cache = _city(tmp_path)
+    work = tmp_path / "work"
+    args = ["--workdir", str(work), "--city", str(city), "--cache", str(cache), "--preset", "tiny", "--epochs", "1",
+            "--batch-size", "2", "--max-queries", "4", "--variants", "crplace,crplace-whiten", "--seeds", "2",
+            "--jobs", "2", "--threads", "1", "--no-baselines", "--extra-cities", "0",
+            "--out", str(tmp_path / "r.md"), "--curves", str(tmp_path / "c.png")]
+    assert rt.main(args) == 0
+    out = capsys.readouterr().out
+    tables = work / "tables"
+    assert sorted(p.name for p in (work / "jobs").glob("*.log")) == ["crplace.log", "crplace@s1.log"]
+    cfg0 = json.loads((tables / "crplace" / "config.json").read_text())["train"]
+    cfg1 = json.loads((tables / "crplace@s1" / "config.json").read_text())["train"]
+    assert (cfg0["seed"], cfg1["seed"]) == (0, 1) and {**cfg0, "seed": 1} == cfg1
+    assert not (tables / "crplace-whiten@s1" / "metrics.csv").exists()
+    r = {n: json.loads((tables / n / "result.json").read_text()) for n in ("crplace", "crplace@s1", "crplace-whiten@s1")}
+    assert r["crplace-whiten@s1"]["checkpoint_sha256"] == r["crplace@s1"]["checkpoint_sha256"] != r["crplace"]["checkpoint_sha256"]
+    assert r["crplace-whiten@s1"]["whiten"] == [128, 1.0] and r["crplace@s1"]["whiten"] is None
+    text = (tmp_path / "r.md").read_text()
+    assert "## Training-seed spread" in text
+    vals = [100 * r[n]["eval"]["recall"]["1"] for n in ("crplace", "crplace@s1")]
+    m, sd = sum(vals) / 2, abs(vals[0] - vals[1]) / 2 ** 0.5
+    assert f"| `crplace` mean ± sd | 2 seeds | {m:.1f} ± {sd:.1f} |" in text
+    assert "| `crplace-whiten` mean ± sd | 2 seeds |" in text
+    assert "the `--seeds` rows" in text
+    assert "[crplace@s1] training complete" in out and "[crplace-whiten@s1] evaluation up to date" in out
+    capsys.readouterr()
+    assert rt.main(args) == 0
+    out = capsys.readouterr().out
+    assert "[crplace@s1] training complete" in out and "training crplace" not in out
+    with pytest.raises(SystemExit):
+        rt.main(args[:-4] + ["--seed-variants", "nope", "--out", str(tmp_path / "r.md")])
+    assert "unknown variant(s) nope" in capsys.readouterr().err
