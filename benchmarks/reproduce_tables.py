@@ -159,8 +159,8 @@ def unit_of(name: str) -> str:
 
 def seed_rows(results: dict, base: str) -> list[str]:
     """`base` and its `--seeds` rows present in `results`, the budget's seed first, then by seed."""
-    more = sorted((n for n in results if split_row(n)[0] == base and split_row(n)[1] is not None), key=lambda n: split_row(n)[1])
-    return ([base] if base in results else []) + more
+    more = sorted((seed, n) for n in results for b, seed in [split_row(n)] if b == base and seed is not None)
+    return ([base] if base in results else []) + [n for _, n in more]
 
 
 @dataclass
@@ -516,17 +516,23 @@ def r1(results: dict, name: str, subset: str = "all"):
     return res["eval"]["conditions"].get(subset, {}).get("recall", {}).get("1")
 
 
-def mean_r1(results: dict, name: str, subset: str = "all"):
-    """Mean R@1 of row `name` over its training seeds (`seed_rows`); None when one is missing."""
+def seed_r1s(results: dict, name: str, subset: str = "all") -> list[float] | None:
+    """R@1 of row `name` at each of its training seeds (`seed_rows`); None when one is missing."""
     vals = [r1(results, n, subset) for n in seed_rows(results, name)]
-    return None if not vals or any(v is None for v in vals) else float(np.mean(vals))
+    return None if not vals or any(v is None for v in vals) else vals
+
+
+def mean_r1(results: dict, name: str, subset: str = "all"):
+    """Mean R@1 of row `name` over its training seeds; None when one is missing."""
+    vals = seed_r1s(results, name, subset)
+    return None if vals is None else float(np.mean(vals))
 
 
 def seed_spread(results: dict, name: str, subset: str = "all") -> tuple[float, float, int] | None:
     """(mean, sample standard deviation, number of seeds) of row `name`'s R@1 in points; None
     with fewer than two seeds or a missing value."""
-    vals = [r1(results, n, subset) for n in seed_rows(results, name)]
-    if len(vals) < 2 or any(v is None for v in vals):
+    vals = seed_r1s(results, name, subset)
+    if vals is None or len(vals) < 2:
         return None
     v = 100 * np.asarray(vals)
     return float(v.mean()), float(v.std(ddof=1)), len(v)
@@ -592,7 +598,7 @@ def check_goals(results: dict, baselines: dict | None, counts: dict) -> list[dic
     if "crplace-whiten" in results:
         add("1w. the same for crplace-whiten (crplace's descriptor PCA-whitened; not the paper's method)",
             _goal1(results, baselines, "crplace-whiten"))
-    for base in SEED_VARIANTS:   # --seeds: the same on the mean over the training seeds
+    for base in VARIANTS:   # --seeds: the same on the mean over the training seeds (every row render shows seeded)
         k = len(seed_rows(results, base))
         if k > 1:
             add(f"1m. the same for {base}'s mean over {k} training seeds (`--seeds`)",
@@ -948,9 +954,9 @@ def main(argv=None) -> int:
         run_units(names, args, workdir)
     results = {}
     for name in names:
-        run = tables / unit_of(name)
-        tr = train_variant(unit_of(name), cache, run, budget)
-        res = evaluate_variant(name, cache, run, args.threads, args.device, out=tables / name, fit_caches=budget.extra_anchors)
+        unit = unit_of(name)
+        tr = train_variant(unit, cache, tables / unit, budget)
+        res = evaluate_variant(name, cache, tables / unit, args.threads, args.device, out=tables / name, fit_caches=budget.extra_anchors)
         res["history"], res["untrained"] = tr["history"], tr.get("untrained")
         results[name] = res
 
