@@ -68,7 +68,7 @@ class ModelConfig:
     polar_supersample: int = 1              # polar samples per sector/ring side, averaged
     dft_channels: int = 1                   # polar maps made by the head's conv (1: the paper's)
     dft_axes: str = "2d"                    # 2d (paper: FFT over rings and sectors) | sector (per ring)
-    dft_phase: str = "none"                 # none (paper: |F|) | relative (+ each map's phase relative to their mean)
+    dft_phase: str = "none"                 # none (paper: |F|) | relative (+ each map's phase relative to their mean) | canonical (spectra turned to their first harmonic's phase)
     # per-camera image descriptor joined to the BEV descriptor (not in the paper; models/descriptor.py
     # CameraGlobalHead): none (paper) | ordered (camera order kept) | cyclic (|DFT| over the cameras)
     camera_global: str = "none"

@@ -106,6 +106,36 @@ def relative_phase(spec: torch.Tensor) -> torch.Tensor:
     return torch.cat([rel.real, rel.imag], 1)
 
 
+def canonical_phase(spec: torch.Tensor, axes: str) -> torch.Tensor:
+    """Spectra [B, n, rings, S'] (`dft_spectrum`, cropped or not) of n polar maps -> (real, imag) [B, 2n, rings, S']
+    of the spectra turned to a canonical orientation: every angular frequency v multiplied by
+    u^v, u = conj(R) / |R|, where R is the first angular harmonic summed over the maps and rings
+    (the phase of the sample's dominant orientation). A rotation by k sectors multiplies F[v] by
+    exp(-2 pi i v k / S) and R by exp(-2 pi i k / S), so u^v gains the opposite factor: exactly
+    rotation invariant, like |F|, but it keeps every map's phase relative to that one direction,
+    i.e. the layout of the structures around the ego (what |F| discards; issue 9, finding 105).
+    Where R ~ 0 the orientation is undetermined (the regulariser keeps the gradient bounded)."""
+    if axes == "2d":   # fftshifted (and centre-cropped): the zero frequency at index n // 2 on both axes
+        ref = spec[:, :, spec.shape[-2] // 2, spec.shape[-1] // 2 + 1].sum(1)
+        v = torch.arange(spec.shape[-1], device=spec.device) - spec.shape[-1] // 2
+    else:              # per ring: frequencies 0, 1, ... along the last axis
+        ref = spec[..., 1].sum(dim=(1, 2))
+        v = torch.arange(spec.shape[-1], device=spec.device)
+    power = ref.abs().square()
+    scale = spec.abs().square().mean(dim=tuple(range(1, spec.dim())))
+    u = ref.conj() / torch.sqrt(power + 1e-6 * scale + 1e-12)            # [B], |u| <= 1
+    # u^v for integer v (negative v: conj(u)^|v|), by repeated products: no angle(), whose
+    # gradient is unbounded where R ~ 0
+    vmax = int(v.abs().max()) if v.numel() else 0
+    powers = [torch.ones_like(u)]
+    for _ in range(vmax):
+        powers.append(powers[-1] * u)
+    pw = torch.stack(powers, -1)                                         # [B, vmax + 1]
+    uv = torch.where(v >= 0, pw[:, v.abs()], pw[:, v.abs()].conj())      # [B, S']
+    rot = spec * uv[:, None, None, :]
+    return torch.cat([rot.real, rot.imag], 1)
+
+
 POLAR_NORMS = ("none", "center")
 
 
@@ -125,7 +155,7 @@ def normalise_polar_map(pm: torch.Tensor, mode: str) -> torch.Tensor:
 
 
 DFT_AXES = ("2d", "sector")
-DFT_PHASES = ("none", "relative")
+DFT_PHASES = ("none", "relative", "canonical")
 
 
 class DFTHead(nn.Module):
@@ -149,7 +179,14 @@ class DFTHead(nn.Module):
       how the n maps' structures lie relative to each other. Measured on the synthetic demo city
       (crplace, small preset, the demo recipe, seed 0): trained with it, val R@1 .225/.154/.141 at
       epochs 2/4/6 against .310/.282/.324 with |F| alone; not used by any preset.
-    Dimension: n * crop^2 ("2d") or n * rings * crop ("sector"), x 2 with relative phase. The yaw
+    - `dft_phase` = "canonical": the complex spectra turned to the orientation of their summed
+      first angular harmonic (`canonical_phase`), real and imaginary parts, twice the dimension:
+      each map's layout around the ego, which |F| discards, with the rotation still removed.
+      Measured (issue 9, finding 137; crplace, the tables' budget, pooled val R@1 over 4 cities,
+      253 queries): read off the tables' trained maps .36-.38 against |F|'s .387 and the maps
+      flattened (not invariant) .455; trained with it .285 / .324 on seeds 0 / 1 against .387 /
+      .332 with |F|; not used by any preset.
+    Dimension: n * crop^2 ("2d") or n * rings * crop ("sector"), x 2 with relative or canonical phase. The yaw
     signature stacks the n maps along the ring axis, so `estimate_yaw` reads it unchanged.
     """
 
@@ -167,6 +204,8 @@ class DFTHead(nn.Module):
             raise ModelError(f"unknown dft_phase {cfg.dft_phase!r}; choose one of {', '.join(DFT_PHASES)}")
         if cfg.dft_phase == "relative" and cfg.dft_channels < 2:
             raise ModelError("dft_phase relative needs dft_channels >= 2 (one map has no phase relative to others)")
+        if cfg.dft_phase == "canonical" and cfg.dft_crop < 2:
+            raise ModelError("dft_phase canonical needs dft_crop >= 2 (the first angular harmonic sets the orientation)")
         if cfg.dft_axes == "sector" and cfg.dft_crop > cfg.polar_sectors // 2 + 1:
             raise ModelError(f"dft_crop {cfg.dft_crop} exceeds the {cfg.polar_sectors // 2 + 1} distinct angular frequencies")
         self.crop = cfg.dft_crop
@@ -185,7 +224,7 @@ class DFTHead(nn.Module):
     @property
     def dim(self) -> int:
         per_map = self.crop * self.crop if self.axes == "2d" else self.rings * self.crop
-        return self.channels * per_map * (2 if self.phase == "relative" else 1)
+        return self.channels * per_map * (1 if self.phase == "none" else 2)
 
     def polar_map(self, bev: torch.Tensor) -> torch.Tensor:
         """Polar maps [B, n * rings, S] (n = dft_channels, stacked along the rings); circular
@@ -201,7 +240,12 @@ class DFTHead(nn.Module):
         pm = normalise_polar_map(pm, self.norm)
         spec = dft_spectrum(pm, self.axes)
         spec = centre_crop(spec, self.crop) if self.axes == "2d" else spec[..., :self.crop]
-        spec = relative_phase(spec) if self.phase == "relative" else spec.abs()
+        if self.phase == "relative":
+            spec = relative_phase(spec)
+        elif self.phase == "canonical":
+            spec = canonical_phase(spec, self.axes)
+        else:
+            spec = spec.abs()
         return F.normalize(spec.flatten(1), dim=1)
 
     def forward(self, bev: torch.Tensor):

@@ -154,13 +154,14 @@ def test_supersampling_averages_finer_polar_samples():
 
 
 @pytest.mark.parametrize("axes,channels,phase", [("2d", 3, "none"), ("sector", 1, "none"), ("sector", 3, "none"),
-                                                ("2d", 3, "relative"), ("sector", 3, "relative")])
+                                                ("2d", 3, "relative"), ("sector", 3, "relative"),
+                                                ("2d", 1, "canonical"), ("sector", 1, "canonical"), ("2d", 3, "canonical")])
 def test_multi_channel_and_sector_heads_keep_rot90_invariance_and_yaw(axes, channels, phase):
     torch.manual_seed(7)
     cfg = CFG.replace(dft_axes=axes, dft_channels=channels, dft_crop=5, polar_norm="center", dft_phase=phase)
     head = DFTHead(cfg).eval()
     bev = torch.rand(2, cfg.bev_channels, cfg.grid.size, cfg.grid.size)
-    per_map = (5 * 5 if axes == "2d" else cfg.polar_rings * 5) * (2 if phase == "relative" else 1)
+    per_map = (5 * 5 if axes == "2d" else cfg.polar_rings * 5) * (1 if phase == "none" else 2)
     with torch.no_grad():
         d0, s0 = head(bev)
         assert d0.shape == (2, channels * per_map) == (2, head.dim)
@@ -216,9 +217,59 @@ def test_relative_phase_sees_how_maps_lie_relative_to_each_other(axes):
     torch.testing.assert_close(torch.linalg.vector_norm(d, dim=1).flatten(1), mag.from_polar_map(pm), atol=5e-3, rtol=0)
 
 
+@pytest.mark.parametrize("axes", ["2d", "sector"])
+def test_canonical_phase_turns_each_spectrum_by_the_first_harmonic_and_sees_a_mirror(axes):
+    """dft_phase canonical: each angular frequency v of every map multiplied by exp(-i v phi),
+    phi the phase of the first angular harmonic summed over maps and rings (a direct reference
+    through angle()); a mirror image along the sectors, which leaves every per-ring |F| as it
+    was, changes it; a fractional-free turn by any number of sectors does not."""
+    from models.descriptor import canonical_phase, dft_spectrum
+
+    torch.manual_seed(9)
+    cfg = CFG.replace(dft_axes=axes, dft_channels=2, dft_crop=5, polar_norm="center", dft_phase="canonical")
+    head = DFTHead(cfg).eval()
+    pm = torch.randn(1, 2, cfg.polar_rings, cfg.polar_sectors, dtype=torch.float64)
+    spec = dft_spectrum(pm - pm.mean(dim=(-2, -1), keepdim=True), axes)
+    s = cfg.polar_sectors
+    if axes == "2d":
+        v = torch.arange(s, dtype=torch.float64) - s // 2
+        ref = spec[:, :, cfg.polar_rings // 2, s // 2 + 1].sum()
+        want = spec * torch.exp(-1j * v * torch.angle(ref))
+        want = want[..., cfg.polar_rings // 2 - 2:cfg.polar_rings // 2 + 3, s // 2 - 2:s // 2 + 3]
+    else:
+        v = torch.arange(s, dtype=torch.float64)
+        ref = spec[..., 1].sum()
+        want = (spec * torch.exp(-1j * v * torch.angle(ref)))[..., :5]
+    want = torch.cat([want.real, want.imag], 1).flatten(1)
+    got = head.from_polar_map(pm.flatten(1, 2).float())
+    torch.testing.assert_close(got.double(), want / want.norm(), atol=1e-4, rtol=0)
+    # the raw function on the uncropped spectrum agrees with the head's cropped one where both exist
+    assert canonical_phase(spec, axes).shape == (1, 4, cfg.polar_rings, s)
+    flat = pm.flatten(1, 2).float()
+    for k in (1, 7, s // 2):
+        torch.testing.assert_close(head.from_polar_map(torch.roll(flat, k, dims=-1)), got, atol=1e-5, rtol=0)
+    mirror = torch.flip(flat, dims=(-1,))
+    mag = DFTHead(cfg.replace(dft_axes="sector", dft_phase="none")).eval()
+    torch.testing.assert_close(mag.from_polar_map(torch.roll(mirror, 1, dims=-1)), mag.from_polar_map(flat), atol=1e-5, rtol=0)
+    assert (head.from_polar_map(mirror) - got).abs().max() > 0.05
+
+
+def test_canonical_phase_gradient_stays_finite_without_a_first_harmonic():
+    """A map with no first angular harmonic (R = 0: its orientation undetermined) still gives a
+    finite descriptor and finite gradients (the regulariser; angle() would give NaN there)."""
+    cfg = CFG.replace(dft_axes="sector", dft_crop=4, dft_phase="canonical")
+    head = DFTHead(cfg)
+    theta = torch.arange(cfg.polar_sectors) * (2 * math.pi / cfg.polar_sectors)
+    pm = (torch.rand(1, cfg.polar_rings, 1) * torch.cos(2 * theta)).requires_grad_(True)
+    d = head.from_polar_map(pm)
+    (d * torch.randn_like(d)).sum().backward()
+    assert torch.isfinite(d).all() and torch.isfinite(pm.grad).all() and pm.grad.abs().sum() > 0
+
+
 def test_dft_head_options_are_checked():
     for bad in (dict(dft_axes="polar"), dict(dft_channels=0), dict(dft_axes="sector", dft_crop=CFG.polar_sectors),
-                dict(dft_phase="absolute"), dict(dft_phase="relative", dft_channels=1)):
+                dict(dft_phase="absolute"), dict(dft_phase="relative", dft_channels=1),
+                dict(dft_phase="canonical", dft_crop=1)):
         with pytest.raises(models.ModelError):
             DFTHead(CFG.replace(**bad))
 
