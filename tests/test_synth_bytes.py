@@ -8,7 +8,10 @@ and radar must reproduce those files bit for bit.
 The images and point clouds go through numpy's sin, cos, exp, ... whose last bit may differ between
 CPUs (SIMD implementations); the fixture holds one manifest per fingerprint of those functions
 (each written by the pre-speed-up generator, `git archive eff84f9`, on such a CPU), and on a CPU
-with no manifest the comparison cannot be made and the test says so.
+with no manifest the comparison cannot be made and the test says so. A fingerprint may hold more
+than one manifest (`also`): on 2026-12-24 an AMD EPYC with the same numpy fingerprint as the
+2026-12-16 one wrote other v1.0-mini tables with eff84f9's generator and today's alike (cause not
+isolated); the output must equal one of them.
 The faster ray casting is also compared against its dense reference on any machine (below).
 """
 from __future__ import annotations
@@ -56,7 +59,12 @@ def test_tiny_dataset_is_byte_identical_to_the_frozen_manifest(tmp_path):
                     f"{', '.join(m['cpu'] for m in manifests.values())}); write one with the pre-speed-up generator")
     G.generate(tmp_path / "city", G.SynthOptions(preset="tiny", seed=0, image_size=(64, 36), workers=2))
     got = folder_digests(tmp_path / "city")
-    assert got == manifests[fp]["folders"]
+    # a fingerprint can hold several manifests ("also"): machines with the same numpy results
+    # whose other bytes differed (the fixture's "about"); each was written by eff84f9's generator
+    known = [manifests[fp]] + manifests[fp].get("also", [])
+    match = [m["cpu"] for m in known if m["folders"] == got]
+    assert match, (f"synth tiny differs from every manifest of this fingerprint; folders that differ from the first: "
+                   f"{sorted(k for k in set(got) | set(known[0]['folders']) if got.get(k) != known[0]['folders'].get(k))}")
 
 
 def test_sparse_ray_casting_equals_the_dense_reference():
