@@ -77,24 +77,41 @@ def demo_model(cache):
     return cfg, model, make_optimizer(model, cfg), Needs.of(model, depth=False)
 
 
-def demo_step(cfg, model, opt, cache, tokens, needs) -> None:
+def demo_step(cfg, model, opt, cache, tokens, needs, seconds: dict | None = None) -> None:
     """One training step of the demo's shape on `tokens` (batch_size queries, then as many
-    positives): forward, in-batch triplet loss (every other sample a negative), backward, SGD."""
+    positives): forward, in-batch triplet loss (every other sample a negative), backward, SGD.
+    `seconds`, if given, receives the time of each phase (decode, forward + loss, backward, optimiser)."""
+    import time
+
     import numpy as np
     import torch
 
     from crplace_cli.cache import collate
     from crplace_cli.train import inbatch_triplet_loss
 
+    laps = {}
+    clock = time.perf_counter()
+
+    def lap(name):
+        nonlocal clock
+        now = time.perf_counter()
+        laps[name], clock = now - clock, now
+
     b = cfg.batch_size
     batch = collate([cache.decode(t, needs) for t in tokens])
+    lap("decode")
     xy = torch.as_tensor(np.asarray(cache.meta(tokens)["xy"]), dtype=torch.float32)
     model.train()
     out = model(batch)["descriptor"]
     loss = inbatch_triplet_loss(out[:b], out[b:], xy[:b], xy[b:] + 100.0, cfg.negatives, cfg.margin, cfg.neg_radius)
+    lap("forward + loss")
     opt.zero_grad(set_to_none=True)
     (loss + 0.0 * out.sum()).backward()
+    lap("backward")
     opt.step()
+    lap("optimiser")
+    if seconds is not None:
+        seconds.update(laps)
 
 
 def main(argv=None) -> int:

@@ -49,36 +49,6 @@ def timed_parts(model) -> dict:
     return seconds
 
 
-def one_step(cfg, model, opt, cache, tokens, needs, device, amp: bool) -> dict:
-    """One demo-shaped training step; seconds of its phases."""
-    import numpy as np
-    import torch
-
-    from crplace_cli.cache import collate
-    from crplace_cli.train import _autocast, inbatch_triplet_loss
-
-    t = {}
-    t0 = time.perf_counter()
-    batch = collate([cache.decode(tok, needs) for tok in tokens])
-    t["decode"] = time.perf_counter() - t0
-    xy = torch.as_tensor(np.asarray(cache.meta(tokens)["xy"]), dtype=torch.float32)
-    b = cfg.batch_size
-    model.train()
-    t0 = time.perf_counter()
-    with _autocast(device, amp):
-        out = model(batch)["descriptor"].float()
-    loss = inbatch_triplet_loss(out[:b], out[b:], xy[:b], xy[b:] + 100.0, cfg.negatives, cfg.margin, cfg.neg_radius)
-    t["forward + loss"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    opt.zero_grad(set_to_none=True)
-    (loss + 0.0 * out.sum()).backward()
-    t["backward"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    opt.step()
-    t["optimiser"] = time.perf_counter() - t0
-    return t
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cache", required=True, help="a sample cache at the small preset's 64x192 (the demo's)")
@@ -90,7 +60,7 @@ def main(argv=None) -> int:
         ap.error("--steps and --rounds must be >= 1")
     import torch
 
-    from bench_demo_memory import demo_model
+    from bench_demo_memory import demo_model, demo_step
     from crplace_cli.cache import SampleCache, collate
     from crplace_cli.train import _autocast, precision
 
@@ -103,13 +73,16 @@ def main(argv=None) -> int:
             raise SystemExit(f"{a.cache}: needs >= {2 * cfg.batch_size} training samples, has {len(tokens)}")
         amp = precision(device, True) == "bf16"
         parts = timed_parts(model)
-        for _ in range(2):
-            one_step(cfg, model, opt, cache, tokens, needs, device, amp)
-        parts.clear()
         phases: dict = {}
-        for _ in range(a.steps):
-            for k, v in one_step(cfg, model, opt, cache, tokens, needs, device, amp).items():
-                phases[k] = phases.get(k, 0.0) + v / a.steps
+        with _autocast(device, amp):   # as training steps (the descriptor head runs in fp32 inside it)
+            for _ in range(2):
+                demo_step(cfg, model, opt, cache, tokens, needs)
+            parts.clear()
+            for _ in range(a.steps):
+                step = {}
+                demo_step(cfg, model, opt, cache, tokens, needs, seconds=step)
+                for k, v in step.items():
+                    phases[k] = phases.get(k, 0.0) + v / a.steps
         total = sum(phases.values())
         print(f"{model.__class__.__name__} ({cfg.model}, {cfg.preset}), {len(tokens)} samples a step, "
               f"{'bf16' if amp else 'fp32'}, {a.threads} thread(s): step {total:.3f} s")

@@ -126,7 +126,7 @@ def canonical_phase(spec: torch.Tensor, axes: str) -> torch.Tensor:
     u = ref.conj() / torch.sqrt(power + 1e-6 * scale + 1e-12)            # [B], |u| <= 1
     # u^v for integer v (negative v: conj(u)^|v|), by repeated products: no angle(), whose
     # gradient is unbounded where R ~ 0
-    vmax = int(v.abs().max()) if v.numel() else 0
+    vmax = int(v.abs().max())
     powers = [torch.ones_like(u)]
     for _ in range(vmax):
         powers.append(powers[-1] * u)

@@ -223,7 +223,7 @@ def test_canonical_phase_turns_each_spectrum_by_the_first_harmonic_and_sees_a_mi
     phi the phase of the first angular harmonic summed over maps and rings (a direct reference
     through angle()); a mirror image along the sectors, which leaves every per-ring |F| as it
     was, changes it; a fractional-free turn by any number of sectors does not."""
-    from models.descriptor import canonical_phase, dft_spectrum
+    from models.descriptor import canonical_phase, centre_crop, dft_spectrum
 
     torch.manual_seed(9)
     cfg = CFG.replace(dft_axes=axes, dft_channels=2, dft_crop=5, polar_norm="center", dft_phase="canonical")
@@ -243,8 +243,11 @@ def test_canonical_phase_turns_each_spectrum_by_the_first_harmonic_and_sees_a_mi
     want = torch.cat([want.real, want.imag], 1).flatten(1)
     got = head.from_polar_map(pm.flatten(1, 2).float())
     torch.testing.assert_close(got.double(), want / want.norm(), atol=1e-4, rtol=0)
-    # the raw function on the uncropped spectrum agrees with the head's cropped one where both exist
-    assert canonical_phase(spec, axes).shape == (1, 4, cfg.polar_rings, s)
+    # turning commutes with the crop: the uncropped spectrum turned, then cropped, is the cropped one turned
+    whole = canonical_phase(spec, axes)
+    assert whole.shape == (1, 4, cfg.polar_rings, s)
+    cropped = centre_crop(spec, 5) if axes == "2d" else spec[..., :5]
+    torch.testing.assert_close(centre_crop(whole, 5) if axes == "2d" else whole[..., :5], canonical_phase(cropped, axes))
     flat = pm.flatten(1, 2).float()
     for k in (1, 7, s // 2):
         torch.testing.assert_close(head.from_polar_map(torch.roll(flat, k, dims=-1)), got, atol=1e-5, rtol=0)

@@ -62,8 +62,7 @@ def test_tiny_dataset_is_byte_identical_to_the_frozen_manifest(tmp_path):
     # a fingerprint can hold several manifests ("also"): machines with the same numpy results
     # whose other bytes differed (the fixture's "about"); each was written by eff84f9's generator
     known = [manifests[fp]] + manifests[fp].get("also", [])
-    match = [m["cpu"] for m in known if m["folders"] == got]
-    assert match, (f"synth tiny differs from every manifest of this fingerprint; folders that differ from the first: "
+    assert any(m["folders"] == got for m in known), (f"synth tiny differs from every manifest of this fingerprint; folders that differ from the first: "
                    f"{sorted(k for k in set(got) | set(known[0]['folders']) if got.get(k) != known[0]['folders'].get(k))}")
 
 
